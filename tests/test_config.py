@@ -1,0 +1,66 @@
+from dataclasses import dataclass, field
+
+import pytest
+
+from jpg.config import ConfigError, bounds, choices, config_hash, from_dict, load_toml
+
+
+@dataclass(frozen=True)
+class Inner:
+    n: int = field(default=3, metadata=bounds(1, 10))
+    mode: str = field(default="a", metadata=choices("a", "b"))
+
+
+@dataclass(frozen=True)
+class Outer:
+    x: float = 1.0
+    pair: tuple[float, float] = (0.0, 1.0)
+    inner: Inner = field(default_factory=Inner)
+
+
+def test_defaults_and_values():
+    cfg = from_dict(Outer, {"x": 2, "pair": [0.5, 0.7], "inner": {"n": 5, "mode": "b"}})
+    assert cfg == Outer(x=2.0, pair=(0.5, 0.7), inner=Inner(n=5, mode="b"))
+    assert isinstance(cfg.x, float)
+    assert from_dict(Outer, {}) == Outer()
+
+
+@pytest.mark.parametrize(
+    "data, words",
+    [
+        ({"y": 1}, ["'y'", "not a known key", "x"]),
+        ({"inner": {"bogus": 1}}, ["'inner.bogus'", "not a known key"]),
+        ({"x": "fast"}, ["'x'", "number", "'fast'"]),
+        ({"x": float("nan")}, ["'x'", "finite"]),
+        ({"pair": [1.0]}, ["'pair'", "list of 2"]),
+        ({"inner": {"n": 11}}, ["'inner.n'", "[1, 10]", "11"]),
+        ({"inner": {"n": 2.5}}, ["'inner.n'", "integer"]),
+        ({"inner": {"n": True}}, ["'inner.n'", "integer"]),
+        ({"inner": {"mode": "c"}}, ["'inner.mode'", "'a', 'b'"]),
+        ({"inner": 3}, ["'inner'", "table"]),
+    ],
+)
+def test_errors_name_the_key_and_the_expectation(data, words):
+    with pytest.raises(ConfigError) as e:
+        from_dict(Outer, data, source="f.toml")
+    msg = str(e.value)
+    assert msg.startswith("f.toml")
+    for w in words:
+        assert w in msg
+
+
+def test_load_toml_names_the_file(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("x = 1\n[inner]\nn = 'three'\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*inner\.n.*integer"):
+        load_toml(Outer, p)
+    p.write_text("x = = 1\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_toml(Outer, p)
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_toml(Outer, tmp_path / "missing.toml")
+
+
+def test_hash_is_stable_and_content_sensitive():
+    assert config_hash(Outer()) == config_hash(from_dict(Outer, {}))
+    assert config_hash(Outer()) != config_hash(Outer(x=1.5))
