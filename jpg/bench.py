@@ -87,6 +87,7 @@ def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True
         "grasp_ms": _median_ms(grasps),
         "capture_ms": _median_ms(captures),
         "render_ms": _median_ms(renders),
+        # scaled to 500 resets when fewer were measured (the target is per 500)
         "memory_growth_mb_500_resets": float(growth) * 500 / memory_resets,
         "repeats": float(repeats),
     }
@@ -117,12 +118,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("which", nargs="?", default="all", choices=[*BENCHES, "all"], help="benchmark to run")
     parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON {bench: {figure: value}}")
     parser.add_argument("--repeats", type=int, default=30, help="timed repeats per figure (default 30)")
+    parser.add_argument(
+        "--memory-resets", type=int, default=500, help="env: resets over which memory growth is measured (default 500)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     args = parser.parse_args(argv)
     names = list(BENCHES) if args.which == "all" else [args.which]
     results = {}
     for name in names:
-        results[name] = BENCHES[name](repeats=args.repeats, progress=not args.no_progress)
+        kwargs = {"memory_resets": args.memory_resets} if name == "env" else {}
+        results[name] = BENCHES[name](repeats=args.repeats, progress=not args.no_progress, **kwargs)
     print(f"# jpg.bench on {platform.node()} ({os.cpu_count()} CPUs, Python {platform.python_version()})")
     print(_table(results))
     if args.json:
