@@ -167,6 +167,17 @@ class SceneConfig:
         return None
 
 
+def resolve_scene(path: str | Path | None) -> Path:
+    """A scene path as given, or else relative to the project's root (where ``envs/`` is)."""
+    if path is None:
+        return DEFAULT_SCENE
+    path = Path(path)
+    if path.is_file() or path.is_absolute():
+        return path.resolve()
+    candidate = ENVS_DIR.parent / path
+    return candidate.resolve() if candidate.is_file() else path
+
+
 def load_scene(path: str | Path | None = None) -> SceneConfig:
     """Load and validate a scene TOML (default: ``envs/clutter11.toml``)."""
-    return load_toml(SceneConfig, DEFAULT_SCENE if path is None else path)
+    return load_toml(SceneConfig, resolve_scene(path))

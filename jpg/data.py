@@ -1,0 +1,346 @@
+"""Labelled grasp attempts: the ``collect`` stage and the data set it leaves.
+
+Each attempt starts from a fresh scene with its own seed. With probability
+``push_share`` it first gets 1 to ``max_pushes`` random pushes (so that post-push
+scenes are in the data); the observation just before the grasp is recorded, the grasp
+is executed, and its outcome is the label. All randomness of attempt ``i`` comes from
+its scene seed, so the data do not depend on how attempts are spread over workers.
+
+On disk (``DIR``)::
+
+    manifest.json          counts, label balance, the scene config's hash, seeds, shards
+    shard_00000.npz        compressed: rgb (n,H,W,3) uint8, depth (n,H,W) float32,
+    shard_00001.npz        mask (n,H,W) uint8, label (n,) uint8, seed (n,) int64,
+    ...                    pushes (n,) uint8
+
+A shard is written to a temporary file and renamed, then entered in the manifest
+with its sha256; a stopped collection continues with the shards not in the manifest.
+Reading checks every shard's size and sha256: a truncated or corrupt shard is named
+in an error, never silently read.
+
+Splits are by scene seed (one seed, one scene, one attempt): ``split_of(seed)`` is a
+fixed hash of the seed, so no scene is in two splits and a split never changes when
+the data set grows.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import queue
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from jpg.config import bounds, config_hash, to_dict
+
+MANIFEST = "manifest.json"
+FORMAT_VERSION = 1
+SPLITS = ("train", "val", "test")
+ARRAYS = ("rgb", "depth", "mask", "label", "seed", "pushes")
+
+
+class DataError(RuntimeError):
+    """A data directory that cannot be read as it is (corrupt shard, other config, ...)."""
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """The ``[collect]`` section of a recipe."""
+
+    num_attempts: int = field(default=6000, metadata=bounds(1, 10_000_000))
+    shard_size: int = field(default=100, metadata=bounds(1, 100_000))
+    push_share: float = field(default=0.5, metadata=bounds(0.0, 1.0))
+    max_pushes: int = field(default=4, metadata=bounds(1, 5))
+    # Scene seeds are first_seed, first_seed + 1, ...; evaluation uses seeds far away.
+    first_seed: int = field(default=1_000_000, metadata=bounds(0, 2**40))
+    val_percent: int = field(default=10, metadata=bounds(0, 50))
+    test_percent: int = field(default=10, metadata=bounds(0, 50))
+    scene: str = "envs/clutter11.toml"
+    workers: int = field(default=0, metadata=bounds(0, 256))  # 0: the CPU count
+
+
+def split_of(seed: int, val_percent: int = 10, test_percent: int = 10) -> str:
+    """The split ("train", "val" or "test") of a scene seed: a fixed hash of the seed."""
+    h = int.from_bytes(hashlib.sha256(f"jpg-split-{int(seed)}".encode()).digest()[:8], "little") % 100
+    if h < test_percent:
+        return "test"
+    if h < test_percent + val_percent:
+        return "val"
+    return "train"
+
+
+# --------------------------------------------------------------------- one attempt
+def attempt(env, seed: int, cfg: CollectConfig) -> dict:
+    """One labelled grasp attempt on the scene of ``seed``.
+
+    The pushes are random points in the push box. If a push sends the target out of
+    the workspace (the episode ends without a grasp), the scene is replayed from its
+    seed with only the pushes before that one, so that every seed yields one attempt.
+    """
+    rng = np.random.default_rng([int(seed), 7])
+    n_push = int(rng.integers(1, cfg.max_pushes + 1)) if rng.random() < cfg.push_share else 0
+    points = rng.uniform(-1.0, 1.0, size=(n_push, 3)).astype(np.float32)
+    while True:
+        obs, _ = env.reset(seed=int(seed))
+        done_at = None
+        for k in range(n_push):
+            obs, _, terminated, truncated, _ = env.step({"primitive": 0, "point": points[k]})
+            if terminated or truncated:
+                done_at = k
+                break
+        if done_at is None:
+            break
+        n_push = done_at  # replay without the push that ended the episode
+    _, _, _, _, info = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+    return {
+        "rgb": obs["rgb"],
+        "depth": obs["depth"],
+        "mask": obs["mask"],
+        "label": np.uint8(info["grasp_success"]),
+        "seed": np.int64(seed),
+        "pushes": np.uint8(n_push),
+    }
+
+
+# ------------------------------------------------------------------------ shards
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _write_atomic(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def write_shard(path: Path, records: list[dict]) -> dict:
+    """Write ``records`` as one compressed shard (atomically); return its manifest entry."""
+    arrays = {k: np.stack([r[k] for r in records]) for k in ARRAYS}
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    return {
+        "file": path.name,
+        "count": len(records),
+        "positives": int(arrays["label"].sum()),
+        "first_seed": int(arrays["seed"][0]),
+        "bytes": path.stat().st_size,
+        "sha256": _sha256(path),
+    }
+
+
+def read_shard(directory: Path, entry: dict) -> dict[str, np.ndarray]:
+    """Read one shard, checking it against its manifest entry; raise DataError naming it."""
+    path = Path(directory) / entry["file"]
+    if not path.is_file():
+        raise DataError(f"shard {path} is listed in the manifest but missing")
+    size = path.stat().st_size
+    if size != entry["bytes"]:
+        raise DataError(f"shard {path} is truncated or altered: {size} bytes, the manifest says {entry['bytes']}")
+    if _sha256(path) != entry["sha256"]:
+        raise DataError(f"shard {path} is corrupt: its sha256 does not match the manifest")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in ARRAYS}
+    except Exception as e:  # a shard that hashes right but will not parse: written wrong
+        raise DataError(f"shard {path} cannot be read: {e}") from None
+    if any(len(a) != entry["count"] for a in arrays.values()):
+        raise DataError(f"shard {path} holds other counts than the manifest's {entry['count']}")
+    return arrays
+
+
+def read_manifest(directory: str | Path) -> dict:
+    path = Path(directory) / MANIFEST
+    if not path.is_file():
+        raise DataError(f"no data set in {directory}: {MANIFEST} is missing (run the collect stage)")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path} is not valid JSON: {e}") from None
+
+
+def _write_manifest(directory: Path, manifest: dict) -> None:
+    entries = manifest["shards"]
+    total = sum(e["count"] for e in entries)
+    pos = sum(e["positives"] for e in entries)
+    manifest["counts"] = {"attempts": total, "successes": pos, "failures": total - pos}
+    manifest["label_balance"] = pos / total if total else None
+    _write_atomic(directory / MANIFEST, json.dumps(manifest, indent=1).encode())
+
+
+# ------------------------------------------------------------------- collection
+_worker_env = None
+_worker_progress = None
+
+
+def _worker_init(scene_path: str, progress) -> None:
+    global _worker_env, _worker_progress
+    import gymnasium as gym
+
+    import jpg
+
+    _worker_env = gym.make(jpg.ENV_ID, scene=scene_path).unwrapped
+    _worker_progress = progress
+
+
+def _collect_shard(args) -> tuple[int, dict]:
+    index, seeds, cfg, directory = args
+    records = []
+    for s in seeds:
+        records.append(attempt(_worker_env, s, cfg))
+        if _worker_progress is not None:
+            _worker_progress.put(1)
+    entry = write_shard(Path(directory) / f"shard_{index:05d}.npz", records)
+    return index, entry
+
+
+def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress: bool = True) -> dict:
+    """Collect ``cfg.num_attempts`` attempts into ``directory``; continue a stopped run.
+
+    Returns the manifest. Shards already in the manifest (and intact) are kept; a shard
+    listed but damaged is collected again, with a warning.
+    """
+    from tqdm import tqdm
+
+    from jpg.sim.config import load_scene, resolve_scene
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    for stale in directory.glob(".shard_*.tmp-*"):  # left by a collection that was stopped
+        stale.unlink()
+    scene_path = str(resolve_scene(cfg.scene))
+    scene_cfg = scene_cfg or load_scene(scene_path)
+    plan = {
+        "format": FORMAT_VERSION,
+        "scene": cfg.scene,
+        "scene_hash": config_hash(scene_cfg),
+        "collect": to_dict(cfg),
+    }
+    if (directory / MANIFEST).is_file():
+        manifest = read_manifest(directory)
+        for key in ("format", "scene_hash"):
+            if manifest.get(key) != plan[key]:
+                raise DataError(
+                    f"{directory} holds data collected with another {key.replace('_', ' ')} "
+                    f"({manifest.get(key)!r}, now {plan[key]!r}); use a new directory"
+                )
+        old = manifest.get("collect", {})
+        for key in ("shard_size", "push_share", "max_pushes", "first_seed"):
+            if old.get(key) != getattr(cfg, key):
+                raise DataError(
+                    f"{directory} was collected with collect.{key} = {old.get(key)!r}, now {getattr(cfg, key)!r}; "
+                    "use a new directory"
+                )
+    else:
+        manifest = {**plan, "shards": []}
+    manifest["collect"] = to_dict(cfg)
+    manifest["seeds"] = {"first": cfg.first_seed, "count": cfg.num_attempts}
+
+    done: dict[int, dict] = {}
+    for entry in manifest["shards"]:
+        index = int(entry["file"][len("shard_") : -len(".npz")])
+        try:
+            path = directory / entry["file"]
+            if not path.is_file() or path.stat().st_size != entry["bytes"] or _sha256(path) != entry["sha256"]:
+                raise DataError(f"shard {path} is missing, truncated or corrupt")
+            done[index] = entry
+        except DataError as e:
+            print(f"warning: {e}; collecting it again")
+    n_shards = -(-cfg.num_attempts // cfg.shard_size)
+    todo = []
+    for k in range(n_shards):
+        start = k * cfg.shard_size
+        count = min(cfg.shard_size, cfg.num_attempts - start)
+        if k in done and done[k]["count"] == count:
+            continue
+        done.pop(k, None)
+        todo.append((k, [cfg.first_seed + start + j for j in range(count)], cfg, str(directory)))
+    manifest["shards"] = [done[k] for k in sorted(done)]
+    _write_manifest(directory, manifest)
+    if not todo:
+        return manifest
+
+    workers = cfg.workers or os.cpu_count() or 1
+    workers = min(workers, len(todo))
+    total = sum(len(t[1]) for t in todo)
+    bar = tqdm(total=total, desc="collect: grasp attempts", unit="grasp", disable=not progress, smoothing=0.05)
+    ctx = mp.get_context("spawn")  # fork after JAX has started can deadlock
+    prog = ctx.Queue()
+    with ctx.Pool(workers, initializer=_worker_init, initargs=(scene_path, prog)) as pool:
+        results = pool.imap_unordered(_collect_shard, todo)
+        finished = 0
+        while finished < len(todo):
+            try:
+                index, entry = results.next(timeout=0.2)
+            except mp.TimeoutError:
+                pass
+            else:
+                done[index] = entry
+                manifest["shards"] = [done[k] for k in sorted(done)]
+                _write_manifest(directory, manifest)
+                finished += 1
+            while True:
+                try:
+                    bar.update(prog.get_nowait())
+                except queue.Empty:
+                    break
+    bar.close()
+    return manifest
+
+
+# ----------------------------------------------------------------------- reading
+def load(directory: str | Path, split: str | None = None, progress: bool = False) -> dict[str, np.ndarray]:
+    """All attempts of ``directory`` (or one split), every shard verified.
+
+    Returns ``{"rgb", "depth", "mask", "label", "seed", "pushes"}`` with a leading
+    attempt axis, in seed order.
+    """
+    from tqdm import tqdm
+
+    if split is not None and split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS} or None, got {split!r}")
+    directory = Path(directory)
+    manifest = read_manifest(directory)
+    c = manifest["collect"]
+    parts = {k: [] for k in ARRAYS}
+    for entry in tqdm(manifest["shards"], desc="load shards", disable=not progress):
+        arrays = read_shard(directory, entry)
+        if split is not None:
+            keep = np.array([split_of(s, c["val_percent"], c["test_percent"]) == split for s in arrays["seed"]])
+            arrays = {k: v[keep] for k, v in arrays.items()}
+        for k in ARRAYS:
+            parts[k].append(arrays[k])
+    if not manifest["shards"]:
+        raise DataError(f"{directory} holds no shards yet")
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def summary(directory: str | Path) -> str:
+    m = read_manifest(directory)
+    c = m["counts"]
+    return (
+        f"{c['attempts']} attempts in {len(m['shards'])} shards, {c['successes']} successes "
+        f"({100 * (m['label_balance'] or 0):.1f}%), scene {m['scene']} ({m['scene_hash']})"
+    )
+
+
+def _timed_collect(cfg: CollectConfig, directory: Path) -> float:
+    """Collect into a new directory and return labelled grasps per second (for the bench)."""
+    t0 = time.perf_counter()
+    collect(cfg, directory, progress=False)
+    return cfg.num_attempts / (time.perf_counter() - t0)
