@@ -1,0 +1,132 @@
+"""``jpg.load_gsp(workdir)``: the trained encoder and GSP as one jitted predictor.
+
+    predictor = jpg.load_gsp("runs/default")
+    p = predictor(obs["rgb"], obs["depth"], obs["mask"])      # float, one observation
+    p = predictor(rgb_batch, depth_batch, mask_batch)          # (B,) array
+    z = predictor.encode(obs["rgb"], obs["depth"], obs["mask"])  # (128,) latent
+
+Inputs are checked before they reach the network: rgb uint8 (H, W, 3), depth float32
+(H, W) metres, finite, within the camera's range, mask uint8 (H, W) of 0/1, the same
+leading batch shape for all three and the image size the autoencoder was trained on.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jpg import autoencoder as ae_lib
+from jpg import ckpt
+from jpg import gsp as gsp_lib
+from jpg.config import from_dict
+
+
+class GraspPredictor:
+    """P(grasp success) from an observation; see the module docstring."""
+
+    def __init__(self, ae_cfg, ae_params, gsp_cfg, gsp_params, image_shape, eye_height_m, depth_range_m):
+        self.ae_cfg, self.gsp_cfg = ae_cfg, gsp_cfg
+        self.image_shape = tuple(image_shape)
+        self.eye_height_m = float(eye_height_m)
+        self.depth_range_m = tuple(depth_range_m)
+        self.ae_params, self.gsp_params = ae_params, gsp_params
+        ae_model = ae_lib.make_model(ae_cfg, self.image_shape)
+        gsp_model = gsp_lib.make_model(gsp_cfg)
+        inputs = ae_lib.make_inputs(ae_cfg, self.eye_height_m)
+
+        def encode(ae_p, rgb, depth, mask):
+            return ae_model.apply({"params": ae_p}, inputs(rgb, depth, mask), method=ae_lib.AutoEncoder.encode)
+
+        def predict(ae_p, g_p, rgb, depth, mask):
+            z = encode(ae_p, rgb, depth, mask)
+            return jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z))
+
+        self._encode = jax.jit(encode)
+        self._predict = jax.jit(predict)
+
+    # ------------------------------------------------------------ checks
+    def _check(self, rgb, depth, mask) -> tuple[tuple[int, ...], bool]:
+        h, w = self.image_shape
+        for name, arr, dtype, tail in (
+            ("rgb", rgb, np.uint8, (h, w, 3)),
+            ("depth", depth, np.float32, (h, w)),
+            ("mask", mask, np.uint8, (h, w)),
+        ):
+            if not isinstance(arr, (np.ndarray, jax.Array)):
+                raise TypeError(f"{name} must be a numpy array, got {type(arr).__name__}")
+            if arr.dtype != dtype:
+                raise TypeError(f"{name} must have dtype {np.dtype(dtype).name}, got {arr.dtype}")
+            if arr.shape[-len(tail) :] != tail or arr.ndim not in (len(tail), len(tail) + 1):
+                raise ValueError(
+                    f"{name} must have shape {tail} or (B, {', '.join(map(str, tail))}), got {tuple(arr.shape)}"
+                )
+        lead_rgb, lead_d, lead_m = rgb.shape[:-3], depth.shape[:-2], mask.shape[:-2]
+        if not lead_rgb == lead_d == lead_m:
+            raise ValueError(f"rgb, depth and mask must share their batch shape, got {lead_rgb}, {lead_d} and {lead_m}")
+        d = np.asarray(depth)
+        if not np.all(np.isfinite(d)):
+            raise ValueError("depth must be finite (metres from the camera); it holds NaN or infinity")
+        lo, hi = self.depth_range_m
+        if d.min() < lo - 1e-3 or d.max() > hi + 1e-3:
+            raise ValueError(f"depth must lie in the camera's range [{lo}, {hi}] m, got [{d.min():.4f}, {d.max():.4f}]")
+        m = np.asarray(mask)
+        if m.max() > 1:
+            raise ValueError(f"mask must hold only 0 and 1, got values up to {m.max()}")
+        return lead_rgb, len(lead_rgb) == 0
+
+    def __call__(self, rgb, depth, mask):
+        """P(success): a float for one observation, a (B,) numpy array for a batch."""
+        _, single = self._check(rgb, depth, mask)
+        if single:
+            rgb, depth, mask = rgb[None], depth[None], mask[None]
+        p = np.asarray(self._predict(self.ae_params, self.gsp_params, rgb, depth, mask))
+        return float(p[0]) if single else p
+
+    def encode(self, rgb, depth, mask):
+        """The latent: (latent_dim,) for one observation, (B, latent_dim) for a batch."""
+        _, single = self._check(rgb, depth, mask)
+        if single:
+            rgb, depth, mask = rgb[None], depth[None], mask[None]
+        z = np.asarray(self._encode(self.ae_params, rgb, depth, mask))
+        return z[0] if single else z
+
+    def predict_latent(self, z):
+        """P(success) from latents (B, latent_dim) (for code that encodes once)."""
+        model = gsp_lib.make_model(self.gsp_cfg)
+        return np.asarray(jax.nn.sigmoid(model.apply({"params": self.gsp_params}, jnp.asarray(z))))
+
+
+def load_gsp(path: str | Path) -> GraspPredictor:
+    """The predictor of a ``jpg.train`` workdir (``path/ckpt/ae`` and ``path/ckpt/gsp``).
+
+    ``path`` may also be a folder holding ``ae/`` and ``gsp/`` checkpoint folders.
+    """
+    root = Path(path)
+    base = root / "ckpt" if (root / "ckpt").is_dir() else root
+    ae_dir, gsp_dir = base / "ae", base / "gsp"
+    for d, stage in ((ae_dir, "ae"), (gsp_dir, "gsp")):
+        if ckpt.latest_step(d) is None:
+            raise FileNotFoundError(f"no {stage} checkpoint under {d}: run `python -m jpg.train` (stage {stage}) first")
+    ae_meta = ckpt.metadata(ae_dir)["user"]
+    gsp_meta = ckpt.metadata(gsp_dir)["user"]
+    ae_cfg = from_dict(ae_lib.AEConfig, ae_meta["ae"], source=str(ae_dir))
+    gsp_cfg = from_dict(gsp_lib.GSPConfig, gsp_meta["gsp"], source=str(gsp_dir))
+    image_shape = tuple(ae_meta["image_shape"])
+    ae_model = ae_lib.make_model(ae_cfg, image_shape)
+    ae_template = ae_model.init(jax.random.key(0), jnp.zeros((1, *image_shape, ae_lib.IN_CHANNELS)))["params"]
+    ae_params = ckpt.restore(ae_dir, template={"params": ae_template}, step=ckpt.latest_step(ae_dir))["params"]
+    gsp_model = gsp_lib.make_model(gsp_cfg)
+    gsp_template = gsp_model.init(jax.random.key(0), jnp.zeros((1, ae_cfg.latent_dim)))["params"]
+    gsp_params = ckpt.restore(gsp_dir, template={"params": gsp_template})["params"]
+    return GraspPredictor(
+        ae_cfg,
+        ae_params,
+        gsp_cfg,
+        gsp_params,
+        image_shape,
+        ae_meta["eye_height_m"],
+        ae_meta["depth_range_m"],
+    )

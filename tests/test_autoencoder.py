@@ -1,0 +1,99 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpg import autoencoder as ae
+
+
+def test_space_to_depth_inverts_and_groups_patches():
+    x = jnp.arange(2 * 4 * 6 * 3, dtype=jnp.float32).reshape(2, 4, 6, 3)
+    y = ae.space_to_depth(x)
+    assert y.shape == (2, 2, 3, 12)
+    np.testing.assert_array_equal(ae.depth_to_space(y), x)
+    # the first output pixel holds exactly the top-left 2x2 patch
+    np.testing.assert_array_equal(np.sort(y[0, 0, 0]), np.sort(x[0, :2, :2].reshape(-1)))
+
+
+def test_d4_is_the_eight_symmetries():
+    x = jnp.arange(16.0).reshape(1, 4, 4, 1)
+    outs = {tuple(np.asarray(ae.d4(x, jnp.int32(k))).ravel()) for k in range(8)}
+    assert len(outs) == 8
+    np.testing.assert_array_equal(ae.d4(x, jnp.int32(0)), x)
+
+
+def test_centre_on_mask_moves_the_target_to_the_middle():
+    x = np.zeros((64, 64, 5), np.float32)
+    x[10:14, 50:54, 4] = 1.0
+    x[10:14, 50:54, 0] = 0.7
+    y = np.asarray(ae.centre_on_mask(jnp.asarray(x)))
+    rows, cols = np.nonzero(y[..., 4])
+    assert abs(rows.mean() - 31.5) <= 0.5 and abs(cols.mean() - 31.5) <= 0.5
+    assert y[..., 0].max() == pytest.approx(0.7)
+    empty = np.zeros((64, 64, 5), np.float32)
+    empty[..., 0] = np.arange(64)[None]
+    np.testing.assert_array_equal(ae.centre_on_mask(jnp.asarray(empty)), empty)
+
+
+def test_preprocess_channels():
+    rgb = np.full((2, 8, 8, 3), 255, np.uint8)
+    depth = np.full((2, 8, 8), 0.56, np.float32)
+    mask = np.zeros((2, 8, 8), np.uint8)
+    mask[:, 3, 3] = 1
+    x = ae.preprocess(rgb, depth, mask, eye_height_m=0.6, height_scale_m=0.1)
+    assert x.shape == (2, 8, 8, 5)
+    np.testing.assert_allclose(x[..., :3], 1.0)
+    np.testing.assert_allclose(x[..., 3], 0.4, rtol=1e-5)
+    assert float(x[0, 3, 3, 4]) == 1.0 and float(x[..., 4].sum()) == 2.0
+
+
+def _batch(n=16, seed=0):
+    """Scenes of one coloured square each on a plain floor, the square being the target."""
+    rng = np.random.default_rng(seed)
+    rgb = np.full((n, 16, 16, 3), 120, np.uint8)
+    depth = np.full((n, 16, 16), 0.6, np.float32)
+    mask = np.zeros((n, 16, 16), np.uint8)
+    for i in range(n):
+        r, c = rng.integers(0, 12, 2)
+        rgb[i, r : r + 4, c : c + 4] = rng.integers(0, 255, 3)
+        depth[i, r : r + 4, c : c + 4] = 0.57
+        mask[i, r : r + 4, c : c + 4] = 1
+    return rgb, depth, mask, rng.integers(0, 2, n).astype(np.float32)
+
+
+def test_shapes_and_a_train_step_lowers_the_loss():
+    cfg = ae.AEConfig(latent_dim=8, channels=(8, 16), batch_size=16, augment=False, learning_rate=3e-3)
+    model = ae.make_model(cfg, (16, 16))
+    tx = ae.make_optimizer(cfg, 200)
+    state = ae.init_state(cfg, model, tx)
+    rgb, depth, mask, y = _batch()
+    enc = ae.make_encode(cfg, model, 0.6)
+    assert enc(state.params, rgb, depth, mask).shape == (16, 8)
+    step = ae.make_train_step(cfg, model, tx, 0.6)
+    losses = []
+    for _ in range(150):
+        state, m = step(state, rgb, depth, mask, y)
+        losses.append(float(m["loss"]))
+    assert losses[-1] < 0.5 * losses[0]
+    assert int(state.step) == 150
+
+
+def test_aux_head_and_same_seed_same_result():
+    cfg = ae.AEConfig(latent_dim=8, channels=(8, 16), aux_gsp_weight=1.0, centre_on_target=True)
+    model = ae.make_model(cfg, (16, 16))
+    tx = ae.make_optimizer(cfg, 10)
+    rgb, depth, mask, y = _batch()
+    runs = []
+    for _ in range(2):
+        state = ae.init_state(cfg, model, tx)
+        step = ae.make_train_step(cfg, model, tx, 0.6)
+        for _ in range(3):
+            state, m = step(state, rgb, depth, mask, y)
+        assert "aux_focal" in m
+        runs.append(jax.tree_util.tree_leaves(state.params))
+    assert all(np.array_equal(a, b) for a, b in zip(*runs))
+
+
+def test_image_size_must_fit_the_layers():
+    with pytest.raises(ValueError, match="divisible by 2\\^4"):
+        ae.make_model(ae.AEConfig(), (60, 64))

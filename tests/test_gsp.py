@@ -1,0 +1,37 @@
+import numpy as np
+
+from jpg import gsp, metrics
+
+
+def _toy(n, seed):
+    rng = np.random.default_rng(seed)
+    z = rng.normal(size=(n, 16)).astype(np.float32)
+    logit = 3 * z[:, 0] - 2 * z[:, 1] * z[:, 2]  # not linearly separable
+    y = (rng.random(n) < 1 / (1 + np.exp(-logit))).astype(np.float32)
+    return z, y
+
+
+def test_gsp_learns_a_nonlinear_rule_and_stops_early(tmp_path):
+    zt, yt = _toy(3000, 0)
+    zv, yv = _toy(800, 1)
+    cfg = gsp.GSPConfig(hidden=(64, 64), epochs=200, patience=8, batch_size=128)
+    params, hist = gsp.train(cfg, zt, yt, zv, yv, progress=False)
+    predict = gsp.make_predict(gsp.make_model(cfg))
+    zs, ys = _toy(2000, 2)
+    auc = float(metrics.auc_roc(ys, predict(params, zs)))
+    # the Bayes-optimal AUC of this toy is about 0.87; a linear model gets about 0.79
+    assert auc > 0.83
+    assert len(hist["val_auc"]) < 200  # early stopping ended it
+    assert hist["best_epoch"] == int(np.argmax(hist["val_auc"]))
+    gsp.plot_curves(hist, tmp_path / "curve.png")
+    assert (tmp_path / "curve.png").stat().st_size > 1000
+
+
+def test_same_seed_same_params():
+    zt, yt = _toy(600, 0)
+    cfg = gsp.GSPConfig(hidden=(16,), epochs=3, patience=3, batch_size=64)
+    a, _ = gsp.train(cfg, zt, yt, zt, yt, progress=False)
+    b, _ = gsp.train(cfg, zt, yt, zt, yt, progress=False)
+    import jax
+
+    assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
