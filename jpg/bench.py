@@ -1,11 +1,11 @@
-"""Benchmarks: ``python -m jpg.bench [env|all] [--json FILE]``.
+"""Benchmarks: ``python -m jpg.bench [env|collect|ae|gsp|all] [--json FILE]``.
 
 Each benchmark prints a table of medians over repeats (these machines are shared and
 noisy: trust medians and ratios measured in one run, not single timings) and returns
 ``{figure: value}`` with the unit in the figure's name. ``--json`` writes
 ``{bench: {figure: value}}``.
 
-Benchmarks of later stages (collect, ae, gsp, sac) join here as they are built.
+The SAC benchmark joins here with its issue.
 """
 
 from __future__ import annotations
@@ -23,6 +23,9 @@ import numpy as np
 
 TARGETS = {
     "env": {"reset_ms": 100.0, "push_ms": 100.0, "grasp_ms": 300.0, "memory_growth_mb_500_resets": 20.0},
+    "collect": {"grasps_per_s_2_workers": 4.0},
+    "ae": {"train_samples_per_s": 200.0},
+    "gsp": {"one_observation_ms": 1.0, "batch256_observations_per_s": 2000.0},
 }
 
 
@@ -93,7 +96,100 @@ def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True
     }
 
 
-BENCHES: dict[str, Callable[..., dict[str, float]]] = {"env": bench_env}
+def bench_collect(repeats: int = 30, progress: bool = True, attempts: int | None = None) -> dict[str, float]:
+    """Labelled grasps per second of the collect stage with 1 and 2 worker processes
+    (process start-up included: it is part of what a user waits for)."""
+    import tempfile
+    from pathlib import Path
+
+    from jpg.data import CollectConfig, collect
+
+    n = attempts or max(2 * repeats, 8)
+    out = {}
+    for workers in (1, 2):
+        with tempfile.TemporaryDirectory() as tmp:
+            cfg = CollectConfig(num_attempts=n, shard_size=max(n // 8, 1), workers=workers)
+            t0 = time.perf_counter()
+            collect(cfg, Path(tmp), progress=progress)
+            out[f"grasps_per_s_{workers}_worker{'s' if workers > 1 else ''}"] = n / (time.perf_counter() - t0)
+    out["attempts"] = float(n)
+    return out
+
+
+def bench_ae(repeats: int = 30, progress: bool = True) -> dict[str, float]:
+    """Autoencoder training throughput at batch 128 on 64 x 64 observations (one jitted step)."""
+    import jax
+
+    from jpg import autoencoder as ae
+
+    cfg = ae.AEConfig(batch_size=128)
+    model = ae.make_model(cfg, (64, 64))
+    tx = ae.make_optimizer(cfg, 1000)
+    state = ae.init_state(cfg, model, tx)
+    step = ae.make_train_step(cfg, model, tx, eye_height_m=0.6)
+    rgb, depth, mask, label = _fake_batch(128)
+    for _ in range(3):  # compile and warm up
+        state, m = step(state, rgb, depth, mask, label)
+    jax.block_until_ready(m["loss"])
+    times = []
+    for _ in range(max(repeats // 3, 5)):
+        t0 = time.perf_counter()
+        state, m = step(state, rgb, depth, mask, label)
+        jax.block_until_ready(m["loss"])
+        times.append(time.perf_counter() - t0)
+    return {"train_step_ms": _median_ms(times), "train_samples_per_s": 128 / float(np.median(times))}
+
+
+def _fake_batch(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 0.6, (n, 64, 64)).astype(np.float32)
+    mask = (rng.random((n, 64, 64)) < 0.02).astype(np.uint8)
+    return rgb, depth, mask, rng.integers(0, 2, n).astype(np.float32)
+
+
+def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
+    """``jpg.load_gsp``'s predictor (input checks, encoder and MLP in one jit): latency of
+    one observation and throughput at batch 256. Random weights: the cost is the same."""
+    import jax
+    import jax.numpy as jnp
+
+    from jpg import autoencoder as ae
+    from jpg import gsp
+    from jpg.predictor import GraspPredictor
+
+    ae_cfg, gsp_cfg = ae.AEConfig(), gsp.GSPConfig()
+    ae_params = ae.make_model(ae_cfg, (64, 64)).init(jax.random.key(0), jnp.zeros((1, 64, 64, 5)))["params"]
+    g_params = gsp.make_model(gsp_cfg).init(jax.random.key(1), jnp.zeros((1, ae_cfg.latent_dim)))["params"]
+    pred = GraspPredictor(ae_cfg, ae_params, gsp_cfg, g_params, (64, 64), 0.6, (0.0, 0.65))
+    rgb, depth, mask, _ = _fake_batch(256)
+    for i in range(20):
+        pred(rgb[i], depth[i], mask[i])
+    pred(rgb, depth, mask)
+    one = []
+    for i in range(max(repeats * 10, 100)):
+        j = i % 256
+        t0 = time.perf_counter()
+        pred(rgb[j], depth[j], mask[j])
+        one.append(time.perf_counter() - t0)
+    batch = []
+    for _ in range(max(repeats // 3, 5)):
+        t0 = time.perf_counter()
+        pred(rgb, depth, mask)
+        batch.append(time.perf_counter() - t0)
+    return {
+        "one_observation_ms": _median_ms(one),
+        "batch256_ms": _median_ms(batch),
+        "batch256_observations_per_s": 256 / float(np.median(batch)),
+    }
+
+
+BENCHES: dict[str, Callable[..., dict[str, float]]] = {
+    "env": bench_env,
+    "collect": bench_collect,
+    "ae": bench_ae,
+    "gsp": bench_gsp,
+}
 
 
 def _table(results: dict[str, dict[str, float]]) -> str:
@@ -104,8 +200,8 @@ def _table(results: dict[str, dict[str, float]]) -> str:
             if target is None:
                 t, ok = "", ""
             else:
-                t = f"{'<=' if not name.endswith('_per_s') else '>='}{target:g}"
-                ok = "yes" if (value <= target if not name.endswith("_per_s") else value >= target) else "NO"
+                t = f"{'>=' if '_per_s' in name else '<='}{target:g}"
+                ok = "yes" if (value >= target if "_per_s" in name else value <= target) else "NO"
             lines.append(f"{bench:<8} {name:<30} {value:>12.2f} {t:>10}  {ok}")
     return "\n".join(lines)
 

@@ -19,3 +19,13 @@ def grasp_action():
 
 def push_action(x, y, z):
     return {"primitive": 0, "point": np.array([x, y, z], np.float32)}
+
+
+@pytest.fixture(scope="session")
+def smoke_workdir(tmp_path_factory):
+    """A workdir with the smoke recipe's collect, ae and gsp stages done (shared by tests)."""
+    from jpg.train import load_recipe, run
+
+    workdir = tmp_path_factory.mktemp("smoke")
+    run(load_recipe("train/smoke.toml"), workdir, progress=False)
+    return workdir

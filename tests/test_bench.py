@@ -13,3 +13,12 @@ def test_env_bench_writes_every_figure(tmp_path, capsys):
         assert figures[name] > 0
     table = capsys.readouterr().out
     assert "reset_ms" in table and "<=100" in table
+
+
+def test_gsp_bench_times_the_real_predictor(tmp_path):
+    out = tmp_path / "b.json"
+    assert bench.main(["gsp", "--repeats", "3", "--no-progress", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())["gsp"]
+    assert figures["one_observation_ms"] > 0 and figures["batch256_observations_per_s"] > 0
+    # a batch of 256 costs more than one observation, and less than 256 of them one by one
+    assert figures["one_observation_ms"] < figures["batch256_ms"] < 256 * figures["one_observation_ms"]

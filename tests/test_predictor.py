@@ -1,0 +1,68 @@
+import numpy as np
+import pytest
+
+import jpg
+from jpg import data
+
+
+@pytest.fixture(scope="module")
+def predictor(smoke_workdir):
+    return jpg.load_gsp(smoke_workdir)
+
+
+@pytest.fixture(scope="module")
+def obs(smoke_workdir):
+    return data.load(smoke_workdir / "data", "test")
+
+
+def test_one_and_batch_agree(predictor, obs):
+    p1 = predictor(obs["rgb"][0], obs["depth"][0], obs["mask"][0])
+    assert isinstance(p1, float) and 0.0 <= p1 <= 1.0
+    pb = predictor(obs["rgb"][:6], obs["depth"][:6], obs["mask"][:6])
+    assert pb.shape == (6,)
+    assert pb[0] == pytest.approx(p1, abs=1e-6)
+    singles = [predictor(obs["rgb"][i], obs["depth"][i], obs["mask"][i]) for i in range(6)]
+    np.testing.assert_allclose(pb, singles, atol=1e-6)
+    z = predictor.encode(obs["rgb"][0], obs["depth"][0], obs["mask"][0])
+    assert z.shape == (128,)
+    assert predictor.encode(obs["rgb"][:3], obs["depth"][:3], obs["mask"][:3]).shape == (3, 128)
+    np.testing.assert_allclose(predictor.predict_latent(z[None])[0], p1, atol=1e-6)
+
+
+def test_matches_the_gsp_stage(predictor, obs, smoke_workdir):
+    lat = np.load(smoke_workdir / "gsp" / "latents.npz")
+    np.testing.assert_allclose(predictor.encode(obs["rgb"], obs["depth"], obs["mask"]), lat["z_test"], atol=1e-5)
+
+
+def test_the_observation_changes_the_prediction(predictor, obs):
+    p = predictor(obs["rgb"], obs["depth"], obs["mask"])
+    assert np.ptp(p) > 0  # not a constant
+
+
+@pytest.mark.parametrize(
+    "change, exc, words",
+    [
+        (lambda r, d, m: (r.astype(np.float32), d, m), TypeError, "rgb must have dtype uint8"),
+        (lambda r, d, m: (r, d.astype(np.float64), m), TypeError, "depth must have dtype float32"),
+        (lambda r, d, m: (r[:32], d, m), ValueError, r"rgb must have shape \(64, 64, 3\)"),
+        (lambda r, d, m: (r, d[None, None], m), ValueError, "depth must have shape"),
+        (lambda r, d, m: (r, np.where(d > 0, np.nan, d).astype(np.float32), m), ValueError, "finite"),
+        (lambda r, d, m: (r, d + np.float32(5.0), m), ValueError, "camera's range"),
+        (lambda r, d, m: (r, d, m * 3), ValueError, "only 0 and 1"),
+        (lambda r, d, m: (r[None], d[None], m[None][:, :, :]), None, None),
+        (lambda r, d, m: (r[None].repeat(2, 0), d[None], m[None]), ValueError, "share their batch shape"),
+        (lambda r, d, m: (r.tolist(), d, m), TypeError, "numpy array"),
+    ],
+)
+def test_bad_input_is_refused(predictor, obs, change, exc, words):
+    args = change(obs["rgb"][0], obs["depth"][0], obs["mask"][0])
+    if exc is None:
+        assert predictor(*args).shape == (1,)
+        return
+    with pytest.raises(exc, match=words):
+        predictor(*args)
+
+
+def test_missing_checkpoints(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no ae checkpoint"):
+        jpg.load_gsp(tmp_path)

@@ -1,0 +1,90 @@
+import json
+import shutil
+
+import jax
+import numpy as np
+import pytest
+
+from jpg import ckpt, train
+from jpg.config import ConfigError
+
+
+def test_smoke_recipe_produces_every_output(smoke_workdir):
+    for path in (
+        "data/manifest.json",
+        "ckpt/ae",
+        "ckpt/gsp",
+        "gsp/latents.npz",
+        "figures/gsp_accuracy.png",
+        "figures/ae_loss.png",
+        "stages/collect.json",
+        "stages/ae.json",
+        "stages/gsp.json",
+    ):
+        assert (smoke_workdir / path).exists(), path
+    m = json.loads((smoke_workdir / "gsp" / "metrics.json").read_text())
+    assert set(m["test"]) == {"accuracy", "f1", "auc", "ece"}
+    assert m["sizes"]["test"] > 0 and len(m["history"]["val_accuracy"]) >= 1
+
+
+def test_finished_stages_are_skipped(smoke_workdir, capsys):
+    before = (smoke_workdir / "stages" / "gsp.json").read_text()
+    train.run(train.load_recipe("train/smoke.toml"), smoke_workdir, progress=False)
+    out = capsys.readouterr().out
+    assert out.count("finished earlier, skipped") == 3
+    assert (smoke_workdir / "stages" / "gsp.json").read_text() == before
+
+
+def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monkeypatch):
+    recipe = train.load_recipe("train/smoke.toml")
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir / "data", work / "data")
+    real_save = ckpt.save
+
+    def save_then_stop(directory, step, tree, metadata=None, keep=3):
+        out = real_save(directory, step, tree, metadata, keep)
+        if str(directory).endswith("ae_train") and step == 0:
+            raise KeyboardInterrupt
+        return out
+
+    monkeypatch.setattr(ckpt, "save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        train.stage_ae(recipe, work, progress=False)
+    monkeypatch.setattr(ckpt, "save", real_save)
+    assert ckpt.latest_step(work / "ckpt" / "ae_train") == 0 and ckpt.latest_step(work / "ckpt" / "ae") is None
+    train.stage_ae(recipe, work, progress=False)
+    a = ckpt.restore(work / "ckpt" / "ae")
+    b = ckpt.restore(smoke_workdir / "ckpt" / "ae")
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb))
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("[collect]\nscene = 'envs/nowhere.toml'\n", "envs/nowhere.toml, which does not exist"),
+        ("[gsp]\nlearning_rate = 'fast'\n", "gsp.learning_rate"),
+        ("[ae]\nepochs = 0\n", "ae.epochs"),
+        ("[sack]\nsteps = 1\n", "'sack' is not a known key"),
+        ("[collect]\nval_percent = 50\ntest_percent = 50\n", "leave a training split"),
+        ("[ae]\nchannels = [8, 8, 8, 8, 8, 8, 8]\n", "divisible by 128"),
+    ],
+)
+def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(text)
+    work = tmp_path / "work"
+    with pytest.raises(ConfigError, match=words):
+        train.load_recipe(recipe)
+    assert train.main(["--recipe", str(recipe), "--workdir", str(work)]) == 2
+    assert words.split(",")[0] in capsys.readouterr().err
+    assert not work.exists()
+
+
+def test_workdir_of_another_recipe_is_refused(smoke_workdir):
+    other = train.load_recipe("train/smoke.toml")
+    from dataclasses import replace
+
+    other = replace(other, gsp=replace(other.gsp, epochs=7))
+    with pytest.raises(ConfigError, match="made by another recipe"):
+        train.run(other, smoke_workdir, progress=False)
