@@ -52,7 +52,9 @@ class AEConfig:
     weight_decay: float = field(default=1e-4, metadata=bounds(0.0, 1.0))
     augment: bool = True  # random rotations by 90 degrees and flips of the whole view
     centre_on_target: bool = False
-    aux_gsp_weight: float = field(default=0.0, metadata=bounds(0.0, 100.0))
+    align_to_target: bool = True  # centre *and* turn the mask's long axis to the image rows
+    align_zoom: float = field(default=1.5, metadata=bounds(0.25, 8.0))  # with align: magnify about the target
+    aux_gsp_weight: float = field(default=3.0, metadata=bounds(0.0, 100.0))
     seed: int = field(default=0, metadata=bounds(0, 2**31 - 1))
 
     def _check(self) -> str | None:
@@ -90,6 +92,70 @@ def centre_on_mask(x: jax.Array) -> jax.Array:
     dx = jnp.round(cx - (w - 1) / 2).astype(jnp.int32)
     padded = jnp.pad(x, ((h // 2, h // 2), (w // 2, w // 2), (0, 0)))
     return jax.lax.dynamic_slice(padded, (h // 2 + dy, w // 2 + dx, 0), (h, w, x.shape[-1]))
+
+
+def align_on_mask(x: jax.Array, zoom: float = 1.0) -> jax.Array:
+    """Resample one image (H, W, C) so that the mask's centroid is at the centre and its
+    principal (long) axis runs along the image rows; bilinear, zeros outside.
+
+    The grasp closes across the target's narrow side, so after alignment the places
+    where the fingers come down lie at fixed pixels above and below the centre. An
+    empty mask leaves the image centred as it is, unturned. ``zoom`` > 1 magnifies the
+    neighbourhood of the target (the grasp cares about the nearest few centimetres).
+    """
+    h, w, c = x.shape
+    m = x[..., 4]
+    total = jnp.maximum(m.sum(), 1e-6)
+    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    has = m.sum() > 0
+    cy = jnp.where(has, (m * rr).sum() / total, (h - 1) / 2)
+    cx = jnp.where(has, (m * cc).sum() / total, (w - 1) / 2)
+    vyy = (m * (rr - cy) ** 2).sum() / total
+    vxx = (m * (cc - cx) ** 2).sum() / total
+    vxy = (m * (rr - cy) * (cc - cx)).sum() / total
+    theta = jnp.where(has, 0.5 * jnp.arctan2(2 * vxy, vxx - vyy), 0.0)  # long axis angle from the columns
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    # output (r, c) around the centre -> input: turn by theta so the output rows follow the long axis
+    dr, dc = (rr - (h - 1) / 2) / zoom, (cc - (w - 1) / 2) / zoom
+    src_c = cx + dc * cos - dr * sin
+    src_r = cy + dc * sin + dr * cos
+    return bilinear(x, src_r, src_c)
+
+
+def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
+    """Sample the image x (H, W, C) at fractional (rows, cols) (any shape S) -> (*S, C).
+
+    Bilinear, zero outside the image. All channels share the four corner gathers, which
+    makes it several times faster on XLA:CPU than ``map_coordinates`` per channel.
+    """
+    h, w, c = x.shape
+    flat = x.reshape(h * w, c)
+    r0, c0 = jnp.floor(rows), jnp.floor(cols)
+    fr, fc = (rows - r0)[..., None], (cols - c0)[..., None]
+    r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
+
+    def corner(r, cc):
+        inside = (r >= 0) & (r < h) & (cc >= 0) & (cc < w)
+        v = flat[jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1)]
+        return jnp.where(inside[..., None], v, 0.0)
+
+    return (
+        corner(r0, c0) * (1 - fr) * (1 - fc)
+        + corner(r0, c0 + 1) * (1 - fr) * fc
+        + corner(r0 + 1, c0) * fr * (1 - fc)
+        + corner(r0 + 1, c0 + 1) * fr * fc
+    )
+
+
+def d2(x: jax.Array, k: jax.Array) -> jax.Array:
+    """Element ``k`` (0-3) of the symmetries that keep the image axes: identity, the two
+    flips and the half turn, on (..., H, W, C) images (augmentation for aligned input)."""
+    branches = [
+        lambda a, fr=fr, fc=fc: jnp.flip(jnp.flip(a, -3) if fr else a, -2) if fc else (jnp.flip(a, -3) if fr else a)
+        for fr in (0, 1)
+        for fc in (0, 1)
+    ]
+    return jax.lax.switch(k, branches, x)
 
 
 def d4(x: jax.Array, k: jax.Array) -> jax.Array:
@@ -221,7 +287,9 @@ def make_inputs(cfg: AEConfig, eye_height_m: float):
 
     def inputs(rgb, depth, mask):
         x = preprocess(rgb, depth, mask, eye_height_m, cfg.height_scale_m)
-        if cfg.centre_on_target:
+        if cfg.align_to_target:
+            x = jax.vmap(lambda a: align_on_mask(a, cfg.align_zoom))(x)
+        elif cfg.centre_on_target:
             x = jax.vmap(centre_on_mask)(x)
         return x
 
@@ -246,7 +314,9 @@ def make_train_step(cfg: AEConfig, model: AutoEncoder, tx: optax.GradientTransfo
         key = jax.random.wrap_key_data(state.rng)
         key, k_aug = jax.random.split(key)
         x = inputs(rgb, depth, mask)
-        if cfg.augment:
+        if cfg.augment and cfg.align_to_target:
+            x = d2(x, jax.random.randint(k_aug, (), 0, 4))
+        elif cfg.augment:
             x = d4(x, jax.random.randint(k_aug, (), 0, 8))
         (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params, x, label)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)

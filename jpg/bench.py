@@ -42,7 +42,7 @@ def _rss_mb() -> float:
 
 
 def _median_ms(samples: list[float]) -> float:
-    return float(np.median(samples) * 1000)
+    return float(np.median(samples) * 1000) if samples else float("nan")
 
 
 def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True) -> dict[str, float]:

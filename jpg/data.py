@@ -240,7 +240,7 @@ def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress:
                     f"({manifest.get(key)!r}, now {plan[key]!r}); use a new directory"
                 )
         old = manifest.get("collect", {})
-        for key in ("shard_size", "push_share", "max_pushes", "first_seed"):
+        for key in ("shard_size", "push_share", "max_pushes", "first_seed", "val_percent", "test_percent"):
             if old.get(key) != getattr(cfg, key):
                 raise DataError(
                     f"{directory} was collected with collect.{key} = {old.get(key)!r}, now {getattr(cfg, key)!r}; "

@@ -156,6 +156,8 @@ def train(
     """
     from tqdm import tqdm
 
+    if len(z_val) == 0:
+        raise ValueError("need a validation split for early stopping; got 0 validation latents")
     if len(z_train) < cfg.batch_size:
         raise ValueError(f"need at least batch_size = {cfg.batch_size} training latents, got {len(z_train)}")
     model = make_model(cfg)
@@ -181,8 +183,9 @@ def train(
         hist["val_auc"].append(auc)
         hist["val_f1"].append(float(metrics.f1(yv, p_val)))
         bar.set_postfix(loss=f"{float(loss):.4f}", val_auc=f"{auc:.3f}")
-        if auc > best_auc:
-            best, best_auc, best_epoch, stale = state.params, auc, epoch, 0
+        score = auc if auc == auc else 0.0  # NaN: one class in validation, nothing to rank
+        if score > best_auc:
+            best, best_auc, best_epoch, stale = state.params, score, epoch, 0
         else:
             stale += 1
         hist["best_epoch"] = best_epoch

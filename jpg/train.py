@@ -23,7 +23,7 @@ import argparse
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -271,7 +271,12 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
     workdir.mkdir(parents=True, exist_ok=True)
     recipe_file = workdir / "recipe.json"
     now = to_dict(recipe)
-    if recipe_file.is_file() and json.loads(recipe_file.read_text()) != now and not force:
+
+    def same(a: dict, b: dict) -> bool:  # the worker count does not change any result
+        strip = lambda d: {**d, "collect": {k: v for k, v in d.get("collect", {}).items() if k != "workers"}}
+        return strip(a) == strip(b)
+
+    if recipe_file.is_file() and not same(json.loads(recipe_file.read_text()), now) and not force:
         raise ConfigError(
             f"{workdir} was made by another recipe ({recipe_file}); use a new --workdir, or --force to go on anyway"
         )
@@ -302,11 +307,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--recipe", default="train/default.toml", help="recipe TOML (default: train/default.toml)")
     parser.add_argument("--workdir", default=None, help="output folder (default: runs/<recipe name>)")
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
+    parser.add_argument(
+        "--workers", type=int, default=None, help="collection worker processes (default: the recipe's; 0 = CPU count)"
+    )
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     parser.add_argument("--force", action="store_true", help="go on in a workdir made by another recipe")
     args = parser.parse_args(argv)
     try:
         recipe = load_recipe(args.recipe)
+        if args.workers is not None:
+            if args.workers < 0:
+                raise ConfigError(f"--workers must be 0 (one per CPU) or more, got {args.workers}")
+            recipe = replace(recipe, collect=replace(recipe.collect, workers=args.workers))
         stages = [s.strip() for s in args.stages.split(",") if s.strip()]
         bad = [s for s in stages if s not in STAGES]
         if bad:

@@ -62,7 +62,15 @@ def _batch(n=16, seed=0):
 
 
 def test_shapes_and_a_train_step_lowers_the_loss():
-    cfg = ae.AEConfig(latent_dim=8, channels=(8, 16), batch_size=16, augment=False, learning_rate=3e-3)
+    cfg = ae.AEConfig(
+        latent_dim=8,
+        channels=(8, 16),
+        batch_size=16,
+        augment=False,
+        learning_rate=3e-3,
+        align_to_target=False,
+        aux_gsp_weight=0.0,
+    )
     model = ae.make_model(cfg, (16, 16))
     tx = ae.make_optimizer(cfg, 200)
     state = ae.init_state(cfg, model, tx)
@@ -97,3 +105,37 @@ def test_aux_head_and_same_seed_same_result():
 def test_image_size_must_fit_the_layers():
     with pytest.raises(ValueError, match="divisible by 2\\^4"):
         ae.make_model(ae.AEConfig(), (60, 64))
+
+
+def test_align_on_mask_centres_and_turns_the_long_axis_to_the_rows():
+    rr, cc = np.meshgrid(np.arange(64), np.arange(64), indexing="ij")
+    x = np.zeros((64, 64, 5), np.float32)
+    # a 4 x 16 px bar at 45 degrees, off centre
+    u = ((cc - 45) + (rr - 20)) / np.sqrt(2)
+    v = ((cc - 45) - (rr - 20)) / np.sqrt(2)
+    bar = (np.abs(u) <= 8) & (np.abs(v) <= 2)
+    x[bar, 4] = 1.0
+    y = np.asarray(ae.align_on_mask(jnp.asarray(x)))[..., 4] > 0.5
+    rows, cols = np.nonzero(y)
+    assert abs(rows.mean() - 31.5) < 1.0 and abs(cols.mean() - 31.5) < 1.0
+    assert np.ptp(cols) > 3 * np.ptp(rows)  # long along a row, narrow across rows
+
+
+def test_d2_keeps_the_axes():
+    x = jnp.arange(16.0).reshape(1, 4, 4, 1)
+    outs = [np.asarray(ae.d2(x, jnp.int32(k))) for k in range(4)]
+    assert len({o.tobytes() for o in outs}) == 4
+    np.testing.assert_array_equal(outs[3], np.asarray(x)[:, ::-1, ::-1])
+
+
+def test_bilinear_matches_map_coordinates():
+    import jax.scipy.ndimage as ndi
+
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.random((12, 10, 3)), jnp.float32)
+    rows = jnp.asarray(rng.uniform(-2, 13, (7, 9)), jnp.float32)
+    cols = jnp.asarray(rng.uniform(-2, 11, (7, 9)), jnp.float32)
+    got = ae.bilinear(x, rows, cols)
+    for k in range(3):
+        ref = ndi.map_coordinates(x[..., k], jnp.stack([rows, cols]), order=1, mode="constant", cval=0.0)
+        np.testing.assert_allclose(got[..., k], ref, atol=1e-5)
