@@ -88,3 +88,12 @@ def test_workdir_of_another_recipe_is_refused(smoke_workdir):
     other = replace(other, gsp=replace(other.gsp, epochs=7))
     with pytest.raises(ConfigError, match="made by another recipe"):
         train.run(other, smoke_workdir, progress=False)
+
+
+def test_bad_workers_flag(tmp_path, capsys):
+    work = tmp_path / "w"
+    assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--workers", "-1"]) == 2
+    assert "--workers must be 0" in capsys.readouterr().err
+    assert not work.exists()
+    assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "collect,sac"]) == 2
+    assert "unknown stage(s) ['sac']" in capsys.readouterr().err
