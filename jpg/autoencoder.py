@@ -150,11 +150,12 @@ def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
 def d2(x: jax.Array, k: jax.Array) -> jax.Array:
     """Element ``k`` (0-3) of the symmetries that keep the image axes: identity, the two
     flips and the half turn, on (..., H, W, C) images (augmentation for aligned input)."""
-    branches = [
-        lambda a, fr=fr, fc=fc: jnp.flip(jnp.flip(a, -3) if fr else a, -2) if fc else (jnp.flip(a, -3) if fr else a)
-        for fr in (0, 1)
-        for fc in (0, 1)
-    ]
+
+    def flips(a, fr, fc):
+        a = jnp.flip(a, -3) if fr else a
+        return jnp.flip(a, -2) if fc else a
+
+    branches = [lambda a, fr=fr, fc=fc: flips(a, fr, fc) for fr in (0, 1) for fc in (0, 1)]
     return jax.lax.switch(k, branches, x)
 
 

@@ -26,11 +26,11 @@ the data set grows.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import multiprocessing as mp
 import os
 import queue
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -128,12 +128,9 @@ def _write_atomic(path: Path, data: bytes) -> None:
 def write_shard(path: Path, records: list[dict]) -> dict:
     """Write ``records`` as one compressed shard (atomically); return its manifest entry."""
     arrays = {k: np.stack([r[k] for r in records]) for k in ARRAYS}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, **arrays)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    _write_atomic(path, buf.getvalue())
     return {
         "file": path.name,
         "count": len(records),
@@ -253,14 +250,11 @@ def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress:
 
     done: dict[int, dict] = {}
     for entry in manifest["shards"]:
-        index = int(entry["file"][len("shard_") : -len(".npz")])
-        try:
-            path = directory / entry["file"]
-            if not path.is_file() or path.stat().st_size != entry["bytes"] or _sha256(path) != entry["sha256"]:
-                raise DataError(f"shard {path} is missing, truncated or corrupt")
-            done[index] = entry
-        except DataError as e:
-            print(f"warning: {e}; collecting it again")
+        path = directory / entry["file"]
+        if path.is_file() and path.stat().st_size == entry["bytes"] and _sha256(path) == entry["sha256"]:
+            done[int(entry["file"][len("shard_") : -len(".npz")])] = entry
+        else:
+            print(f"warning: shard {path} is missing, truncated or corrupt; collecting it again")
     n_shards = -(-cfg.num_attempts // cfg.shard_size)
     todo = []
     for k in range(n_shards):
@@ -337,10 +331,3 @@ def summary(directory: str | Path) -> str:
         f"{c['attempts']} attempts in {len(m['shards'])} shards, {c['successes']} successes "
         f"({100 * (m['label_balance'] or 0):.1f}%), scene {m['scene']} ({m['scene_hash']})"
     )
-
-
-def _timed_collect(cfg: CollectConfig, directory: Path) -> float:
-    """Collect into a new directory and return labelled grasps per second (for the bench)."""
-    t0 = time.perf_counter()
-    collect(cfg, directory, progress=False)
-    return cfg.num_attempts / (time.perf_counter() - t0)

@@ -34,7 +34,7 @@ class GraspPredictor:
         self.depth_range_m = tuple(depth_range_m)
         self.ae_params, self.gsp_params = ae_params, gsp_params
         ae_model = ae_lib.make_model(ae_cfg, self.image_shape)
-        gsp_model = gsp_lib.make_model(gsp_cfg)
+        gsp_model = self._gsp_model = gsp_lib.make_model(gsp_cfg)
         inputs = ae_lib.make_inputs(ae_cfg, self.eye_height_m)
 
         def encode(ae_p, rgb, depth, mask):
@@ -95,8 +95,17 @@ class GraspPredictor:
 
     def predict_latent(self, z):
         """P(success) from latents (B, latent_dim) (for code that encodes once)."""
-        model = gsp_lib.make_model(self.gsp_cfg)
-        return np.asarray(jax.nn.sigmoid(model.apply({"params": self.gsp_params}, jnp.asarray(z))))
+        return np.asarray(jax.nn.sigmoid(self._gsp_model.apply({"params": self.gsp_params}, jnp.asarray(z))))
+
+
+def load_autoencoder(ae_dir: str | Path):
+    """The trained autoencoder of ``ae_dir``: (AEConfig, params, metadata)."""
+    meta = ckpt.metadata(ae_dir)["user"]
+    cfg = from_dict(ae_lib.AEConfig, meta["ae"], source=str(ae_dir))
+    shape = tuple(meta["image_shape"])
+    template = ae_lib.make_model(cfg, shape).init(jax.random.key(0), jnp.zeros((1, *shape, ae_lib.IN_CHANNELS)))
+    params = ckpt.restore(ae_dir, template={"params": template["params"]})["params"]
+    return cfg, params, meta
 
 
 def load_gsp(path: str | Path) -> GraspPredictor:
@@ -110,14 +119,10 @@ def load_gsp(path: str | Path) -> GraspPredictor:
     for d, stage in ((ae_dir, "ae"), (gsp_dir, "gsp")):
         if ckpt.latest_step(d) is None:
             raise FileNotFoundError(f"no {stage} checkpoint under {d}: run `python -m jpg.train` (stage {stage}) first")
-    ae_meta = ckpt.metadata(ae_dir)["user"]
+    ae_cfg, ae_params, ae_meta = load_autoencoder(ae_dir)
     gsp_meta = ckpt.metadata(gsp_dir)["user"]
-    ae_cfg = from_dict(ae_lib.AEConfig, ae_meta["ae"], source=str(ae_dir))
     gsp_cfg = from_dict(gsp_lib.GSPConfig, gsp_meta["gsp"], source=str(gsp_dir))
     image_shape = tuple(ae_meta["image_shape"])
-    ae_model = ae_lib.make_model(ae_cfg, image_shape)
-    ae_template = ae_model.init(jax.random.key(0), jnp.zeros((1, *image_shape, ae_lib.IN_CHANNELS)))["params"]
-    ae_params = ckpt.restore(ae_dir, template={"params": ae_template}, step=ckpt.latest_step(ae_dir))["params"]
     gsp_model = gsp_lib.make_model(gsp_cfg)
     gsp_template = gsp_model.init(jax.random.key(0), jnp.zeros((1, ae_cfg.latent_dim)))["params"]
     gsp_params = ckpt.restore(gsp_dir, template={"params": gsp_template})["params"]

@@ -202,20 +202,12 @@ def _plot_ae(history: list[dict], path: Path) -> None:
 
 def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dict[str, np.ndarray]:
     """Latents and labels of every split with the trained encoder (cached in gsp/latents.npz)."""
-    import jax
-    import jax.numpy as jnp
-
     from jpg import autoencoder as ae_lib
-    from jpg import ckpt, data
-    from jpg.config import from_dict
+    from jpg import data
+    from jpg.predictor import load_autoencoder
 
-    ae_dir = workdir / "ckpt" / "ae"
-    meta = ckpt.metadata(ae_dir)["user"]
-    cfg = from_dict(ae_lib.AEConfig, meta["ae"], source=str(ae_dir))
-    shape = tuple(meta["image_shape"])
-    model = ae_lib.make_model(cfg, shape)
-    template = model.init(jax.random.key(0), jnp.zeros((1, *shape, ae_lib.IN_CHANNELS)))["params"]
-    params = ckpt.restore(ae_dir, template={"params": template})["params"]
+    cfg, params, meta = load_autoencoder(workdir / "ckpt" / "ae")
+    model = ae_lib.make_model(cfg, tuple(meta["image_shape"]))
     encode = ae_lib.make_encode(cfg, model, meta["eye_height_m"])
     out = {}
     for split in ("train", "val", "test"):

@@ -206,9 +206,6 @@ class Kuka:
         """Whether both fingertip links are in contact with ``body``."""
         return all(len(self.pb.getContactPoints(bodyA=self.uid, bodyB=body, linkIndexA=link)) > 0 for link in TIP_LINKS)
 
-    def touches(self, body: int) -> bool:
-        return len(self.pb.getContactPoints(bodyA=self.uid, bodyB=body)) > 0
-
     def set_visible(self, visible: bool) -> None:
         """Show or hide every link (hidden links cost nothing to render)."""
         for link, rgba in self._colors.items():
