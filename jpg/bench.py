@@ -151,17 +151,9 @@ def _fake_batch(n: int, seed: int = 0):
 def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     """``jpg.load_gsp``'s predictor (input checks, encoder and MLP in one jit): latency of
     one observation and throughput at batch 256. Random weights: the cost is the same."""
-    import jax
-    import jax.numpy as jnp
+    from jpg.predictor import random_predictor
 
-    from jpg import autoencoder as ae
-    from jpg import gsp
-    from jpg.predictor import GraspPredictor
-
-    ae_cfg, gsp_cfg = ae.AEConfig(), gsp.GSPConfig()
-    ae_params = ae.make_model(ae_cfg, (64, 64)).init(jax.random.key(0), jnp.zeros((1, 64, 64, 5)))["params"]
-    g_params = gsp.make_model(gsp_cfg).init(jax.random.key(1), jnp.zeros((1, ae_cfg.latent_dim)))["params"]
-    pred = GraspPredictor(ae_cfg, ae_params, gsp_cfg, g_params, (64, 64), 0.6, (0.0, 0.65))
+    pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     for i in range(20):
         pred(rgb[i], depth[i], mask[i])

@@ -44,8 +44,18 @@ class GraspPredictor:
             z = encode(ae_p, rgb, depth, mask)
             return jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z))
 
+        self._pure_encode = encode
+        self._pure_prob = lambda g_p, z: jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z))
         self._encode = jax.jit(encode)
         self._predict = jax.jit(predict)
+
+    def pure_functions(self):
+        """``(encode(ae_params, rgb, depth, mask) -> (B, latent), prob(gsp_params, z) -> (B,))``.
+
+        The unchecked, unjitted functions behind the predictor, for use inside other jitted
+        code (the SAC step loop); the parameters are ``self.ae_params`` and ``self.gsp_params``.
+        """
+        return self._pure_encode, self._pure_prob
 
     # ------------------------------------------------------------ checks
     def _check(self, rgb, depth, mask) -> tuple[tuple[int, ...], bool]:
@@ -135,3 +145,14 @@ def load_gsp(path: str | Path) -> GraspPredictor:
         ae_meta["eye_height_m"],
         ae_meta["depth_range_m"],
     )
+
+
+def random_predictor(seed: int = 0, image_shape=(64, 64), eye_height_m: float = 0.6, far_m: float = 0.65):
+    """A predictor with untrained weights (default configs): for benchmarks and tests of code
+    around the predictor, where the cost matters and the predictions do not."""
+    ae_cfg, gsp_cfg = ae_lib.AEConfig(), gsp_lib.GSPConfig()
+    k_ae, k_gsp = jax.random.split(jax.random.key(seed))
+    x = jnp.zeros((1, *image_shape, ae_lib.IN_CHANNELS))
+    ae_params = ae_lib.make_model(ae_cfg, tuple(image_shape)).init(k_ae, x)["params"]
+    g_params = gsp_lib.make_model(gsp_cfg).init(k_gsp, jnp.zeros((1, ae_cfg.latent_dim)))["params"]
+    return GraspPredictor(ae_cfg, ae_params, gsp_cfg, g_params, image_shape, eye_height_m, (0.0, far_m))

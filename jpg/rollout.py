@@ -1,0 +1,493 @@
+"""The SAC training loop: a jitted ``lax.scan`` over env ticks, the env reached through
+``jax.experimental.io_callback(..., ordered=True)``.
+
+One **tick** of the scan does, inside one jit: pick the action (random for the first
+``learning_starts`` pushes, then a sample of the policy), call the host (the PyBullet
+env) with what to do, encode the returned observation with the frozen autoencoder,
+compute P with the frozen GSP, compute the reward, write the transition into the replay
+buffer and run the SAC update(s). What the host does depends on the tick's *mode*,
+decided by the previous tick inside the jit:
+
+* ``PUSH``: push at the action's point; the tick's transition is stored and learnt from.
+* ``END``: the episode is over (P reached tau, 5 pushes, or the target left the
+  workspace): grasp (if the target is still in the workspace), record the outcome, and
+  reset to the next scene.
+* ``SKIP``: the new scene's P is already >= tau, so it needs no push (paper's rule):
+  count it and reset to the next scene.
+* ``START``: the first tick of a run: reset to the first scene.
+
+Two rewards (``SACStageConfig.reward``):
+
+* ``gsp``, the paper's Eq. 2: ``R = 1 + (P(s') - P(s))`` if ``P(s') > 0.5`` else ``-1``;
+  the episode terminates when ``P(s') >= tau``; the grasp is recorded, not rewarded.
+* ``latent``, the paper's SAC baseline without the predictor: ``+1`` when the latent
+  moved (relative change above ``latent_delta``), else ``-1``, and ``grasp_reward``
+  added to the last push when the grasp succeeds; always ``max_pushes`` pushes.
+
+:func:`train` runs the scan in chunks of ``chunk_ticks`` ticks; between chunks the
+Python loop writes the episodes' JSON lines, updates the progress bar and (every
+``ckpt_every`` chunks) checkpoints the SAC state, the buffer, the RNG and the host's
+scene counter. The env's state is not pickled: on resume the host resets to the
+episode's seed and replays the pushes made so far (the simulator is deterministic), so a
+resumed run gives the same result as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import io_callback
+
+from jpg import replay
+from jpg.config import bounds, choices
+from jpg.sac import SAC, SACConfig, transition_example
+
+PUSH, END, SKIP, START = 0, 1, 2, 3
+METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q")
+N_STATS = 6  # what a tick tells the host: return, P at start, P now, pushes, env steps, alpha
+
+
+@dataclass(frozen=True)
+class SACStageConfig:
+    """One SAC training run (the ``[sac]`` section of a recipe; ``[sac_no_gsp]`` too)."""
+
+    reward: str = field(default="gsp", metadata=choices("gsp", "latent"))
+    total_steps: int = field(default=1500, metadata=bounds(1, 10_000_000))  # env pushes
+    tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))  # P that ends an episode
+    max_pushes: int = field(default=5, metadata=bounds(1, 100))
+    latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward
+    grasp_reward: float = field(default=1.0, metadata=bounds(-100.0, 100.0))  # latent reward
+    chunk_ticks: int = field(default=50, metadata=bounds(1, 100_000))
+    ckpt_every: int = field(default=2, metadata=bounds(1, 100_000))  # chunks
+    first_seed: int = field(default=2_000_000, metadata=bounds(0, 2**62))
+    agent: SACConfig = field(default_factory=SACConfig)
+
+    def _check(self) -> str | None:
+        if self.agent.batch_size > self.agent.buffer_size:
+            return f"agent.batch_size ({self.agent.batch_size}) cannot exceed agent.buffer_size"
+        return None
+
+
+# ------------------------------------------------------------------ host side
+class PushHost:
+    """The env side of the loop; called by ``io_callback`` once per tick.
+
+    Owns a :class:`jpg.sim.env.PushGraspEnv` and the scene-seed counter, remembers the
+    pushes of the current episode (to rebuild it on resume) and the finished episodes
+    (until the Python loop collects them). ``env_seconds`` is the time spent inside the
+    env (reset, push, grasp), for the loop-overhead benchmark.
+    """
+
+    def __init__(self, env, first_seed: int, max_pushes: int, grasp_reward: float = 0.0):
+        self.env = env
+        self.next_seed = int(first_seed)
+        self.seed: int | None = None
+        self.max_pushes = max_pushes
+        self.grasp_reward = grasp_reward
+        self.actions: list[list[float]] = []
+        self.episodes: list[dict] = []
+        self.skipped = 0
+        self.num_episodes = 0
+        self.env_seconds = 0.0
+        self._obs = None
+        self._in_ws = True
+        cam = env.cfg.camera
+        self.shapes = (
+            jax.ShapeDtypeStruct((cam.height, cam.width, 3), jnp.uint8),
+            jax.ShapeDtypeStruct((cam.height, cam.width), jnp.float32),
+            jax.ShapeDtypeStruct((cam.height, cam.width), jnp.uint8),
+            jax.ShapeDtypeStruct((3,), jnp.float32),
+        )
+
+    # --- the callback
+    def __call__(self, mode, action, stats):
+        mode = int(mode)
+        flags = np.zeros(3, np.float32)  # out of workspace, grasp success, new scene
+        t0 = time.perf_counter()
+        if mode == PUSH:
+            point = np.asarray(action, np.float32)
+            obs, _, terminated, truncated, info = self.env.step({"primitive": 0, "point": point})
+            if info.get("push_refused"):
+                raise RuntimeError("the rollout asked for more pushes than the env allows (max_pushes)")
+            self.actions.append(point.tolist())
+            self._in_ws = bool(info["target_in_workspace"])
+            flags[0] = not self._in_ws
+            self._obs = obs
+        else:
+            if mode == END:
+                flags[1] = self._finish(np.asarray(stats, np.float64))
+            elif mode == SKIP:
+                self.skipped += 1
+            obs = self._reset()
+            flags[2] = 1.0
+        self.env_seconds += time.perf_counter() - t0
+        return obs["rgb"], obs["depth"], obs["mask"], flags
+
+    def _reset(self):
+        self.seed = self.next_seed
+        self.next_seed += 1
+        self.actions = []
+        self._in_ws = True
+        obs, _ = self.env.reset(seed=self.seed)
+        self._obs = obs
+        return obs
+
+    def _finish(self, stats) -> bool:
+        ret, p_start, p_now, pushes, env_steps, alpha = stats
+        success, grasped = False, False
+        if self._in_ws:
+            _, _, _, _, info = self.env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+            success, grasped = bool(info["grasp_success"]), True
+        if success:
+            ret += self.grasp_reward
+        self.episodes.append(
+            {
+                "episode": self.num_episodes,
+                "seed": self.seed,
+                "return": float(ret),
+                "p_before": float(p_start),
+                "p_after": float(p_now),
+                "pushes": int(round(pushes)),
+                "grasped": grasped,
+                "grasp_success": success,
+                "out_of_workspace": not self._in_ws,
+                "env_steps": int(round(env_steps)),
+                "alpha": float(alpha),
+            }
+        )
+        self.num_episodes += 1
+        return success
+
+    # --- resume
+    def state(self) -> dict:
+        return {
+            "next_seed": self.next_seed,
+            "seed": self.seed,
+            "actions": [list(a) for a in self.actions],
+            "skipped": self.skipped,
+            "num_episodes": self.num_episodes,
+        }
+
+    def restore(self, s: dict) -> None:
+        """Rebuild the env as it was when ``state()`` was taken (reset + replay the pushes)."""
+        self.skipped, self.num_episodes = int(s["skipped"]), int(s["num_episodes"])
+        self.seed, self.actions = s["seed"], []
+        if self.seed is not None:
+            obs, info = self.env.reset(seed=int(self.seed))
+            self._in_ws = True
+            for a in s["actions"]:
+                obs, _, _, _, info = self.env.step({"primitive": 0, "point": np.asarray(a, np.float32)})
+                self.actions.append(list(a))
+                self._in_ws = bool(info["target_in_workspace"])
+            self._obs = obs
+        self.next_seed = int(s["next_seed"])
+
+
+# ------------------------------------------------------------------ jitted side
+def obs_dim(cfg: SACStageConfig, latent_dim: int) -> int:
+    """The policy's input: the latent, plus P for the GSP-rewarded agent."""
+    return latent_dim + (1 if cfg.reward == "gsp" else 0)
+
+
+def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array) -> dict:
+    k_init, k_run = jax.random.split(key)
+    buf = replay.init(cfg.agent.buffer_size, transition_example(agent.obs_dim, agent.action_dim))
+    return {
+        "sac": agent.init(k_init),
+        "buf": buf,
+        "key": k_run,
+        "z": jnp.zeros(latent_dim, jnp.float32),
+        "p": jnp.zeros((), jnp.float32),
+        "p_start": jnp.zeros((), jnp.float32),
+        "mode": jnp.asarray(START, jnp.int32),
+        "pushes": jnp.zeros((), jnp.int32),
+        "ep_return": jnp.zeros((), jnp.float32),
+        "env_steps": jnp.zeros((), jnp.int32),
+        "metrics": {k: jnp.zeros((), jnp.float32) for k in METRICS},
+    }
+
+
+def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_mean, z_std):
+    """``chunk(carry, ae_params, gsp_params) -> carry``: ``cfg.chunk_ticks`` ticks, jitted.
+
+    ``encode(ae_params, rgb, depth, mask) -> (B, latent)`` and ``prob(gsp_params, z) -> (B,)``
+    are the frozen predictor's pure functions; ``z_mean``/``z_std`` standardise the
+    latent for the policy (statistics of the training split).
+    """
+    sac_cfg = cfg.agent
+    use_p = cfg.reward == "gsp"
+    z_mean = jnp.asarray(z_mean, jnp.float32)
+    z_std = jnp.asarray(z_std, jnp.float32)
+
+    def features(z, p):
+        zn = (z - z_mean) / z_std
+        return jnp.concatenate([zn, p[None]]) if use_p else zn
+
+    def tick(c, key, ae_params, gsp_params):
+        k_rand, k_act, k_upd = jax.random.split(key, 3)
+        mode = c["mode"]
+        is_push = mode == PUSH
+        o = features(c["z"], c["p"])
+        random_a = jax.random.uniform(k_rand, (agent.action_dim,), minval=-1.0, maxval=1.0)
+        policy_a = agent.act(c["sac"].actor, o, k_act)
+        a = jnp.where(c["env_steps"] < sac_cfg.learning_starts, random_a, policy_a)
+        stats = jnp.stack(
+            [
+                c["ep_return"],
+                c["p_start"],
+                c["p"],
+                c["pushes"].astype(jnp.float32),
+                c["env_steps"].astype(jnp.float32),
+                c["metrics"]["alpha"],
+            ]
+        )
+        rgb, depth, mask, flags = io_callback(host, host.shapes, mode, a, stats, ordered=True)
+        z2 = encode(ae_params, rgb[None], depth[None], mask[None])[0]
+        p2 = prob(gsp_params, z2[None])[0]
+        out = flags[0] > 0.5
+        grasp_ok = flags[1] > 0.5
+        pushes2 = c["pushes"] + 1
+        if use_p:
+            r = jnp.where(p2 > 0.5, 1.0 + p2 - c["p"], -1.0)
+            term = (p2 >= cfg.tau_threshold) | out
+        else:
+            moved = jnp.linalg.norm(z2 - c["z"]) > cfg.latent_delta * (jnp.linalg.norm(c["z"]) + 1e-6)
+            r = jnp.where(moved, 1.0, -1.0)
+            term = out
+        trunc = pushes2 >= cfg.max_pushes
+        trans = {
+            "obs": o,
+            "action": a,
+            "reward": r,
+            "next_obs": features(z2, p2),
+            "done": term.astype(jnp.float32),
+        }
+        buf = c["buf"]
+        if not use_p:  # the grasp's outcome rewards the episode's last push
+            last = replay.last_index(buf)
+            bonus = jnp.where((mode == END) & grasp_ok & (buf.size > 0), cfg.grasp_reward, 0.0)
+            buf = buf._replace(data={**buf.data, "reward": buf.data["reward"].at[last].add(bonus)})
+        buf = replay.add(buf, trans, valid=is_push)
+        env_steps = c["env_steps"] + is_push.astype(jnp.int32)
+        learn = is_push & (env_steps >= sac_cfg.learning_starts) & (buf.size >= 1)
+        sac_state, metrics = jax.lax.cond(
+            learn,
+            lambda s: agent.update_many(s, buf, k_upd, sac_cfg.updates_per_step),
+            lambda s: (s, c["metrics"]),
+            c["sac"],
+        )
+        fresh_next = jnp.where(use_p & (p2 >= cfg.tau_threshold), SKIP, PUSH)
+        next_mode = jnp.where(is_push, jnp.where(term | trunc, END, PUSH), fresh_next).astype(jnp.int32)
+        new = {
+            "sac": sac_state,
+            "buf": buf,
+            "key": c["key"],
+            "z": z2,
+            "p": p2,
+            "p_start": jnp.where(is_push, c["p_start"], p2),
+            "mode": next_mode,
+            "pushes": jnp.where(is_push, pushes2, 0).astype(jnp.int32),
+            "ep_return": jnp.where(is_push, c["ep_return"] + r, 0.0),
+            "env_steps": env_steps,
+            "metrics": metrics,
+        }
+        return new, None
+
+    def chunk(c, ae_params, gsp_params):
+        key, sub = jax.random.split(c["key"])
+        body = lambda carry, k: tick(carry, k, ae_params, gsp_params)
+        c, _ = jax.lax.scan(body, c, jax.random.split(sub, cfg.chunk_ticks))
+        return {**c, "key": key}
+
+    return jax.jit(chunk)
+
+
+# ------------------------------------------------------------------ the training loop
+@dataclass
+class RunResult:
+    episodes: list[dict]
+    carry: dict
+    host: PushHost
+    seconds: float
+    ticks: int
+
+
+def _plain_carry(carry: dict) -> dict:
+    return jax.device_get(carry)
+
+
+def train(
+    cfg: SACStageConfig,
+    predictor,
+    env,
+    out_dir: str | Path,
+    z_mean=None,
+    z_std=None,
+    progress: bool = True,
+    stop_after_chunks: int | None = None,
+) -> RunResult:
+    """Train one SAC push policy; resumable. Writes under ``out_dir``:
+
+    ``ckpt/`` (SAC state + buffer + RNG + host counters; the final one holds the
+    policy), ``episodes.jsonl`` (one line per finished episode) and ``summary.json``.
+    ``stop_after_chunks`` stops early (after a checkpoint) to test resuming.
+    """
+    from tqdm import tqdm
+
+    from jpg import ckpt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    latent_dim = predictor.ae_cfg.latent_dim
+    agent = SAC(cfg.agent, obs_dim(cfg, latent_dim), 3)
+    z_mean = np.zeros(latent_dim, np.float32) if z_mean is None else np.asarray(z_mean, np.float32)
+    z_std = np.ones(latent_dim, np.float32) if z_std is None else np.asarray(z_std, np.float32)
+    host = PushHost(env, cfg.first_seed, cfg.max_pushes, cfg.grasp_reward if cfg.reward == "latent" else 0.0)
+    encode, prob = predictor.pure_functions()
+    chunk = make_chunk(cfg, agent, host, encode, prob, z_mean, z_std)
+    carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed))
+    ckpt_dir, log_path = out_dir / "ckpt", out_dir / "episodes.jsonl"
+    chunks_done, seconds = 0, 0.0
+    if ckpt.latest_step(ckpt_dir) is not None:
+        saved = ckpt.restore(ckpt_dir, template={"carry": carry})
+        carry = saved["carry"]
+        meta = ckpt.metadata(ckpt_dir)["user"]
+        host.restore(meta["host"])
+        chunks_done, seconds = meta["chunks"], meta["seconds"]
+        _truncate_lines(log_path, meta["host"]["num_episodes"])
+    elif log_path.exists():
+        log_path.unlink()
+    done_steps = int(carry["env_steps"])
+    bar = tqdm(
+        total=cfg.total_steps,
+        initial=min(done_steps, cfg.total_steps),
+        desc=f"sac ({cfg.reward})",
+        unit="push",
+        disable=not progress,
+    )
+    ran = 0
+    t_start = time.perf_counter()
+    with open(log_path, "a") as log:
+        while int(carry["env_steps"]) < cfg.total_steps:
+            t0 = time.perf_counter()
+            carry = chunk(carry, predictor.ae_params, predictor.gsp_params)
+            steps_now = int(carry["env_steps"])  # blocks until the chunk is done
+            seconds += time.perf_counter() - t0
+            for ep in host.episodes:
+                log.write(json.dumps(ep) + "\n")
+            log.flush()
+            recent = host.episodes[-20:]
+            host.episodes = []
+            chunks_done += 1
+            ran += 1
+            bar.update(min(steps_now, cfg.total_steps) - bar.n)
+            if recent:
+                bar.set_postfix(
+                    ret=f"{np.mean([e['return'] for e in recent]):.2f}",
+                    grasp=f"{np.mean([e['grasp_success'] for e in recent]):.2f}",
+                )
+            last = steps_now >= cfg.total_steps
+            if last or chunks_done % cfg.ckpt_every == 0:
+                meta = {"host": host.state(), "chunks": chunks_done, "seconds": seconds, "env_steps": steps_now}
+                ckpt.save(ckpt_dir, chunks_done, {"carry": _plain_carry(carry)}, meta, keep=2)
+                if stop_after_chunks is not None and ran >= stop_after_chunks:
+                    break
+    bar.close()
+    episodes = read_episodes(log_path)
+    summary = summarise(episodes, host, seconds, cfg)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    return RunResult(episodes, carry, host, time.perf_counter() - t_start, chunks_done * cfg.chunk_ticks)
+
+
+def _truncate_lines(path: Path, n: int) -> None:
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)[:n]
+    path.write_text("".join(lines))
+
+
+def read_episodes(path: str | Path) -> list[dict]:
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def summarise(episodes: list[dict], host: PushHost, seconds: float, cfg: SACStageConfig) -> dict:
+    n = len(episodes)
+    last = episodes[-max(n // 5, 1) :] if n else []
+    mean = lambda key, eps: float(np.mean([e[key] for e in eps])) if eps else math.nan
+    return {
+        "reward": cfg.reward,
+        "episodes": n,
+        "skipped_scenes": host.skipped,
+        "env_steps": sum(e["pushes"] for e in episodes),
+        "seconds": seconds,
+        "mean_return": mean("return", episodes),
+        "mean_return_last_fifth": mean("return", last),
+        "grasp_success": mean("grasp_success", episodes),
+        "grasp_success_last_fifth": mean("grasp_success", last),
+        "mean_pushes_last_fifth": mean("pushes", last),
+    }
+
+
+def load_policy(out_dir: str | Path, cfg: SACStageConfig, latent_dim: int):
+    """The trained actor's parameters and the :class:`SAC` that applies them."""
+    from jpg import ckpt
+
+    agent = SAC(cfg.agent, obs_dim(cfg, latent_dim), 3)
+    template = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(0))
+    saved = ckpt.restore(Path(out_dir) / "ckpt", template={"carry": template})
+    return agent, saved["carry"]["sac"].actor
+
+
+def plot_curves(runs: dict[str, list[dict]], reward_path: Path, success_path: Path, window: int = 50) -> None:
+    """The training reward per episode (paper's Fig. 4) and grasp success over training (Fig. 6)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def smooth(x):
+        x = np.asarray(x, float)
+        if len(x) == 0:
+            return x
+        w = max(1, min(window, len(x)))
+        c = np.cumsum(np.insert(x, 0, 0.0))
+        out = np.empty(len(x))
+        for i in range(len(x)):
+            lo = max(0, i + 1 - w)
+            out[i] = (c[i + 1] - c[lo]) / (i + 1 - lo)
+        return out
+
+    for path, key, ylabel, title in (
+        (reward_path, "return", "episode return", "SAC training reward"),
+        (success_path, "grasp_success", "grasp success rate", "Grasp success over training"),
+    ):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig, ax = plt.subplots(figsize=(6.5, 4))
+        for name, eps in runs.items():
+            if not eps:
+                continue
+            x = np.arange(1, len(eps) + 1)
+            y = [float(e[key]) for e in eps]
+            if key == "return":
+                ax.plot(x, y, alpha=0.2, lw=0.8)
+                ax.plot(x, smooth(y), lw=2, color=ax.lines[-1].get_color(), label=f"{name} ({window}-episode mean)")
+            else:
+                ax.plot(x, smooth(y), lw=2, label=f"{name} ({window}-episode mean)")
+        ax.set_xlabel("training episode")
+        ax.set_ylabel(ylabel)
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
