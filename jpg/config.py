@@ -126,7 +126,14 @@ def _check_meta(value: Any, meta: typing.Mapping, key: str, source: str | None) 
                 lo_s = "-inf" if lo is None else lo
                 hi_s = "inf" if hi is None else hi
                 raise ConfigError(f"{_where(source, key)} must lie in [{lo_s}, {hi_s}], got {value!r}")
-    if "choices" in meta and value not in meta["choices"]:
+    if "choices" in meta and isinstance(value, tuple):  # a list of choices: each must be one
+        bad = [v for v in value if v not in meta["choices"]]
+        if bad or len(set(value)) != len(value):
+            raise ConfigError(
+                f"{_where(source, key)} must list distinct values among {', '.join(map(repr, meta['choices']))}, "
+                f"got {list(value)!r}"
+            )
+    elif "choices" in meta and value not in meta["choices"]:
         raise ConfigError(
             f"{_where(source, key)} must be one of {', '.join(map(repr, meta['choices']))}, got {value!r}"
         )

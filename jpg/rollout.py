@@ -46,7 +46,7 @@ import numpy as np
 from jax.experimental import io_callback
 
 from jpg import replay
-from jpg.config import bounds, choices
+from jpg.config import bounds, choices, to_dict
 from jpg.sac import SAC, SACConfig, transition_example
 
 PUSH, END, SKIP, START = 0, 1, 2, 3
@@ -332,12 +332,14 @@ def train(
     z_std=None,
     progress: bool = True,
     stop_after_chunks: int | None = None,
+    ckpt_dir: str | Path | None = None,
+    bar_position: int = 0,
 ) -> RunResult:
-    """Train one SAC push policy; resumable. Writes under ``out_dir``:
-
-    ``ckpt/`` (SAC state + buffer + RNG + host counters; the final one holds the
-    policy), ``episodes.jsonl`` (one line per finished episode) and ``summary.json``.
-    ``stop_after_chunks`` stops early (after a checkpoint) to test resuming.
+    """Train one SAC push policy; resumable. Writes ``episodes.jsonl`` (one line per
+    finished episode) and ``summary.json`` under ``out_dir``, and checkpoints (SAC state +
+    buffer + RNG + host counters + the latent's standardisation; the last one holds the
+    final policy) under ``ckpt_dir`` (default ``out_dir/ckpt``). ``stop_after_chunks``
+    stops early (after a checkpoint), to test resuming.
     """
     from tqdm import tqdm
 
@@ -353,7 +355,8 @@ def train(
     encode, prob = predictor.pure_functions()
     chunk = make_chunk(cfg, agent, host, encode, prob, z_mean, z_std)
     carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed))
-    ckpt_dir, log_path = out_dir / "ckpt", out_dir / "episodes.jsonl"
+    ckpt_dir = out_dir / "ckpt" if ckpt_dir is None else Path(ckpt_dir)
+    log_path = out_dir / "episodes.jsonl"
     chunks_done, seconds = 0, 0.0
     if ckpt.latest_step(ckpt_dir) is not None:
         saved = ckpt.restore(ckpt_dir, template={"carry": carry})
@@ -368,9 +371,10 @@ def train(
     bar = tqdm(
         total=cfg.total_steps,
         initial=min(done_steps, cfg.total_steps),
-        desc=f"sac ({cfg.reward})",
+        desc=f"sac ({cfg.reward} reward)",
         unit="push",
         disable=not progress,
+        position=bar_position,
     )
     ran = 0
     t_start = time.perf_counter()
@@ -395,7 +399,15 @@ def train(
                 )
             last = steps_now >= cfg.total_steps
             if last or chunks_done % cfg.ckpt_every == 0:
-                meta = {"host": host.state(), "chunks": chunks_done, "seconds": seconds, "env_steps": steps_now}
+                meta = {
+                    "host": host.state(),
+                    "chunks": chunks_done,
+                    "seconds": seconds,
+                    "env_steps": steps_now,
+                    "config": to_dict(cfg),
+                    "latent_mean": z_mean.tolist(),
+                    "latent_std": z_std.tolist(),
+                }
                 ckpt.save(ckpt_dir, chunks_done, {"carry": _plain_carry(carry)}, meta, keep=2)
                 if stop_after_chunks is not None and ran >= stop_after_chunks:
                     break
@@ -427,6 +439,8 @@ def summarise(episodes: list[dict], host: PushHost, seconds: float, cfg: SACStag
     return {
         "reward": cfg.reward,
         "episodes": n,
+        "first_seed": cfg.first_seed,
+        "next_seed": host.next_seed,
         "skipped_scenes": host.skipped,
         "env_steps": sum(e["pushes"] for e in episodes),
         "seconds": seconds,
@@ -438,14 +452,16 @@ def summarise(episodes: list[dict], host: PushHost, seconds: float, cfg: SACStag
     }
 
 
-def load_policy(out_dir: str | Path, cfg: SACStageConfig, latent_dim: int):
-    """The trained actor's parameters and the :class:`SAC` that applies them."""
+def load_policy(ckpt_dir: str | Path, cfg: SACStageConfig, latent_dim: int):
+    """``(agent, actor_params, (latent_mean, latent_std))`` of the latest checkpoint in ``ckpt_dir``."""
     from jpg import ckpt
 
     agent = SAC(cfg.agent, obs_dim(cfg, latent_dim), 3)
     template = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(0))
-    saved = ckpt.restore(Path(out_dir) / "ckpt", template={"carry": template})
-    return agent, saved["carry"]["sac"].actor
+    saved = ckpt.restore(ckpt_dir, template={"carry": template})
+    meta = ckpt.metadata(ckpt_dir)["user"]
+    norm = (np.asarray(meta["latent_mean"], np.float32), np.asarray(meta["latent_std"], np.float32))
+    return agent, saved["carry"]["sac"].actor, norm
 
 
 def plot_curves(runs: dict[str, list[dict]], reward_path: Path, success_path: Path, window: int = 50) -> None:

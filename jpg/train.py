@@ -1,9 +1,12 @@
 """``python -m jpg.train``: every stage of a recipe, each resumable, outputs under a workdir.
 
-Stages so far: ``collect`` (labelled grasp attempts), ``ae`` (the autoencoder) and
-``gsp`` (the grasp-success predictor); the SAC and evaluation stages join them with
-their issues. A finished stage leaves ``WORKDIR/stages/<stage>.json`` and is skipped
-when the command runs again; an interrupted one continues from what it saved.
+Stages: ``collect`` (labelled grasp attempts), ``ae`` (the autoencoder), ``gsp`` (the
+grasp-success predictor), ``sac`` (two push policies: ours, rewarded by the GSP, and the
+``sac_no_gsp`` baseline) and ``eval`` (Table I on held-out scenes). A finished stage
+leaves ``WORKDIR/stages/<stage>.json`` and is skipped when the command runs again; an
+interrupted one continues from what it saved. Changing a recipe section that a finished
+stage used is refused (the results would no longer match the recipe); sections of
+stages still to run may change.
 
 Workdir::
 
@@ -14,6 +17,13 @@ Workdir::
     gsp/latents.npz       the latents and labels of every split (for notebooks)
     gsp/metrics.json      test-split accuracy, F1, AUC, ECE and the training history
     figures/gsp_accuracy.png   the paper's Fig. 3
+    ckpt/sac/{ours,sac_no_gsp}/  SAC state, buffer and RNG every few chunks; the last is the policy
+    sac/{ours,sac_no_gsp}/episodes.jsonl, summary.json   the training episodes
+    figures/sac_reward.png, figures/grasp_success_training.png   the paper's Fig. 4 and Fig. 6
+    eval/episodes.jsonl   every evaluation episode (the cache that makes eval resumable)
+    eval/results.json     Table I per method with 95% intervals, the seeds, the threshold sweep
+    report.md             Table I beside the paper's figures
+    figures/filmstrip.png, figures/threshold_sweep.png   the paper's Fig. 5; TCR/APC against tau
     stages/*.json         what each finished stage reported
 """
 
@@ -30,11 +40,22 @@ import numpy as np
 
 from jpg.autoencoder import AEConfig
 from jpg.config import ConfigError, load_toml, to_dict
+from jpg.config import from_dict
 from jpg.data import CollectConfig
+from jpg.evaluate import EvalConfig
 from jpg.gsp import GSPConfig
+from jpg.rollout import SACStageConfig
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
-STAGES = ("collect", "ae", "gsp")
+STAGES = ("collect", "ae", "gsp", "sac", "eval")
+SECTIONS = {  # the recipe sections each stage's results depend on
+    "collect": ("collect",),
+    "ae": ("collect", "ae"),
+    "gsp": ("collect", "ae", "gsp"),
+    "sac": ("collect", "ae", "gsp", "sac", "sac_no_gsp"),
+    "eval": ("collect", "ae", "gsp", "sac", "sac_no_gsp", "eval"),
+}
+RESULT_FREE_KEYS = {"collect": {"workers"}, "eval": {"workers"}}  # do not change any result
 
 
 @dataclass(frozen=True)
@@ -45,6 +66,15 @@ class Recipe:
     collect: CollectConfig = field(default_factory=CollectConfig)
     ae: AEConfig = field(default_factory=AEConfig)
     gsp: GSPConfig = field(default_factory=GSPConfig)
+    sac: SACStageConfig = field(default_factory=SACStageConfig)
+    sac_no_gsp: SACStageConfig = field(
+        default_factory=lambda: SACStageConfig(reward="latent", first_seed=2_500_000, tau_threshold=1.01)
+    )
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+def recipe_from_dict(d: dict, source: str | None = None) -> Recipe:
+    return from_dict(Recipe, d, source=source)
 
 
 def load_recipe(path: str | Path) -> Recipe:
@@ -68,6 +98,22 @@ def load_recipe(path: str | Path) -> Recipe:
     c = recipe.collect
     if c.val_percent + c.test_percent >= 100:
         raise ConfigError(f"{path}: 'collect.val_percent' + 'collect.test_percent' must leave a training split")
+    if recipe.sac.reward != "gsp":
+        raise ConfigError(f"{path}: 'sac.reward' must be 'gsp' (ours); the baseline is [sac_no_gsp]")
+    if recipe.sac_no_gsp.reward != "latent":
+        raise ConfigError(f"{path}: 'sac_no_gsp.reward' must be 'latent' (the SAC baseline without the GSP)")
+    ev = recipe.eval
+    ranges = {
+        "collect": (c.first_seed, c.first_seed + c.num_attempts),
+        "eval": (ev.first_seed, ev.first_seed + ev.num_scenes),
+    }
+    for name in ("sac", "sac_no_gsp"):  # a SAC run uses at most a few scenes per push; checked again in eval
+        s = getattr(recipe, name).first_seed
+        ranges[name] = (s, s + 1)
+    items = sorted(ranges.items(), key=lambda kv: kv[1][0])
+    for (a, (lo_a, hi_a)), (b, (lo_b, _)) in zip(items, items[1:]):
+        if hi_a > lo_b:
+            raise ConfigError(f"{path}: the scene seeds of '{a}' [{lo_a}, {hi_a}) and '{b}' (from {lo_b}) overlap")
     return recipe
 
 
@@ -255,7 +301,103 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
     return result
 
 
-STAGE_FUNCS = {"collect": stage_collect, "ae": stage_ae, "gsp": stage_gsp}
+def _latent_norm(workdir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std of the training split's latents (the policies' input standardisation)."""
+    z = np.load(workdir / "gsp" / "latents.npz")["z_train"]
+    return z.mean(axis=0).astype(np.float32), (z.std(axis=0) + 1e-3).astype(np.float32)
+
+
+def _train_policy(args: tuple) -> dict:
+    """One SAC run (in its own process when the stage runs both at once)."""
+    import jpg
+    from jpg import rollout
+    from jpg.sim.env import PushGraspEnv
+
+    recipe_dict, workdir, name, progress, position = args
+    recipe = recipe_from_dict(recipe_dict)
+    workdir = Path(workdir)
+    cfg = getattr(recipe, name)
+    predictor = jpg.load_gsp(workdir)
+    mean, std = _latent_norm(workdir)
+    env = PushGraspEnv(recipe.collect.scene)
+    method = "ours" if name == "sac" else name
+    try:
+        res = rollout.train(
+            cfg,
+            predictor,
+            env,
+            workdir / "sac" / method,
+            mean,
+            std,
+            progress=progress,
+            ckpt_dir=workdir / "ckpt" / "sac" / method,
+            bar_position=position,
+        )
+    finally:
+        env.close()
+    return json.loads((workdir / "sac" / method / "summary.json").read_text()) | {"wall_seconds": res.seconds}
+
+
+def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
+    """Train ours (GSP reward) and the sac_no_gsp baseline; both at once when there are 2+ CPUs."""
+    import multiprocessing as mp
+    import os
+
+    from jpg import rollout
+
+    t0 = time.perf_counter()
+    jobs = [(to_dict(recipe), str(workdir), name, progress, i) for i, name in enumerate(("sac", "sac_no_gsp"))]
+    if (os.cpu_count() or 1) >= 2:
+        with mp.get_context("spawn").Pool(2) as pool:
+            out = pool.map(_train_policy, jobs)
+    else:
+        out = [_train_policy(j) for j in jobs]
+    runs = {
+        "ours": rollout.read_episodes(workdir / "sac" / "ours" / "episodes.jsonl"),
+        "sac_no_gsp": rollout.read_episodes(workdir / "sac" / "sac_no_gsp" / "episodes.jsonl"),
+    }
+    rollout.plot_curves(
+        runs, workdir / "figures" / "sac_reward.png", workdir / "figures" / "grasp_success_training.png"
+    )
+    return {"ours": out[0], "sac_no_gsp": out[1], "seconds": time.perf_counter() - t0}
+
+
+def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
+    """Table I on the recipe's evaluation scenes, the threshold sweep, the filmstrip and report.md."""
+    from jpg import evaluate
+
+    t0 = time.perf_counter()
+    results = evaluate.evaluate(workdir, recipe, progress=progress)
+    results["seconds"] = time.perf_counter() - t0
+    (workdir / "eval").mkdir(parents=True, exist_ok=True)
+    (workdir / "eval" / "results.json").write_text(json.dumps(results, indent=1))
+    evaluate.plot_sweep(results, workdir / "figures" / "threshold_sweep.png")
+    film = evaluate.filmstrip(workdir, recipe, workdir / "figures" / "filmstrip.png")
+    extra = {}
+    for name in ("ours", "sac_no_gsp"):
+        summ = workdir / "sac" / name / "summary.json"
+        if summ.exists():
+            s = json.loads(summ.read_text())
+            extra[f"SAC training ({name})"] = (
+                f"{s['env_steps']} pushes over {s['episodes']} episodes ({s['skipped_scenes']} scenes skipped with "
+                f"P >= tau at the start), {s['seconds'] / 60:.1f} min; last fifth: return {s['mean_return_last_fifth']:.2f}, "
+                f"grasp success {s['grasp_success_last_fifth']:.2f}"
+            )
+    if film is not None:
+        extra["Filmstrip"] = f"evaluation scene {film['seed']}, {film['pushes']} push(es), P {[round(p, 2) for p in film['p']]}"
+    gsp_metrics = workdir / "gsp" / "metrics.json"
+    if gsp_metrics.exists():
+        t = json.loads(gsp_metrics.read_text()).get("test")
+        if t:
+            extra["GSP on the test split"] = f"accuracy {t['accuracy']:.3f}, F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f}"
+    evaluate.write_report(workdir, results, recipe, extra)
+    return {
+        "methods": {m: {k: v[k] for k in ("gsr", "tcr", "apc", "psr", "episodes")} for m, v in results["methods"].items()},
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+STAGE_FUNCS = {"collect": stage_collect, "ae": stage_ae, "gsp": stage_gsp, "sac": stage_sac, "eval": stage_eval}
 
 
 def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, force: bool = False) -> dict:
@@ -263,15 +405,20 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
     workdir.mkdir(parents=True, exist_ok=True)
     recipe_file = workdir / "recipe.json"
     now = to_dict(recipe)
-
-    def same(a: dict, b: dict) -> bool:  # the worker count does not change any result
-        strip = lambda d: {**d, "collect": {k: v for k, v in d.get("collect", {}).items() if k != "workers"}}
-        return strip(a) == strip(b)
-
-    if recipe_file.is_file() and not same(json.loads(recipe_file.read_text()), now) and not force:
-        raise ConfigError(
-            f"{workdir} was made by another recipe ({recipe_file}); use a new --workdir, or --force to go on anyway"
-        )
+    if recipe_file.is_file() and not force:
+        before = json.loads(recipe_file.read_text())
+        for stage in STAGES:
+            if not _done_file(workdir, stage).is_file():
+                continue
+            for sec in SECTIONS[stage]:
+                free = RESULT_FREE_KEYS.get(sec, set())
+                a = {k: v for k, v in before.get(sec, {}).items() if k not in free}
+                b = {k: v for k, v in now.get(sec, {}).items() if k not in free}
+                if sec in before and a != b:
+                    raise ConfigError(
+                        f"{workdir}: the finished stage '{stage}' used another [{sec}] section ({recipe_file}); "
+                        "use a new --workdir, or --force to go on anyway"
+                    )
     recipe_file.write_text(json.dumps(now, indent=1))
     reports = {}
     for stage in stages:
@@ -292,8 +439,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m jpg.train",
         description=(
-            "Train every stage of a recipe (collect grasp data, autoencoder, GSP). Each stage writes under "
-            "--workdir; a finished stage is skipped and an interrupted one resumes when you run the command again."
+            "Train and evaluate everything a recipe describes, stage by stage: collect (labelled grasp attempts), "
+            "ae (autoencoder), gsp (grasp-success predictor), sac (our GSP-rewarded push policy and the "
+            "sac_no_gsp baseline), eval (Table I on held-out scenes: eval/results.json, report.md, figures/). "
+            "Each stage writes under --workdir; a finished stage is skipped and an interrupted one resumes "
+            "when you run the command again. The run ends by printing Table I."
         ),
     )
     parser.add_argument("--recipe", default="train/default.toml", help="recipe TOML (default: train/default.toml)")
@@ -320,7 +470,14 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     workdir = Path(args.workdir) if args.workdir else Path("runs") / recipe.name
     reports = run(recipe, workdir, stages, progress=not args.no_progress, force=args.force)
-    if "gsp" in reports and "test" in reports["gsp"]:
+    if (workdir / "eval" / "results.json").is_file() and "eval" in reports:
+        from jpg import evaluate
+
+        results = json.loads((workdir / "eval" / "results.json").read_text())
+        print("\nTable I (this run; 95% intervals) beside the paper's reported figures:\n")
+        print(evaluate.table(results))
+        print(f"\nreport: {workdir / 'report.md'}")
+    elif "gsp" in reports and "test" in reports["gsp"]:
         t = reports["gsp"]["test"]
         print(
             f"GSP on the test split ({reports['gsp']['sizes']['test']} attempts): accuracy {t['accuracy']:.3f}, "

@@ -20,6 +20,18 @@ def test_smoke_recipe_produces_every_output(smoke_workdir):
         "stages/collect.json",
         "stages/ae.json",
         "stages/gsp.json",
+        "ckpt/sac/ours",
+        "ckpt/sac/sac_no_gsp",
+        "sac/ours/episodes.jsonl",
+        "sac/sac_no_gsp/episodes.jsonl",
+        "figures/sac_reward.png",
+        "figures/grasp_success_training.png",
+        "figures/threshold_sweep.png",
+        "figures/filmstrip.png",
+        "eval/results.json",
+        "report.md",
+        "stages/sac.json",
+        "stages/eval.json",
     ):
         assert (smoke_workdir / path).exists(), path
     m = json.loads((smoke_workdir / "gsp" / "metrics.json").read_text())
@@ -31,7 +43,7 @@ def test_finished_stages_are_skipped(smoke_workdir, capsys):
     before = (smoke_workdir / "stages" / "gsp.json").read_text()
     train.run(train.load_recipe("train/smoke.toml"), smoke_workdir, progress=False)
     out = capsys.readouterr().out
-    assert out.count("finished earlier, skipped") == 3
+    assert out.count("finished earlier, skipped") == 5
     assert (smoke_workdir / "stages" / "gsp.json").read_text() == before
 
 
@@ -68,6 +80,12 @@ def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monk
         ("[sack]\nsteps = 1\n", "'sack' is not a known key"),
         ("[collect]\nval_percent = 50\ntest_percent = 50\n", "leave a training split"),
         ("[ae]\nchannels = [8, 8, 8, 8, 8, 8, 8]\n", "divisible by 128"),
+        ("[sac]\nreward = 'latent'\n", "'sac.reward' must be 'gsp'"),
+        ("[sac_no_gsp]\nreward = 'gsp'\n", "'sac_no_gsp.reward' must be 'latent'"),
+        ("[eval]\nfirst_seed = 1000010\n", "overlap"),
+        ("[eval]\nmethods = ['ours', 'oracle']\n", "eval.methods"),
+        ("[sac.agent]\nbatch_size = 512\nbuffer_size = 100\n", "cannot exceed agent.buffer_size"),
+        ("[sac]\ntau_threshold = 2.0\n", "sac.tau_threshold"),
     ],
 )
 def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
@@ -86,8 +104,27 @@ def test_workdir_of_another_recipe_is_refused(smoke_workdir):
     from dataclasses import replace
 
     other = replace(other, gsp=replace(other.gsp, epochs=7))
-    with pytest.raises(ConfigError, match="made by another recipe"):
+    with pytest.raises(ConfigError, match=r"finished stage 'gsp' used another \[gsp\] section"):
         train.run(other, smoke_workdir, progress=False)
+
+
+def test_sections_of_unfinished_stages_may_change(tmp_path):
+    """Only collect finished: a new [sac] or [eval] is fine, a new [collect] is not."""
+    from dataclasses import replace
+
+    recipe = train.load_recipe("train/smoke.toml")
+    work = tmp_path / "w"
+    (work / "stages").mkdir(parents=True)
+    (work / "recipe.json").write_text(json.dumps(train.to_dict(recipe)))
+    (work / "stages" / "collect.json").write_text("{}")
+    changed = replace(recipe, sac=replace(recipe.sac, total_steps=99), eval=replace(recipe.eval, num_scenes=9))
+    train.run(changed, work, stages=(), progress=False)
+    assert json.loads((work / "recipe.json").read_text())["sac"]["total_steps"] == 99
+    worse = replace(changed, collect=replace(recipe.collect, num_attempts=81))
+    with pytest.raises(ConfigError, match=r"\[collect\]"):
+        train.run(worse, work, stages=(), progress=False)
+    more_workers = replace(changed, collect=replace(recipe.collect, workers=5))
+    train.run(more_workers, work, stages=(), progress=False)  # the worker count changes no result
 
 
 def test_bad_workers_flag(tmp_path, capsys):
@@ -95,5 +132,5 @@ def test_bad_workers_flag(tmp_path, capsys):
     assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--workers", "-1"]) == 2
     assert "--workers must be 0" in capsys.readouterr().err
     assert not work.exists()
-    assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "collect,sac"]) == 2
-    assert "unknown stage(s) ['sac']" in capsys.readouterr().err
+    assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "collect,sack"]) == 2
+    assert "unknown stage(s) ['sack']" in capsys.readouterr().err

@@ -1,0 +1,472 @@
+"""Table I: every method on the same held-out scenes (paper IV).
+
+Methods (each episode starts from ``env.reset(seed=s)`` for the same list of seeds):
+
+* ``ours``: while P < tau and fewer than ``max_pushes`` pushes, push with the SAC
+  policy's mean action; then grasp.
+* ``heuristic``: the paper's height baseline: push at the highest point of the depth
+  image inside the push box around the target (the target's own pixels excluded, since
+  the point is to clear what stands around it), ``max_pushes`` pushes, then grasp.
+* ``sac_no_gsp``: the SAC trained without the predictor (latent-change + grasp reward),
+  mean action, ``max_pushes`` pushes, then grasp.
+* ``direct``: grasp at once.
+
+An episode also ends, without a grasp, when a push sends the target out of the workspace.
+
+Metrics (README): GSR = successful grasps / grasp attempts; TCR = episodes ending with
+the target grasped / episodes; APC = mean pushes per episode; PSR = pushes after which
+P (the same GSP for every method) rose / pushes. 95% intervals: Wilson for the rates,
+a percentile bootstrap (2,000 resamples, fixed seed) for APC.
+
+Episodes run in ``workers`` spawned processes, each with its own env, predictor and
+policies; per-episode records are cached in ``eval/episodes/`` so an interrupted
+evaluation resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from jpg.config import bounds, choices
+
+METHODS = ("ours", "heuristic", "sac_no_gsp", "direct")
+PAPER = {  # the paper's Table I, as reported there (its baseline: height heuristic + SAC without GSP)
+    "ours": {"gsr": 0.88, "tcr": 0.81, "apc": 1.9, "psr": 0.86},
+    "baseline": {"gsr": 0.56, "tcr": 0.44, "apc": 5.0, "psr": 0.58},
+}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The ``[eval]`` section of a recipe."""
+
+    num_scenes: int = field(default=100, metadata=bounds(1, 100_000))
+    first_seed: int = field(default=3_000_000, metadata=bounds(0, 2**62))  # seeds first_seed + i
+    tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
+    max_pushes: int = field(default=5, metadata=bounds(0, 50))
+    methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*METHODS))
+    sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
+    sweep_scenes: int = field(default=50, metadata=bounds(0, 100_000))  # the first scenes of the list
+    heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
+    workers: int = field(default=0, metadata=bounds(0, 256))  # 0: one per CPU
+
+    def seeds(self) -> list[int]:
+        return [self.first_seed + i for i in range(self.num_scenes)]
+
+
+# ------------------------------------------------------------------ statistics
+def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of k successes in n trials (nan, nan for n = 0)."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = k / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def bootstrap_mean(x, n_boot: int = 2000, seed: int = 0, level: float = 0.95) -> tuple[float, float]:
+    x = np.asarray(x, float)
+    if len(x) == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    means = x[rng.integers(0, len(x), (n_boot, len(x)))].mean(axis=1)
+    a = (1 - level) / 2
+    return (float(np.quantile(means, a)), float(np.quantile(means, 1 - a)))
+
+
+def metrics(episodes: list[dict]) -> dict:
+    """GSR, TCR, APC, PSR and their 95% intervals from episode records."""
+    n = len(episodes)
+    grasps = sum(e["grasped"] for e in episodes)
+    succ = sum(e["grasp_success"] for e in episodes)
+    pushes = [e["pushes"] for e in episodes]
+    rises = sum(sum(b > a for a, b in zip(e["p"][:-1], e["p"][1:])) for e in episodes)
+    total_pushes = sum(pushes)
+    rate = lambda k, m: k / m if m else math.nan
+    return {
+        "gsr": rate(succ, grasps),
+        "tcr": rate(succ, n),
+        "apc": float(np.mean(pushes)) if n else math.nan,
+        "psr": rate(rises, total_pushes),
+        "episodes": n,
+        "grasps": grasps,
+        "successes": succ,
+        "pushes": total_pushes,
+        "out_of_workspace": sum(e["out_of_workspace"] for e in episodes),
+        "ci": {
+            "gsr": wilson(succ, grasps),
+            "tcr": wilson(succ, n),
+            "apc": bootstrap_mean(pushes),
+            "psr": wilson(rises, total_pushes),
+        },
+    }
+
+
+# ------------------------------------------------------------------ the heuristic
+def heuristic_point(obs: dict, info: dict, scene_cfg, below_top_m: float = 0.01) -> np.ndarray:
+    """The height baseline's push point, in the action's [-1, 1]^3 coordinates.
+
+    Every pixel is lifted to a tray point (pinhole camera looking straight down:
+    ``xy = floor_xy(pixel) * depth / eye_height``, height ``eye_height - depth``); among
+    those inside the push box around the target's centre, not on the target itself, the
+    highest is chosen, and the push goes ``below_top_m`` under its top (the box's z range
+    and the floor clip the rest). With nothing but floor around, the box's highest point
+    is used, the target included.
+    """
+    cam = scene_cfg.camera
+    box = np.asarray(scene_cfg.push.box_m, float)
+    depth = np.asarray(obs["depth"], float)
+    h, w = depth.shape
+    half_h = cam.view_m / 2
+    half_w = half_h * w / h
+    cols = (np.arange(w) + 0.5) / w * 2 * half_w - half_w
+    rows = half_h - (np.arange(h) + 0.5) / h * 2 * half_h
+    scale = depth / cam.eye_height_m
+    x = cols[None, :] * scale
+    y = rows[:, None] * scale
+    height = cam.eye_height_m - depth
+    centre = np.asarray(info["target_position"], float)
+    inside = (np.abs(x - centre[0]) <= box[0] / 2) & (np.abs(y - centre[1]) <= box[1] / 2)
+    around = inside & (obs["mask"] == 0)
+    pool = around if np.any(around & (height > 0.005)) else inside
+    if not np.any(pool):
+        return np.zeros(3, np.float32)
+    idx = np.argmax(np.where(pool, height, -np.inf))
+    r, c = np.unravel_index(idx, depth.shape)
+    point = np.array([x[r, c], y[r, c], max(height[r, c] - below_top_m, 0.0)])
+    offset = (point - centre) / (box / 2)
+    return np.clip(offset, -1.0, 1.0).astype(np.float32)
+
+
+# ------------------------------------------------------------------ episodes
+class Runner:
+    """Everything one worker needs: env, predictor, policies (loaded lazily)."""
+
+    def __init__(self, workdir: Path, recipe, render: bool = False):
+        import jpg
+        from jpg.sim.env import PushGraspEnv
+
+        self.workdir = Path(workdir)
+        self.recipe = recipe
+        self.env = PushGraspEnv(recipe.collect.scene, render_mode="rgb_array" if render else None)
+        self.predictor = jpg.load_gsp(workdir)
+        self._policies = {}
+
+    def policy(self, method: str):
+        if method not in self._policies:
+            import jax
+
+            from jpg import rollout
+
+            cfg = self.recipe.sac if method == "ours" else self.recipe.sac_no_gsp
+            run_dir = self.workdir / "ckpt" / "sac" / method
+            agent, actor, (mean, std) = rollout.load_policy(run_dir, cfg, self.predictor.ae_cfg.latent_dim)
+            use_p = cfg.reward == "gsp"
+            act = jax.jit(lambda a, o: agent.act(a, o))
+
+            def pick(z, p):
+                zn = (z - mean) / std
+                o = np.concatenate([zn, [p]]).astype(np.float32) if use_p else zn.astype(np.float32)
+                return np.asarray(act(actor, o), np.float32)
+
+            self._policies[method] = pick
+        return self._policies[method]
+
+    def episode(self, method: str, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
+        env, pred = self.env, self.predictor
+        obs, info = env.reset(seed=seed)
+        z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
+        p = float(pred.predict_latent(z[None])[0])
+        ps, points, shots = [p], [], []
+        in_ws = True
+        stop_at_tau = method == "ours"
+        n_push = 0 if method == "direct" else max_pushes
+        while len(points) < n_push and not (stop_at_tau and p >= tau):
+            if frames:
+                shots.append({"obs": obs["rgb"].copy(), "view": env.render(), "p": p, "what": "push"})
+            if method == "heuristic":
+                a = heuristic_point(obs, info, env.cfg, self.recipe.eval.heuristic_below_top_m)
+            else:
+                a = self.policy(method)(z, p)
+            obs, _, terminated, _, info = env.step({"primitive": 0, "point": a})
+            points.append(a.tolist())
+            z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
+            p = float(pred.predict_latent(z[None])[0])
+            ps.append(p)
+            if not info["target_in_workspace"]:
+                in_ws = False
+                break
+        success = False
+        if in_ws:
+            if frames:
+                shots.append({"obs": obs["rgb"].copy(), "view": env.render(), "p": p, "what": "grasp"})
+            _, _, _, _, ginfo = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+            success = bool(ginfo["grasp_success"])
+            if frames:
+                shots.append({"obs": None, "view": env.render(), "p": math.nan, "what": "lifted" if success else "missed"})
+        rec = {
+            "method": method,
+            "seed": seed,
+            "tau": tau,
+            "pushes": len(points),
+            "p": ps,
+            "points": points,
+            "grasped": in_ws,
+            "grasp_success": success,
+            "out_of_workspace": not in_ws,
+        }
+        if frames:
+            rec["frames"] = shots
+        return rec
+
+    def close(self):
+        self.env.close()
+
+
+_RUNNER: Runner | None = None
+
+
+def _init_worker(workdir: str, recipe_dict: dict) -> None:
+    global _RUNNER
+    from jpg.train import recipe_from_dict
+
+    _RUNNER = Runner(Path(workdir), recipe_from_dict(recipe_dict))
+
+
+def _job(job: tuple) -> dict:
+    method, seed, tau, max_pushes = job
+    return _RUNNER.episode(method, seed, tau, max_pushes)
+
+
+def _key(job: tuple) -> str:
+    method, seed, tau, max_pushes = job
+    return f"{method}|{seed}|{tau:.4f}|{max_pushes}"
+
+
+def run_jobs(workdir: Path, recipe, jobs: list[tuple], progress: bool = True) -> dict[str, dict]:
+    """Run episode jobs (method, seed, tau, max_pushes) in worker processes; cached, resumable."""
+    from tqdm import tqdm
+
+    from jpg.config import to_dict
+
+    cache_path = Path(workdir) / "eval" / "episodes.jsonl"
+    cache_path.parent.mkdir(parents=True, exist_ok=True)
+    done: dict[str, dict] = {}
+    if cache_path.exists():
+        for line in cache_path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by a crash: that episode runs again
+                continue
+            done[_key((rec["method"], rec["seed"], rec["tau"], rec["max_pushes"]))] = rec
+    todo = [j for j in jobs if _key(j) not in done]
+    workers = recipe.eval.workers or os.cpu_count() or 1
+    workers = max(1, min(workers, len(todo)))
+    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", disable=not progress)
+    if todo:
+        with open(cache_path, "a") as f:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, _init_worker, (str(workdir), to_dict(recipe))) as pool:
+                for job, rec in zip(todo, pool.imap(_job, todo)):
+                    rec["max_pushes"] = job[3]
+                    f.write(json.dumps(rec) + "\n")
+                    f.flush()
+                    done[_key(job)] = rec
+                    bar.update(1)
+    bar.close()
+    return {_key(j): done[_key(j)] for j in jobs}
+
+
+def evaluate(workdir: Path, recipe, progress: bool = True) -> dict:
+    """Every method on the recipe's evaluation seeds, plus the threshold sweep; returns results.json's dict."""
+    cfg = recipe.eval
+    check_seeds_disjoint(workdir, recipe)
+    seeds = cfg.seeds()
+    jobs = [(m, s, cfg.tau_threshold, cfg.max_pushes) for m in cfg.methods for s in seeds]
+    sweep_seeds = seeds[: cfg.sweep_scenes]
+    sweep_jobs = [
+        (m, s, t, cfg.max_pushes)
+        for t in cfg.sweep_taus
+        for s in sweep_seeds
+        if "ours" in cfg.methods
+        for m in ("ours",)
+        if not math.isclose(t, cfg.tau_threshold)
+    ]
+    recs = run_jobs(workdir, recipe, jobs + sweep_jobs, progress)
+    methods = {}
+    for m in cfg.methods:
+        eps = [recs[_key((m, s, cfg.tau_threshold, cfg.max_pushes))] for s in seeds]
+        methods[m] = metrics(eps)
+    sweep = []
+    if "ours" in cfg.methods and sweep_seeds:
+        for t in sorted(set(cfg.sweep_taus) | {cfg.tau_threshold}):
+            eps = [recs[_key(("ours", s, t, cfg.max_pushes))] for s in sweep_seeds]
+            m = metrics(eps)
+            sweep.append({"tau": t, "tcr": m["tcr"], "apc": m["apc"], "gsr": m["gsr"], "ci": m["ci"]})
+    return {
+        "methods": methods,
+        "seeds": seeds,
+        "tau": cfg.tau_threshold,
+        "max_pushes": cfg.max_pushes,
+        "sweep": {"scenes": len(sweep_seeds), "points": sweep},
+        "paper": PAPER,
+    }
+
+
+def check_seeds_disjoint(workdir: Path, recipe) -> None:
+    """Refuse evaluation seeds that any training stage used."""
+    ev = set(recipe.eval.seeds())
+    c = recipe.collect
+    used = [("collect", c.first_seed, c.first_seed + c.num_attempts)]
+    for name in ("ours", "sac_no_gsp"):
+        summ = Path(workdir) / "sac" / name / "summary.json"  # written by the sac stage
+        if summ.exists():
+            s = json.loads(summ.read_text())
+            used.append((f"sac ({name})", s["first_seed"], s["next_seed"]))
+    for stage, lo, hi in used:
+        clash = [s for s in ev if lo <= s < hi]
+        if clash:
+            raise ValueError(
+                f"eval seeds {min(clash)}.. overlap the {stage} stage's seeds [{lo}, {hi}); move eval.first_seed"
+            )
+
+
+# ------------------------------------------------------------------ report and figures
+def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | None:
+    """The paper's Fig. 5: one episode of ``ours`` (the first evaluation scene that needs a push)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runner = Runner(workdir, recipe, render=True)
+    try:
+        cfg = recipe.eval
+        rec = None
+        for s in cfg.seeds()[:max_seeds]:
+            r = runner.episode("ours", s, cfg.tau_threshold, cfg.max_pushes, frames=True)
+            if r["pushes"] >= 1:
+                rec = r
+                break
+        if rec is None:
+            return None
+    finally:
+        runner.close()
+    shots = rec.pop("frames")
+    fig, axes = plt.subplots(2, len(shots), figsize=(2.6 * len(shots), 5.4), squeeze=False)
+    for i, sh in enumerate(shots):
+        top, bottom = axes[0, i], axes[1, i]
+        bottom.imshow(sh["view"])
+        if sh["obs"] is not None:
+            top.imshow(sh["obs"], interpolation="nearest")
+        title = {"push": f"push {i + 1}", "grasp": "grasp"}.get(sh["what"], sh["what"])
+        top.set_title(f"{title}\nP = {sh['p']:.2f}" if not math.isnan(sh["p"]) else title, fontsize=9)
+        for ax in (top, bottom):
+            ax.axis("off")
+    fig.suptitle(f"Our policy on evaluation scene {rec['seed']} (top: the 64x64 observation; bottom: a side view)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return rec
+
+
+def plot_sweep(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = results["sweep"]["points"]
+    if not pts:
+        return
+    t = [q["tau"] for q in pts]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    tcr = [q["tcr"] for q in pts]
+    lo = [q["ci"]["tcr"][0] for q in pts]
+    hi = [q["ci"]["tcr"][1] for q in pts]
+    ax.plot(t, tcr, "o-", color="tab:blue", label="TCR")
+    ax.fill_between(t, lo, hi, color="tab:blue", alpha=0.15)
+    ax.set_xlabel("threshold tau on P")
+    ax.set_ylabel("task completion rate", color="tab:blue")
+    ax.set_ylim(0, 1)
+    ax2 = ax.twinx()
+    ax2.plot(t, [q["apc"] for q in pts], "s--", color="tab:red", label="APC")
+    ax2.set_ylabel("average push count", color="tab:red")
+    ax2.set_ylim(0, max(5.0, max(q["apc"] for q in pts)))
+    ax.set_title(f"Threshold sweep ({results['sweep']['scenes']} evaluation scenes)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _fmt_rate(m: dict, k: str) -> str:
+    v, (lo, hi) = m[k], m["ci"][k]
+    if math.isnan(v):
+        return "n/a"
+    return f"{100 * v:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _fmt_apc(m: dict) -> str:
+    lo, hi = m["ci"]["apc"]
+    return f"{m['apc']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def table(results: dict) -> str:
+    """Markdown: our Table I (with 95% intervals) beside the paper's reported figures."""
+    ms = results["methods"]
+    names = [m for m in METHODS if m in ms]
+    head = "| Metric | " + " | ".join(names) + " | paper: ours | paper: baseline |"
+    sep = "|---" * (len(names) + 3) + "|"
+    rows = []
+    for k, label in (("gsr", "GSR"), ("tcr", "TCR"), ("apc", "APC"), ("psr", "PSR")):
+        cells = [(_fmt_apc(ms[m]) if k == "apc" else _fmt_rate(ms[m], k)) for m in names]
+        paper = [
+            f"{PAPER[w][k]:.1f}" if k == "apc" else f"{100 * PAPER[w][k]:.0f}%" for w in ("ours", "baseline")
+        ]
+        rows.append(f"| {label} | " + " | ".join(cells + paper) + " |")
+    n = ms[names[0]]["episodes"] if names else 0
+    return "\n".join([head, sep, *rows]) + (
+        f"\n\nMeasured in this run on {n} evaluation scenes per method (brackets: 95% intervals); "
+        "the 'paper:' columns are the paper's reported figures."
+    )
+
+
+def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
+    lines = [
+        f"# jpg: Table I from run `{recipe.name}`",
+        "",
+        table(results),
+        "",
+        "Metrics: GSR = successful grasps / grasp attempts; TCR = episodes that end with the target grasped /",
+        "episodes; APC = pushes per episode; PSR = pushes after which P rose / pushes (the same GSP for every",
+        f"method). tau = {results['tau']}, at most {results['max_pushes']} pushes. The paper's columns are its",
+        "reported figures (its baseline is a height heuristic with a SAC trained without the GSP), not ours.",
+        "",
+        f"Evaluation seeds: {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])} scenes),"
+        " disjoint from every training seed.",
+        "",
+    ]
+    for k, v in extra.items():
+        lines.append(f"- {k}: {v}")
+    lines += [
+        "",
+        "Figures: `figures/gsp_accuracy.png` (Fig. 3), `figures/sac_reward.png` (Fig. 4),",
+        "`figures/filmstrip.png` (Fig. 5), `figures/grasp_success_training.png` (Fig. 6),",
+        "`figures/threshold_sweep.png` (TCR and APC against tau).",
+        "",
+    ]
+    path = Path(workdir) / "report.md"
+    path.write_text("\n".join(lines))
+    return path

@@ -1,0 +1,103 @@
+"""Evaluation: statistics, the height heuristic, and the smoke run's Table I."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from jpg import evaluate
+
+
+def test_wilson_interval_known_values():
+    lo, hi = evaluate.wilson(88, 100)
+    assert lo == pytest.approx(0.8019, abs=1e-3) and hi == pytest.approx(0.9300, abs=1e-3)
+    assert evaluate.wilson(0, 10)[0] == 0.0 and evaluate.wilson(10, 10)[1] == 1.0
+    assert all(math.isnan(v) for v in evaluate.wilson(0, 0))
+
+
+def test_bootstrap_interval_covers_the_mean_and_is_seeded():
+    x = np.random.default_rng(0).integers(0, 6, 100)
+    lo, hi = evaluate.bootstrap_mean(x)
+    assert lo < x.mean() < hi and hi - lo < 1.0
+    assert evaluate.bootstrap_mean(x) == (lo, hi)
+    assert evaluate.bootstrap_mean([2, 2, 2]) == (2.0, 2.0)
+
+
+def _ep(pushes, p, grasped, success):
+    return {"pushes": pushes, "p": p, "grasped": grasped, "grasp_success": success, "out_of_workspace": not grasped}
+
+
+def test_metrics_definitions():
+    eps = [
+        _ep(0, [0.9], True, True),
+        _ep(2, [0.2, 0.4, 0.3], True, False),  # one rise in two pushes
+        _ep(1, [0.1, 0.0], False, False),  # pushed out of the workspace: no grasp
+        _ep(3, [0.1, 0.2, 0.3, 0.6], True, True),  # three rises
+    ]
+    m = evaluate.metrics(eps)
+    assert m["gsr"] == pytest.approx(2 / 3)  # successes over grasp attempts
+    assert m["tcr"] == pytest.approx(2 / 4)  # successes over episodes
+    assert m["apc"] == pytest.approx(6 / 4)
+    assert m["psr"] == pytest.approx(4 / 6)
+    assert m["grasps"] == 3 and m["pushes"] == 6 and m["out_of_workspace"] == 1
+
+
+def test_heuristic_pushes_the_tallest_neighbour(env):
+    """A tall block 4 cm east of the target, a low one 4 cm west: push at the tall one."""
+    scene = [
+        {"half_extents": [0.015, 0.015, 0.01], "position": [0.0, 0.0, 0.01], "yaw": 0.0},
+        {"half_extents": [0.012, 0.012, 0.03], "position": [0.04, 0.0, 0.03], "yaw": 0.0},
+        {"half_extents": [0.012, 0.012, 0.01], "position": [-0.04, 0.0, 0.01], "yaw": 0.0},
+    ]
+    obs, info = env.reset(seed=0, options={"scene": scene, "target": 0})
+    a = evaluate.heuristic_point(obs, info, env.cfg, below_top_m=0.01)
+    box = np.asarray(env.cfg.push.box_m)
+    offset = a * box / 2
+    assert 0.025 <= offset[0] <= 0.05  # on the tall block (its faces span 2.8-5.2 cm)
+    assert abs(offset[1]) <= 0.013
+    # its top is 6 cm; the push goes 1 cm under it, clipped by the box's +2.5 cm over the target's centre
+    assert offset[2] == pytest.approx(0.025, abs=1e-6)
+    assert a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+
+
+def test_eval_seeds_overlapping_training_are_refused(tmp_path):
+    from dataclasses import replace
+
+    from jpg.train import load_recipe
+
+    r = load_recipe("train/smoke.toml")
+    (tmp_path / "sac" / "ours").mkdir(parents=True)
+    (tmp_path / "sac" / "ours" / "summary.json").write_text(json.dumps({"first_seed": 2_000_000, "next_seed": 3_000_001}))
+    with pytest.raises(ValueError, match="overlap the sac"):
+        evaluate.check_seeds_disjoint(tmp_path, r)
+    evaluate.check_seeds_disjoint(tmp_path, replace(r, eval=replace(r.eval, first_seed=3_000_001)))
+
+
+def test_smoke_results_table(smoke_workdir):
+    from jpg.train import load_recipe
+
+    recipe = load_recipe("train/smoke.toml")
+    res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
+    assert res["seeds"] == recipe.eval.seeds()
+    assert set(res["methods"]) == set(recipe.eval.methods)
+    for m in res["methods"].values():
+        assert {"gsr", "tcr", "apc", "psr", "episodes", "ci"} <= set(m)
+        assert m["episodes"] == recipe.eval.num_scenes
+        assert set(m["ci"]) == {"gsr", "tcr", "apc", "psr"}
+    assert res["methods"]["direct"]["apc"] == 0.0
+    assert res["methods"]["heuristic"]["apc"] <= recipe.eval.max_pushes
+    # every method saw the same scenes: the first P of each seed is the same for all of them
+    eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    first = {}
+    for e in eps:
+        first.setdefault(e["seed"], set()).add(round(e["p"][0], 5))
+    assert all(len(v) == 1 for v in first.values())
+    # ours stops pushing once P >= tau
+    for e in eps:
+        if e["method"] == "ours":
+            assert all(p < e["tau"] for p in e["p"][:-1])
+            assert e["pushes"] == len(e["p"]) - 1
+    report = (smoke_workdir / "report.md").read_text()
+    assert "paper: ours" in report and "| GSR |" in report and str(res["seeds"][0]) in report
+    assert [q["tau"] for q in res["sweep"]["points"]] == sorted({*recipe.eval.sweep_taus, recipe.eval.tau_threshold})
