@@ -1,11 +1,9 @@
-"""Benchmarks: ``python -m jpg.bench [env|collect|ae|gsp|all] [--json FILE]``.
+"""Benchmarks: ``python -m jpg.bench [env|collect|ae|gsp|sac|all] [--json FILE]``.
 
 Each benchmark prints a table of medians over repeats (these machines are shared and
 noisy: trust medians and ratios measured in one run, not single timings) and returns
 ``{figure: value}`` with the unit in the figure's name. ``--json`` writes
 ``{bench: {figure: value}}``.
-
-The SAC benchmark joins here with its issue.
 """
 
 from __future__ import annotations
@@ -26,6 +24,7 @@ TARGETS = {
     "collect": {"grasps_per_s_2_workers": 4.0},
     "ae": {"train_samples_per_s": 200.0},
     "gsp": {"one_observation_ms": 1.0, "batch256_observations_per_s": 2000.0},
+    "sac": {"updates_per_s": 150.0, "loop_overhead_pct": 10.0},
 }
 
 
@@ -176,11 +175,91 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     }
 
 
+def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
+    """SAC updates/s ([256, 256], batch 256, observation 129, action 3): one update per jitted
+    call, and 10 per call in a ``lax.scan`` (``updates_per_s``). Then the whole training loop
+    (jitted chunks of ticks, env through ``io_callback``, encoder + GSP + one update per push)
+    against the time spent inside the env: ``loop_overhead_pct`` is what the loop adds to it,
+    and ``bare_push_ms`` the env's push alone, measured in the same run. Untrained encoder and
+    GSP weights (the cost is the same); tau > 1 so every episode makes 5 pushes."""
+    import jax
+    import jax.numpy as jnp
+
+    from jpg import replay, rollout
+    from jpg.predictor import random_predictor
+    from jpg.sac import SAC, SACConfig, transition_example
+    from jpg.sim.env import PushGraspEnv
+
+    agent = SAC(SACConfig(), 129, 3)
+    state = agent.init(jax.random.PRNGKey(0))
+    buf = replay.init(10_000, transition_example(129, 3))
+    rng = np.random.default_rng(0)
+    data = {
+        "obs": rng.normal(size=(10_000, 129)).astype(np.float32),
+        "action": rng.uniform(-1, 1, (10_000, 3)).astype(np.float32),
+        "reward": rng.normal(size=10_000).astype(np.float32),
+        "next_obs": rng.normal(size=(10_000, 129)).astype(np.float32),
+        "done": np.zeros(10_000, np.float32),
+    }
+    buf = replay.Replay(
+        {k: jnp.asarray(v) for k, v in data.items()}, jnp.asarray(0, jnp.int32), jnp.asarray(10_000, jnp.int32)
+    )
+    out = {}
+    for k, name in ((1, "updates_per_s_1_per_call"), (10, "updates_per_s")):
+        fn = jax.jit(lambda s, b, key, k=k: agent.update_many(s, b, key, k))
+        key = jax.random.PRNGKey(1)
+        state, _ = fn(state, buf, key)
+        jax.block_until_ready(state)
+        times = []
+        for i in range(max(repeats // (2 if k > 1 else 1), 5)):
+            key = jax.random.fold_in(key, i)
+            t0 = time.perf_counter()
+            state, m = fn(state, buf, key)
+            jax.block_until_ready(state)
+            times.append((time.perf_counter() - t0) / k)
+        out[name] = 1.0 / float(np.median(times))
+
+    env = PushGraspEnv()
+    pushes = []
+    for i in range(max(repeats // 3, 5)):
+        env.reset(seed=900_000 + i)
+        t0 = time.perf_counter()
+        env.step({"primitive": 0, "point": np.array([0.5, 0.0, 0.0], np.float32)})
+        pushes.append(time.perf_counter() - t0)
+    out["bare_push_ms"] = _median_ms(pushes)
+
+    cfg = rollout.SACStageConfig(
+        tau_threshold=1.01, chunk_ticks=12, agent=SACConfig(buffer_size=2000, learning_starts=0, batch_size=256)
+    )
+    pred = random_predictor()
+    host = rollout.PushHost(env, 900_000, cfg.max_pushes)
+    enc, prob = pred.pure_functions()
+    chunk = rollout.make_chunk(cfg, agent, host, enc, prob, np.zeros(128), np.ones(128))
+    carry = rollout.init_carry(cfg, agent, 128, jax.random.PRNGKey(0))
+    carry = chunk(carry, pred.ae_params, pred.gsp_params)  # compile + first scene
+    int(carry["env_steps"])
+    ratios, per_push = [], []
+    for _ in range(max(repeats // 6, 3)):
+        e0, n0 = host.env_seconds, int(carry["env_steps"])
+        t0 = time.perf_counter()
+        carry = chunk(carry, pred.ae_params, pred.gsp_params)
+        n1 = int(carry["env_steps"])
+        wall = time.perf_counter() - t0
+        env_s = host.env_seconds - e0
+        ratios.append(wall / env_s)
+        per_push.append(wall / max(n1 - n0, 1))
+    env.close()
+    out["loop_ms_per_push"] = 1000 * float(np.median(per_push))
+    out["loop_overhead_pct"] = 100 * (float(np.median(ratios)) - 1)
+    return out
+
+
 BENCHES: dict[str, Callable[..., dict[str, float]]] = {
     "env": bench_env,
     "collect": bench_collect,
     "ae": bench_ae,
     "gsp": bench_gsp,
+    "sac": bench_sac,
 }
 
 

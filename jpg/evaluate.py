@@ -151,13 +151,13 @@ def heuristic_point(obs: dict, info: dict, scene_cfg, below_top_m: float = 0.01)
 class Runner:
     """Everything one worker needs: env, predictor, policies (loaded lazily)."""
 
-    def __init__(self, workdir: Path, recipe, render: bool = False):
+    def __init__(self, workdir: Path, recipe):
         import jpg
         from jpg.sim.env import PushGraspEnv
 
         self.workdir = Path(workdir)
         self.recipe = recipe
-        self.env = PushGraspEnv(recipe.collect.scene, render_mode="rgb_array" if render else None)
+        self.env = PushGraspEnv(recipe.collect.scene)
         self.predictor = jpg.load_gsp(workdir)
         self._policies = {}
 
@@ -192,11 +192,15 @@ class Runner:
         n_push = 0 if method == "direct" else max_pushes
         while len(points) < n_push and not (stop_at_tau and p >= tau):
             if frames:
-                shots.append({"obs": obs["rgb"].copy(), "view": env.render(), "p": p, "what": "push"})
+                shots.append(
+                    {"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push", "point": None}
+                )
             if method == "heuristic":
                 a = heuristic_point(obs, info, env.cfg, self.recipe.eval.heuristic_below_top_m)
             else:
                 a = self.policy(method)(z, p)
+            if frames:
+                shots[-1]["point"] = a.tolist()
             obs, _, terminated, _, info = env.step({"primitive": 0, "point": a})
             points.append(a.tolist())
             z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
@@ -208,11 +212,14 @@ class Runner:
         success = False
         if in_ws:
             if frames:
-                shots.append({"obs": obs["rgb"].copy(), "view": env.render(), "p": p, "what": "grasp"})
-            _, _, _, _, ginfo = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+                shots.append(
+                    {"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "grasp", "point": None}
+                )
+            after, _, _, _, ginfo = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
             success = bool(ginfo["grasp_success"])
             if frames:
-                shots.append({"obs": None, "view": env.render(), "p": math.nan, "what": "lifted" if success else "missed"})
+                what = "after the grasp:\ntarget lifted" if success else "after the grasp:\nmissed"
+                shots.append({"obs": after["rgb"].copy(), "mask": None, "p": math.nan, "what": what, "point": None})
         rec = {
             "method": method,
             "seed": seed,
@@ -348,7 +355,7 @@ def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runner = Runner(workdir, recipe, render=True)
+    runner = Runner(workdir, recipe)
     try:
         cfg = recipe.eval
         rec = None
@@ -362,18 +369,22 @@ def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | 
     finally:
         runner.close()
     shots = rec.pop("frames")
-    fig, axes = plt.subplots(2, len(shots), figsize=(2.6 * len(shots), 5.4), squeeze=False)
+    fig, axes = plt.subplots(1, len(shots), figsize=(2.8 * len(shots), 3.4), squeeze=False)
     for i, sh in enumerate(shots):
-        top, bottom = axes[0, i], axes[1, i]
-        bottom.imshow(sh["view"])
-        if sh["obs"] is not None:
-            top.imshow(sh["obs"], interpolation="nearest")
-        title = {"push": f"push {i + 1}", "grasp": "grasp"}.get(sh["what"], sh["what"])
-        top.set_title(f"{title}\nP = {sh['p']:.2f}" if not math.isnan(sh["p"]) else title, fontsize=9)
-        for ax in (top, bottom):
-            ax.axis("off")
-    fig.suptitle(f"Our policy on evaluation scene {rec['seed']} (top: the 64x64 observation; bottom: a side view)")
-    fig.tight_layout()
+        ax = axes[0, i]
+        ax.imshow(sh["obs"], interpolation="nearest")
+        if sh["mask"] is not None and sh["mask"].any():
+            ax.contour(sh["mask"], levels=[0.5], colors="white", linewidths=1.5)
+        title = f"before push {i + 1}" if sh["what"] == "push" else sh["what"]
+        if not math.isnan(sh["p"]):
+            title += f"\nP = {sh['p']:.2f}"
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.suptitle(
+        f"Our policy on evaluation scene {rec['seed']} (the overhead observation at each step; white: the target)",
+        fontsize=10,
+    )
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -432,9 +443,7 @@ def table(results: dict) -> str:
     rows = []
     for k, label in (("gsr", "GSR"), ("tcr", "TCR"), ("apc", "APC"), ("psr", "PSR")):
         cells = [(_fmt_apc(ms[m]) if k == "apc" else _fmt_rate(ms[m], k)) for m in names]
-        paper = [
-            f"{PAPER[w][k]:.1f}" if k == "apc" else f"{100 * PAPER[w][k]:.0f}%" for w in ("ours", "baseline")
-        ]
+        paper = [f"{PAPER[w][k]:.1f}" if k == "apc" else f"{100 * PAPER[w][k]:.0f}%" for w in ("ours", "baseline")]
         rows.append(f"| {label} | " + " | ".join(cells + paper) + " |")
     n = ms[names[0]]["episodes"] if names else 0
     return "\n".join([head, sep, *rows]) + (

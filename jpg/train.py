@@ -39,8 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from jpg.autoencoder import AEConfig
-from jpg.config import ConfigError, load_toml, to_dict
-from jpg.config import from_dict
+from jpg.config import ConfigError, from_dict, load_toml, to_dict
 from jpg.data import CollectConfig
 from jpg.evaluate import EvalConfig
 from jpg.gsp import GSPConfig
@@ -380,19 +379,25 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
             s = json.loads(summ.read_text())
             extra[f"SAC training ({name})"] = (
                 f"{s['env_steps']} pushes over {s['episodes']} episodes ({s['skipped_scenes']} scenes skipped with "
-                f"P >= tau at the start), {s['seconds'] / 60:.1f} min; last fifth: return {s['mean_return_last_fifth']:.2f}, "
-                f"grasp success {s['grasp_success_last_fifth']:.2f}"
+                f"P >= tau at the start), {s['seconds'] / 60:.1f} min; last fifth: return "
+                f"{s['mean_return_last_fifth']:.2f}, grasp success {s['grasp_success_last_fifth']:.2f}"
             )
     if film is not None:
-        extra["Filmstrip"] = f"evaluation scene {film['seed']}, {film['pushes']} push(es), P {[round(p, 2) for p in film['p']]}"
+        extra["Filmstrip"] = (
+            f"evaluation scene {film['seed']}, {film['pushes']} push(es), P {[round(p, 2) for p in film['p']]}"
+        )
     gsp_metrics = workdir / "gsp" / "metrics.json"
     if gsp_metrics.exists():
         t = json.loads(gsp_metrics.read_text()).get("test")
         if t:
-            extra["GSP on the test split"] = f"accuracy {t['accuracy']:.3f}, F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f}"
+            extra["GSP on the test split"] = (
+                f"accuracy {t['accuracy']:.3f}, F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f}"
+            )
     evaluate.write_report(workdir, results, recipe, extra)
     return {
-        "methods": {m: {k: v[k] for k in ("gsr", "tcr", "apc", "psr", "episodes")} for m, v in results["methods"].items()},
+        "methods": {
+            m: {k: v[k] for k in ("gsr", "tcr", "apc", "psr", "episodes")} for m, v in results["methods"].items()
+        },
         "seconds": time.perf_counter() - t0,
     }
 

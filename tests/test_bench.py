@@ -23,3 +23,18 @@ def test_gsp_bench_reports_consistent_figures(tmp_path):
     assert all(v > 0 for v in figures.values())
     # the throughput is the batch's own timing, not another figure's
     assert abs(figures["batch256_observations_per_s"] - 256_000 / figures["batch256_ms"]) < 1e-6 * 256_000
+
+
+def test_sac_bench_reports_every_figure(tmp_path):
+    out = tmp_path / "s.json"
+    assert bench.main(["sac", "--repeats", "3", "--no-progress", "--json", str(out)]) == 0
+    f = json.loads(out.read_text())["sac"]
+    assert set(f) == {
+        "updates_per_s_1_per_call",
+        "updates_per_s",
+        "bare_push_ms",
+        "loop_ms_per_push",
+        "loop_overhead_pct",
+    }
+    assert f["updates_per_s"] > 0 and f["bare_push_ms"] > 0 and f["loop_ms_per_push"] > 0
+    assert f["loop_overhead_pct"] > -100  # the loop cannot take less time than the env inside it

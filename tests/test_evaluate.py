@@ -68,7 +68,9 @@ def test_eval_seeds_overlapping_training_are_refused(tmp_path):
 
     r = load_recipe("train/smoke.toml")
     (tmp_path / "sac" / "ours").mkdir(parents=True)
-    (tmp_path / "sac" / "ours" / "summary.json").write_text(json.dumps({"first_seed": 2_000_000, "next_seed": 3_000_001}))
+    (tmp_path / "sac" / "ours" / "summary.json").write_text(
+        json.dumps({"first_seed": 2_000_000, "next_seed": 3_000_001})
+    )
     with pytest.raises(ValueError, match="overlap the sac"):
         evaluate.check_seeds_disjoint(tmp_path, r)
     evaluate.check_seeds_disjoint(tmp_path, replace(r, eval=replace(r.eval, first_seed=3_000_001)))
