@@ -94,6 +94,38 @@ def centre_on_mask(x: jax.Array) -> jax.Array:
     return jax.lax.dynamic_slice(padded, (h // 2 + dy, w // 2 + dx, 0), (h, w, x.shape[-1]))
 
 
+def mask_frame(m: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(row, col) centroid of a mask (H, W) and the angle of its long axis from the image
+    columns, radians in (-pi/2, pi/2] (row-down convention); an empty mask gives the
+    image centre and 0. The frame :func:`align_on_mask` turns the view into."""
+    h, w = m.shape
+    m = m.astype(jnp.float32)
+    total = jnp.maximum(m.sum(), 1e-6)
+    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    has = m.sum() > 0
+    cy = jnp.where(has, (m * rr).sum() / total, (h - 1) / 2)
+    cx = jnp.where(has, (m * cc).sum() / total, (w - 1) / 2)
+    vyy = (m * (rr - cy) ** 2).sum() / total
+    vxx = (m * (cc - cx) ** 2).sum() / total
+    vxy = (m * (rr - cy) * (cc - cx)).sum() / total
+    theta = jnp.where(has, 0.5 * jnp.arctan2(2 * vxy, vxx - vyy), 0.0)
+    return cy, cx, theta
+
+
+def aligned_to_world(a: jax.Array, theta: jax.Array) -> jax.Array:
+    """A push point (..., 3) given in the aligned view's frame (x along its columns, y up
+    its rows, z up) to the world's, for the view turned by ``theta`` (:func:`mask_frame`).
+
+    The image's columns run along world +x and its rows down world y, so the aligned
+    view's column axis is world (cos, -sin) and its up axis world (sin, cos). The turned
+    square is clipped back into [-1, 1].
+    """
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    x = a[..., 0] * c + a[..., 1] * s
+    y = -a[..., 0] * s + a[..., 1] * c
+    return jnp.clip(jnp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
+
+
 def align_on_mask(x: jax.Array, zoom: float = 1.0) -> jax.Array:
     """Resample one image (H, W, C) so that the mask's centroid is at the centre and its
     principal (long) axis runs along the image rows; bilinear, zeros outside.
@@ -104,16 +136,8 @@ def align_on_mask(x: jax.Array, zoom: float = 1.0) -> jax.Array:
     neighbourhood of the target (the grasp cares about the nearest few centimetres).
     """
     h, w, c = x.shape
-    m = x[..., 4]
-    total = jnp.maximum(m.sum(), 1e-6)
     rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
-    has = m.sum() > 0
-    cy = jnp.where(has, (m * rr).sum() / total, (h - 1) / 2)
-    cx = jnp.where(has, (m * cc).sum() / total, (w - 1) / 2)
-    vyy = (m * (rr - cy) ** 2).sum() / total
-    vxx = (m * (cc - cx) ** 2).sum() / total
-    vxy = (m * (rr - cy) * (cc - cx)).sum() / total
-    theta = jnp.where(has, 0.5 * jnp.arctan2(2 * vxy, vxx - vyy), 0.0)  # long axis angle from the columns
+    cy, cx, theta = mask_frame(x[..., 4])
     cos, sin = jnp.cos(theta), jnp.sin(theta)
     # output (r, c) around the centre -> input: turn by theta so the output rows follow the long axis
     dr, dc = (rr - (h - 1) / 2) / zoom, (cc - (w - 1) / 2) / zoom

@@ -170,13 +170,16 @@ class Runner:
             cfg = self.recipe.sac if method == "ours" else self.recipe.sac_no_gsp
             run_dir = self.workdir / "ckpt" / "sac" / method
             agent, actor, (mean, std) = rollout.load_policy(run_dir, cfg, self.predictor.ae_cfg.latent_dim)
-            use_p = cfg.reward == "gsp"
-            act = jax.jit(lambda a, o: agent.act(a, o))
+            from jpg.autoencoder import aligned_to_world
 
-            def pick(z, p):
+            use_p = cfg.reward == "gsp"
+            aligned = self.predictor.ae_cfg.align_to_target
+            act = jax.jit(lambda a, o, mask: aligned_to_world(agent.act(a, o), rollout.push_angle(cfg, aligned, mask)))
+
+            def pick(z, p, mask):
                 zn = (z - mean) / std
                 o = np.concatenate([zn, [p]]).astype(np.float32) if use_p else zn.astype(np.float32)
-                return np.asarray(act(actor, o), np.float32)
+                return np.asarray(act(actor, o, mask), np.float32)
 
             self._policies[method] = pick
         return self._policies[method]
@@ -198,7 +201,7 @@ class Runner:
             if method == "heuristic":
                 a = heuristic_point(obs, info, env.cfg, self.recipe.eval.heuristic_below_top_m)
             else:
-                a = self.policy(method)(z, p)
+                a = self.policy(method)(z, p, obs["mask"])
             if frames:
                 shots[-1]["point"] = a.tolist()
             obs, _, terminated, _, info = env.step({"primitive": 0, "point": a})

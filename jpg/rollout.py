@@ -67,6 +67,10 @@ class SACStageConfig:
     chunk_ticks: int = field(default=50, metadata=bounds(1, 100_000))
     ckpt_every: int = field(default=2, metadata=bounds(1, 100_000))  # chunks
     first_seed: int = field(default=2_000_000, metadata=bounds(0, 2**62))
+    # "target": the policy's push point is in the frame of the autoencoder's aligned view
+    # (turned with the target's long axis), so what it sees and where it acts agree;
+    # "world": the env's box axes as they are.
+    action_frame: str = field(default="target", metadata=choices("target", "world"))
     agent: SACConfig = field(default_factory=SACConfig)
 
     def _check(self) -> str | None:
@@ -205,6 +209,7 @@ def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array)
         "key": k_run,
         "z": jnp.zeros(latent_dim, jnp.float32),
         "p": jnp.zeros((), jnp.float32),
+        "theta": jnp.zeros((), jnp.float32),
         "p_start": jnp.zeros((), jnp.float32),
         "mode": jnp.asarray(START, jnp.int32),
         "pushes": jnp.zeros((), jnp.int32),
@@ -214,13 +219,25 @@ def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array)
     }
 
 
-def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_mean, z_std):
+def push_angle(cfg: SACStageConfig, aligned: bool, mask: jax.Array) -> jax.Array:
+    """The angle that turns the policy's push point into the world's (0 in the world frame)."""
+    from jpg.autoencoder import mask_frame
+
+    if cfg.action_frame == "world" or not aligned:
+        return jnp.zeros((), jnp.float32)
+    return mask_frame(mask)[2]
+
+
+def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_mean, z_std, aligned: bool = True):
     """``chunk(carry, ae_params, gsp_params) -> carry``: ``cfg.chunk_ticks`` ticks, jitted.
 
     ``encode(ae_params, rgb, depth, mask) -> (B, latent)`` and ``prob(gsp_params, z) -> (B,)``
     are the frozen predictor's pure functions; ``z_mean``/``z_std`` standardise the
-    latent for the policy (statistics of the training split).
+    latent for the policy (statistics of the training split). ``aligned``: the encoder
+    turns its view to the target (then the ``target`` action frame applies).
     """
+    from jpg.autoencoder import aligned_to_world
+
     sac_cfg = cfg.agent
     use_p = cfg.reward == "gsp"
     z_mean = jnp.asarray(z_mean, jnp.float32)
@@ -238,6 +255,7 @@ def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_
         random_a = jax.random.uniform(k_rand, (agent.action_dim,), minval=-1.0, maxval=1.0)
         policy_a = agent.act(c["sac"].actor, o, k_act)
         a = jnp.where(c["env_steps"] < sac_cfg.learning_starts, random_a, policy_a)
+        a_env = aligned_to_world(a, c["theta"])
         stats = jnp.stack(
             [
                 c["ep_return"],
@@ -248,7 +266,7 @@ def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_
                 c["metrics"]["alpha"],
             ]
         )
-        rgb, depth, mask, flags = io_callback(host, host.shapes, mode, a, stats, ordered=True)
+        rgb, depth, mask, flags = io_callback(host, host.shapes, mode, a_env, stats, ordered=True)
         z2 = encode(ae_params, rgb[None], depth[None], mask[None])[0]
         p2 = prob(gsp_params, z2[None])[0]
         out = flags[0] > 0.5
@@ -291,6 +309,7 @@ def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_
             "key": c["key"],
             "z": z2,
             "p": p2,
+            "theta": push_angle(cfg, aligned, mask),
             "p_start": jnp.where(is_push, c["p_start"], p2),
             "mode": next_mode,
             "pushes": jnp.where(is_push, pushes2, 0).astype(jnp.int32),
@@ -353,7 +372,7 @@ def train(
     z_std = np.ones(latent_dim, np.float32) if z_std is None else np.asarray(z_std, np.float32)
     host = PushHost(env, cfg.first_seed, cfg.max_pushes, cfg.grasp_reward if cfg.reward == "latent" else 0.0)
     encode, prob = predictor.pure_functions()
-    chunk = make_chunk(cfg, agent, host, encode, prob, z_mean, z_std)
+    chunk = make_chunk(cfg, agent, host, encode, prob, z_mean, z_std, predictor.ae_cfg.align_to_target)
     carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed))
     ckpt_dir = out_dir / "ckpt" if ckpt_dir is None else Path(ckpt_dir)
     log_path = out_dir / "episodes.jsonl"

@@ -12,9 +12,10 @@
 
 The defaults are stable-baselines3's (learning rate 3e-4 for all three optimisers,
 batch 256, tau 0.005, gamma 0.99, [256, 256] ReLU networks, initial alpha 1, 100
-transitions before learning, one update per environment step). One update, in
-stable-baselines3's order (temperature, critic, actor with the updated critic, targets),
-is one jitted function; :func:`make_update` runs ``K`` of them in a ``lax.scan``.
+transitions before learning, one update per environment step). One update
+(critic, actor against the updated critic, temperature, Polyak targets) is one jitted
+function (one actor forward on the batch serves both the actor's and the
+temperature's loss); :meth:`SAC.update_many` runs ``K`` of them in a ``lax.scan``.
 
 Everything here is pure: the state is a pytree (:class:`SACState`), randomness comes
 from explicit keys.
@@ -194,20 +195,10 @@ class SAC:
         """One SAC update on ``batch`` = {obs, action, reward, next_obs, done}."""
         cfg = self.cfg
         tx = self.tx
-        k_alpha, k_next, k_pi = jax.random.split(key, 3)
+        k_next, k_pi = jax.random.split(key)
         obs, action = batch["obs"], batch["action"]
         reward, done, next_obs = batch["reward"], batch["done"], batch["next_obs"]
-
-        # temperature (with the current actor's log-probabilities, as stable-baselines3)
-        mean, log_std = self.dist(state.actor, obs)
-        _, logp_now = sample_action(k_alpha, mean, log_std)
-        logp_now = jax.lax.stop_gradient(logp_now)
-
-        def alpha_loss_fn(log_alpha):
-            return -jnp.mean(log_alpha * (logp_now + self.target_entropy))
-
-        alpha_loss, g_alpha = jax.value_and_grad(alpha_loss_fn)(state.log_alpha)
-        alpha = jnp.exp(state.log_alpha)  # the pre-update value, as stable-baselines3
+        alpha = jnp.exp(state.log_alpha)  # the pre-update value throughout, as stable-baselines3
 
         # critic
         n_mean, n_log_std = self.dist(state.actor, next_obs)
@@ -224,7 +215,7 @@ class SAC:
         upd, critic_opt = tx.update(g_critic, state.critic_opt, state.critic)
         critic = optax.apply_updates(state.critic, upd)
 
-        # actor (against the updated critic)
+        # actor, against the updated critic; its sample's log-probabilities also drive the temperature
         def actor_loss_fn(params):
             m, ls = self.dist(params, obs)
             a, logp = sample_action(k_pi, m, ls)
@@ -235,6 +226,11 @@ class SAC:
         upd, actor_opt = tx.update(g_actor, state.actor_opt, state.actor)
         actor = optax.apply_updates(state.actor, upd)
 
+        # temperature: descend -log_alpha (log pi + target entropy)
+        logp_sg = jax.lax.stop_gradient(logp)
+        alpha_loss, g_alpha = jax.value_and_grad(lambda la: -jnp.mean(la * (logp_sg + self.target_entropy)))(
+            state.log_alpha
+        )
         upd, alpha_opt = tx.update(g_alpha, state.alpha_opt, state.log_alpha)
         log_alpha = optax.apply_updates(state.log_alpha, upd)
 

@@ -139,3 +139,33 @@ def test_bilinear_matches_map_coordinates():
     for k in range(3):
         ref = ndi.map_coordinates(x[..., k], jnp.stack([rows, cols]), order=1, mode="constant", cval=0.0)
         np.testing.assert_allclose(got[..., k], ref, atol=1e-5)
+
+
+@pytest.mark.parametrize("yaw", [0.0, 0.6, -1.1, 2.0])
+def test_aligned_frame_maps_back_to_the_world(env, yaw):
+    """A neighbour seen at (u, v) in the aligned view lies along aligned_to_world((u, v)) in
+    the tray; the view's column axis is the target's long axis."""
+    import jax.numpy as jnp
+
+    from jpg.autoencoder import aligned_to_world, align_on_mask, mask_frame, preprocess
+
+    d = np.array([0.05, -0.03])
+    scene = [
+        {"half_extents": [0.03, 0.012, 0.015], "position": [0.0, 0.0, 0.015], "yaw": yaw},
+        {"half_extents": [0.01, 0.01, 0.02], "position": [d[0], d[1], 0.02], "yaw": 0.0},
+    ]
+    obs, _ = env.reset(seed=0, options={"scene": scene, "target": 0})
+    x = preprocess(obs["rgb"], obs["depth"], obs["mask"], env.cfg.camera.eye_height_m, 0.1)
+    al = np.asarray(align_on_mask(x))
+    h, w = al.shape[:2]
+    other = (al[..., 3] > 0.1) & (al[..., 4] < 0.5)
+    rr, cc = np.nonzero(other)
+    dr, dc = rr.mean() - (h - 1) / 2, cc.mean() - (w - 1) / 2
+    uv = np.array([dc, -dr, 0.0]) / np.hypot(dc, dr) * 0.5
+    _, _, theta = mask_frame(jnp.asarray(obs["mask"]))
+    world = np.asarray(aligned_to_world(jnp.asarray(uv), theta))[:2]
+    cos = world @ d / np.linalg.norm(world) / np.linalg.norm(d)
+    assert cos > 0.98
+    axis = np.asarray(aligned_to_world(jnp.array([0.5, 0.0, 0.0]), theta))[:2]
+    long_axis = np.array([np.cos(yaw), np.sin(yaw)])
+    assert abs(axis @ long_axis) / np.linalg.norm(axis) > 0.98
