@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import textwrap
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -443,13 +444,19 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m jpg.train",
-        description=(
+        description=textwrap.fill(
             "Train and evaluate everything a recipe describes, stage by stage: collect (labelled grasp attempts), "
             "ae (autoencoder), gsp (grasp-success predictor), sac (our GSP-rewarded push policy and the "
             "sac_no_gsp baseline), eval (Table I on held-out scenes: eval/results.json, report.md, figures/). "
             "Each stage writes under --workdir; a finished stage is skipped and an interrupted one resumes "
             "when you run the command again. The run ends by printing Table I."
         ),
+        epilog=(
+            "recipes: train/smoke.toml (tiny, ~2 min), train/default.toml (one 2-core machine),\n"
+            "train/paper.toml (the paper's scale). The workdir ends up with:\n"
+            + __doc__.split("Workdir::")[1].split('"""')[0].rstrip()
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--recipe", default="train/default.toml", help="recipe TOML (default: train/default.toml)")
     parser.add_argument("--workdir", default=None, help="output folder (default: runs/<recipe name>)")

@@ -147,7 +147,7 @@ def test_aligned_frame_maps_back_to_the_world(env, yaw):
     the tray; the view's column axis is the target's long axis."""
     import jax.numpy as jnp
 
-    from jpg.autoencoder import aligned_to_world, align_on_mask, mask_frame, preprocess
+    from jpg.autoencoder import align_on_mask, aligned_to_world, mask_frame, preprocess
 
     d = np.array([0.05, -0.03])
     scene = [

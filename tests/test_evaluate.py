@@ -103,3 +103,23 @@ def test_smoke_results_table(smoke_workdir):
     report = (smoke_workdir / "report.md").read_text()
     assert "paper: ours" in report and "| GSR |" in report and str(res["seeds"][0]) in report
     assert [q["tau"] for q in res["sweep"]["points"]] == sorted({*recipe.eval.sweep_taus, recipe.eval.tau_threshold})
+
+
+def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path):
+    """Half the cached episodes and a line cut mid-write: the rest run again and equal the originals."""
+    import shutil
+
+    from jpg.train import load_recipe
+
+    recipe = load_recipe("train/smoke.toml")
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    cache = work / "eval" / "episodes.jsonl"
+    lines = cache.read_text().splitlines()
+    keep = lines[: len(lines) // 2]
+    cache.write_text("\n".join(keep) + "\n" + lines[len(keep)][:25])
+    original = [json.loads(x) for x in lines]
+    jobs = [(e["method"], e["seed"], e["tau"], e["max_pushes"]) for e in original]
+    got = evaluate.run_jobs(work, recipe, jobs, progress=False)
+    assert list(got.values()) == original  # deterministic: the re-run episodes are the same
+    assert len([x for x in cache.read_text().splitlines() if x.startswith("{") and x.endswith("}")]) >= len(lines)
