@@ -452,7 +452,7 @@ def main(argv: list[str] | None = None) -> int:
             "when you run the command again. The run ends by printing Table I."
         ),
         epilog=(
-            "recipes: train/smoke.toml (tiny, ~2 min), train/default.toml (one 2-core machine),\n"
+            "recipes: train/smoke.toml (tiny, ~1-2 min), train/default.toml (one 2-core machine),\n"
             "train/paper.toml (the paper's scale). The workdir ends up with:\n"
             + __doc__.split("Workdir::")[1].split('"""')[0].rstrip()
         ),
