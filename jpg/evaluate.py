@@ -167,7 +167,7 @@ class Runner:
 
             from jpg import rollout
 
-            cfg = self.recipe.sac if method == "ours" else self.recipe.sac_no_gsp
+            cfg = getattr(self.recipe, rollout.POLICIES[method])
             run_dir = self.workdir / "ckpt" / "sac" / method
             agent, actor, (mean, std) = rollout.load_policy(run_dir, cfg, self.predictor.ae_cfg.latent_dim)
             from jpg.autoencoder import aligned_to_world
@@ -195,16 +195,12 @@ class Runner:
         n_push = 0 if method == "direct" else max_pushes
         while len(points) < n_push and not (stop_at_tau and p >= tau):
             if frames:
-                shots.append(
-                    {"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push", "point": None}
-                )
+                shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push"})
             if method == "heuristic":
                 a = heuristic_point(obs, info, env.cfg, self.recipe.eval.heuristic_below_top_m)
             else:
                 a = self.policy(method)(z, p, obs["mask"])
-            if frames:
-                shots[-1]["point"] = a.tolist()
-            obs, _, terminated, _, info = env.step({"primitive": 0, "point": a})
+            obs, _, _, _, info = env.step({"primitive": 0, "point": a})
             points.append(a.tolist())
             z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
             p = float(pred.predict_latent(z[None])[0])
@@ -215,14 +211,12 @@ class Runner:
         success = False
         if in_ws:
             if frames:
-                shots.append(
-                    {"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "grasp", "point": None}
-                )
+                shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "grasp"})
             after, _, _, _, ginfo = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
             success = bool(ginfo["grasp_success"])
             if frames:
                 what = "after the grasp:\ntarget lifted" if success else "after the grasp:\nmissed"
-                shots.append({"obs": after["rgb"].copy(), "mask": None, "p": math.nan, "what": what, "point": None})
+                shots.append({"obs": after["rgb"].copy(), "mask": None, "p": math.nan, "what": what})
         rec = {
             "method": method,
             "seed": seed,
@@ -303,14 +297,8 @@ def evaluate(workdir: Path, recipe, progress: bool = True) -> dict:
     seeds = cfg.seeds()
     jobs = [(m, s, cfg.tau_threshold, cfg.max_pushes) for m in cfg.methods for s in seeds]
     sweep_seeds = seeds[: cfg.sweep_scenes]
-    sweep_jobs = [
-        (m, s, t, cfg.max_pushes)
-        for t in cfg.sweep_taus
-        for s in sweep_seeds
-        if "ours" in cfg.methods
-        for m in ("ours",)
-        if not math.isclose(t, cfg.tau_threshold)
-    ]
+    sweep_taus = [t for t in cfg.sweep_taus if not math.isclose(t, cfg.tau_threshold)] if "ours" in cfg.methods else []
+    sweep_jobs = [("ours", s, t, cfg.max_pushes) for t in sweep_taus for s in sweep_seeds]
     recs = run_jobs(workdir, recipe, jobs + sweep_jobs, progress)
     methods = {}
     for m in cfg.methods:
@@ -337,7 +325,9 @@ def check_seeds_disjoint(workdir: Path, recipe) -> None:
     ev = set(recipe.eval.seeds())
     c = recipe.collect
     used = [("collect", c.first_seed, c.first_seed + c.num_attempts)]
-    for name in ("ours", "sac_no_gsp"):
+    from jpg.rollout import POLICIES
+
+    for name in POLICIES:
         summ = Path(workdir) / "sac" / name / "summary.json"  # written by the sac stage
         if summ.exists():
             s = json.loads(summ.read_text())
@@ -353,10 +343,7 @@ def check_seeds_disjoint(workdir: Path, recipe) -> None:
 # ------------------------------------------------------------------ report and figures
 def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | None:
     """The paper's Fig. 5: one episode of ``ours`` (the first evaluation scene that needs a push)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from jpg import plots
 
     runner = Runner(workdir, recipe)
     try:
@@ -372,7 +359,7 @@ def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | 
     finally:
         runner.close()
     shots = rec.pop("frames")
-    fig, axes = plt.subplots(1, len(shots), figsize=(2.8 * len(shots), 3.4), squeeze=False)
+    fig, axes = plots.subplots(1, len(shots), figsize=(2.8 * len(shots), 3.4), squeeze=False)
     for i, sh in enumerate(shots):
         ax = axes[0, i]
         ax.imshow(sh["obs"], interpolation="nearest")
@@ -387,24 +374,18 @@ def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | 
         f"Our policy on evaluation scene {rec['seed']} (the overhead observation at each step; white: the target)",
         fontsize=10,
     )
-    fig.tight_layout(rect=(0, 0, 1, 0.9))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    plots.save(fig, path, dpi=110, rect=(0, 0, 1, 0.9))
     return rec
 
 
 def plot_sweep(results: dict, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from jpg import plots
 
     pts = results["sweep"]["points"]
     if not pts:
         return
     t = [q["tau"] for q in pts]
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plots.subplots(figsize=(6, 4))
     tcr = [q["tcr"] for q in pts]
     lo = [q["ci"]["tcr"][0] for q in pts]
     hi = [q["ci"]["tcr"][1] for q in pts]
@@ -419,10 +400,7 @@ def plot_sweep(results: dict, path: Path) -> None:
     ax2.set_ylim(0, max(5.0, max(q["apc"] for q in pts)))
     ax.set_title(f"Threshold sweep ({results['sweep']['scenes']} evaluation scenes)")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plots.save(fig, path)
 
 
 def _fmt_rate(m: dict, k: str) -> str:

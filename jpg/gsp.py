@@ -198,12 +198,9 @@ def train(
 
 def plot_curves(history: dict, path, title: str = "GSP accuracy during training") -> None:
     """Accuracy per epoch, train and validation (the paper's Fig. 3), as a PNG."""
-    import matplotlib
+    from jpg import plots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plots.subplots(figsize=(6, 4))
     epochs = np.arange(1, len(history["train_accuracy"]) + 1)
     ax.plot(epochs, history["train_accuracy"], label="train accuracy")
     ax.plot(epochs, history["val_accuracy"], label="validation accuracy")
@@ -215,6 +212,4 @@ def plot_curves(history: dict, path, title: str = "GSP accuracy during training"
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plots.save(fig, path)

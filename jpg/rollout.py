@@ -50,8 +50,8 @@ from jpg.config import bounds, choices, to_dict
 from jpg.sac import SAC, SACConfig, transition_example
 
 PUSH, END, SKIP, START = 0, 1, 2, 3
+POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push policies and their recipe sections
 METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q")
-N_STATS = 6  # what a tick tells the host: return, P at start, P now, pushes, env steps, alpha
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,7 @@ class PushHost:
         t0 = time.perf_counter()
         if mode == PUSH:
             point = np.asarray(action, np.float32)
-            obs, _, terminated, truncated, info = self.env.step({"primitive": 0, "point": point})
+            obs, _, _, _, info = self.env.step({"primitive": 0, "point": point})
             if info.get("push_refused"):
                 raise RuntimeError("the rollout asked for more pushes than the env allows (max_pushes)")
             self.actions.append(point.tolist())
@@ -338,10 +338,6 @@ class RunResult:
     ticks: int
 
 
-def _plain_carry(carry: dict) -> dict:
-    return jax.device_get(carry)
-
-
 def train(
     cfg: SACStageConfig,
     predictor,
@@ -427,7 +423,7 @@ def train(
                     "latent_mean": z_mean.tolist(),
                     "latent_std": z_std.tolist(),
                 }
-                ckpt.save(ckpt_dir, chunks_done, {"carry": _plain_carry(carry)}, meta, keep=2)
+                ckpt.save(ckpt_dir, chunks_done, {"carry": jax.device_get(carry)}, meta, keep=2)
                 if stop_after_chunks is not None and ran >= stop_after_chunks:
                     break
     bar.close()
@@ -485,29 +481,19 @@ def load_policy(ckpt_dir: str | Path, cfg: SACStageConfig, latent_dim: int):
 
 def plot_curves(runs: dict[str, list[dict]], reward_path: Path, success_path: Path, window: int = 50) -> None:
     """The training reward per episode (paper's Fig. 4) and grasp success over training (Fig. 6)."""
-    import matplotlib
+    from jpg import plots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    def smooth(x):
-        x = np.asarray(x, float)
-        if len(x) == 0:
-            return x
-        w = max(1, min(window, len(x)))
-        c = np.cumsum(np.insert(x, 0, 0.0))
-        out = np.empty(len(x))
-        for i in range(len(x)):
-            lo = max(0, i + 1 - w)
-            out[i] = (c[i + 1] - c[lo]) / (i + 1 - lo)
-        return out
+    def smooth(x):  # trailing mean over up to ``window`` episodes
+        c = np.cumsum(np.insert(np.asarray(x, float), 0, 0.0))
+        end = np.arange(1, len(x) + 1)
+        start = np.maximum(end - window, 0)
+        return (c[end] - c[start]) / (end - start)
 
     for path, key, ylabel, title in (
         (reward_path, "return", "episode return", "SAC training reward"),
         (success_path, "grasp_success", "grasp success rate", "Grasp success over training"),
     ):
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fig, ax = plt.subplots(figsize=(6.5, 4))
+        fig, ax = plots.subplots(figsize=(6.5, 4))
         for name, eps in runs.items():
             if not eps:
                 continue
@@ -523,6 +509,4 @@ def plot_curves(runs: dict[str, list[dict]], reward_path: Path, success_path: Pa
         ax.set_title(title)
         ax.grid(alpha=0.3)
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
+        plots.save(fig, path)

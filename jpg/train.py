@@ -44,7 +44,7 @@ from jpg.config import ConfigError, from_dict, load_toml, to_dict
 from jpg.data import CollectConfig
 from jpg.evaluate import EvalConfig
 from jpg.gsp import GSPConfig
-from jpg.rollout import SACStageConfig
+from jpg.rollout import POLICIES, SACStageConfig
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
 STAGES = ("collect", "ae", "gsp", "sac", "eval")
@@ -107,7 +107,7 @@ def load_recipe(path: str | Path) -> Recipe:
         "collect": (c.first_seed, c.first_seed + c.num_attempts),
         "eval": (ev.first_seed, ev.first_seed + ev.num_scenes),
     }
-    for name in ("sac", "sac_no_gsp"):  # a SAC run uses at most a few scenes per push; checked again in eval
+    for name in POLICIES.values():  # a SAC run uses at most a few scenes per push; checked again in eval
         s = getattr(recipe, name).first_seed
         ranges[name] = (s, s + 1)
     items = sorted(ranges.items(), key=lambda kv: kv[1][0])
@@ -226,13 +226,9 @@ def _mean_eval(eval_loss, params, split: dict, batch: int) -> float:
 
 
 def _plot_ae(history: list[dict], path: Path) -> None:
-    import matplotlib
+    from jpg import plots
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plots.subplots(figsize=(6, 4))
     ax.plot([h["epoch"] + 1 for h in history], [h["train_loss"] for h in history], label="train")
     ax.plot([h["epoch"] + 1 for h in history], [h["val_loss"] for h in history], label="validation")
     ax.set_xlabel("epoch")
@@ -241,9 +237,7 @@ def _plot_ae(history: list[dict], path: Path) -> None:
     ax.set_title("Autoencoder")
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    plots.save(fig, path)
 
 
 def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dict[str, np.ndarray]:
@@ -313,14 +307,13 @@ def _train_policy(args: tuple) -> dict:
     from jpg import rollout
     from jpg.sim.env import PushGraspEnv
 
-    recipe_dict, workdir, name, progress, position = args
+    recipe_dict, workdir, method, progress, position = args
     recipe = recipe_from_dict(recipe_dict)
     workdir = Path(workdir)
-    cfg = getattr(recipe, name)
+    cfg = getattr(recipe, POLICIES[method])
     predictor = jpg.load_gsp(workdir)
     mean, std = _latent_norm(workdir)
     env = PushGraspEnv(recipe.collect.scene)
-    method = "ours" if name == "sac" else name
     try:
         res = rollout.train(
             cfg,
@@ -346,20 +339,17 @@ def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
     from jpg import rollout
 
     t0 = time.perf_counter()
-    jobs = [(to_dict(recipe), str(workdir), name, progress, i) for i, name in enumerate(("sac", "sac_no_gsp"))]
+    jobs = [(to_dict(recipe), str(workdir), method, progress, i) for i, method in enumerate(POLICIES)]
     if (os.cpu_count() or 1) >= 2:
         with mp.get_context("spawn").Pool(2) as pool:
             out = pool.map(_train_policy, jobs)
     else:
         out = [_train_policy(j) for j in jobs]
-    runs = {
-        "ours": rollout.read_episodes(workdir / "sac" / "ours" / "episodes.jsonl"),
-        "sac_no_gsp": rollout.read_episodes(workdir / "sac" / "sac_no_gsp" / "episodes.jsonl"),
-    }
+    runs = {m: rollout.read_episodes(workdir / "sac" / m / "episodes.jsonl") for m in POLICIES}
     rollout.plot_curves(
         runs, workdir / "figures" / "sac_reward.png", workdir / "figures" / "grasp_success_training.png"
     )
-    return {"ours": out[0], "sac_no_gsp": out[1], "seconds": time.perf_counter() - t0}
+    return {**dict(zip(POLICIES, out)), "seconds": time.perf_counter() - t0}
 
 
 def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
@@ -374,7 +364,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
     evaluate.plot_sweep(results, workdir / "figures" / "threshold_sweep.png")
     film = evaluate.filmstrip(workdir, recipe, workdir / "figures" / "filmstrip.png")
     extra = {}
-    for name in ("ours", "sac_no_gsp"):
+    for name in POLICIES:
         summ = workdir / "sac" / name / "summary.json"
         if summ.exists():
             s = json.loads(summ.read_text())
