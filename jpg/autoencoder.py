@@ -14,11 +14,14 @@ The reconstruction loss is squared error on colour and height plus a binary
 cross-entropy on the mask whose target pixels weigh ``mask_weight`` times more: the
 target covers 1-3 % of the image and would otherwise be lost in the background.
 
-Two options, both off in the paper's recipe, are there for the research they invite:
-``centre_on_target`` shifts every image so that the mask's centroid is at the centre
-(the network then sees the target's surroundings at a fixed place), and
-``aux_gsp_weight`` adds a grasp-success head on the latent during training, so the
-latent keeps what the predictor needs.
+Two departures from the paper, both on in the recipes (both off gives the paper's plain
+autoencoder): ``align_to_target`` resamples every view so that the target's mask is at
+the centre with its long axis along the rows (:mod:`jpg.view`; ``centre_on_target``
+only shifts it), and ``aux_gsp_weight`` adds a grasp-success head on the latent during
+training, so the latent keeps what the predictor needs.
+
+:func:`train` is the epoch loop (checkpointed every epoch, resumable); the ``ae`` stage
+of ``python -m jpg.train`` calls it.
 """
 
 from __future__ import annotations
@@ -28,12 +31,15 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import linen as nn
 from flax import struct
 
+from jpg import ckpt, plots
 from jpg.config import bounds
 from jpg.losses import focal_loss
+from jpg.view import align_on_mask, centre_on_mask
 
 IN_CHANNELS = 5
 
@@ -73,102 +79,6 @@ def preprocess(rgb, depth, mask, eye_height_m: float, height_scale_m: float) -> 
     height = (eye_height_m - jnp.asarray(depth, jnp.float32)) / height_scale_m
     m = jnp.asarray(mask, jnp.float32)
     return jnp.concatenate([colour, height[..., None], m[..., None]], axis=-1)
-
-
-def centre_on_mask(x: jax.Array) -> jax.Array:
-    """Shift one image (H, W, C) so that its mask's (channel 4) centroid is at the centre.
-
-    What the shift uncovers is zero (black, floor height, no mask). An empty mask
-    leaves the image as it is.
-    """
-    h, w, _ = x.shape
-    m = x[..., 4]
-    total = m.sum()
-    rows = jnp.arange(h, dtype=jnp.float32)
-    cols = jnp.arange(w, dtype=jnp.float32)
-    cy = jnp.where(total > 0, (m.sum(1) * rows).sum() / jnp.maximum(total, 1), (h - 1) / 2)
-    cx = jnp.where(total > 0, (m.sum(0) * cols).sum() / jnp.maximum(total, 1), (w - 1) / 2)
-    dy = jnp.round(cy - (h - 1) / 2).astype(jnp.int32)
-    dx = jnp.round(cx - (w - 1) / 2).astype(jnp.int32)
-    padded = jnp.pad(x, ((h // 2, h // 2), (w // 2, w // 2), (0, 0)))
-    return jax.lax.dynamic_slice(padded, (h // 2 + dy, w // 2 + dx, 0), (h, w, x.shape[-1]))
-
-
-def mask_frame(m: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """(row, col) centroid of a mask (H, W) and the angle of its long axis from the image
-    columns, radians in (-pi/2, pi/2] (row-down convention); an empty mask gives the
-    image centre and 0. The frame :func:`align_on_mask` turns the view into."""
-    h, w = m.shape
-    m = m.astype(jnp.float32)
-    total = jnp.maximum(m.sum(), 1e-6)
-    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
-    has = m.sum() > 0
-    cy = jnp.where(has, (m * rr).sum() / total, (h - 1) / 2)
-    cx = jnp.where(has, (m * cc).sum() / total, (w - 1) / 2)
-    vyy = (m * (rr - cy) ** 2).sum() / total
-    vxx = (m * (cc - cx) ** 2).sum() / total
-    vxy = (m * (rr - cy) * (cc - cx)).sum() / total
-    theta = jnp.where(has, 0.5 * jnp.arctan2(2 * vxy, vxx - vyy), 0.0)
-    return cy, cx, theta
-
-
-def aligned_to_world(a: jax.Array, theta: jax.Array) -> jax.Array:
-    """A push point (..., 3) given in the aligned view's frame (x along its columns, y up
-    its rows, z up) to the world's, for the view turned by ``theta`` (:func:`mask_frame`).
-
-    The image's columns run along world +x and its rows down world y, so the aligned
-    view's column axis is world (cos, -sin) and its up axis world (sin, cos). The turned
-    square is clipped back into [-1, 1].
-    """
-    c, s = jnp.cos(theta), jnp.sin(theta)
-    x = a[..., 0] * c + a[..., 1] * s
-    y = -a[..., 0] * s + a[..., 1] * c
-    return jnp.clip(jnp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
-
-
-def align_on_mask(x: jax.Array, zoom: float = 1.0) -> jax.Array:
-    """Resample one image (H, W, C) so that the mask's centroid is at the centre and its
-    principal (long) axis runs along the image rows; bilinear, zeros outside.
-
-    The grasp closes across the target's narrow side, so after alignment the places
-    where the fingers come down lie at fixed pixels above and below the centre. An
-    empty mask leaves the image centred as it is, unturned. ``zoom`` > 1 magnifies the
-    neighbourhood of the target (the grasp cares about the nearest few centimetres).
-    """
-    h, w, c = x.shape
-    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
-    cy, cx, theta = mask_frame(x[..., 4])
-    cos, sin = jnp.cos(theta), jnp.sin(theta)
-    # output (r, c) around the centre -> input: turn by theta so the output rows follow the long axis
-    dr, dc = (rr - (h - 1) / 2) / zoom, (cc - (w - 1) / 2) / zoom
-    src_c = cx + dc * cos - dr * sin
-    src_r = cy + dc * sin + dr * cos
-    return bilinear(x, src_r, src_c)
-
-
-def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
-    """Sample the image x (H, W, C) at fractional (rows, cols) (any shape S) -> (*S, C).
-
-    Bilinear, zero outside the image. All channels share the four corner gathers, which
-    makes it several times faster on XLA:CPU than ``map_coordinates`` per channel.
-    """
-    h, w, c = x.shape
-    flat = x.reshape(h * w, c)
-    r0, c0 = jnp.floor(rows), jnp.floor(cols)
-    fr, fc = (rows - r0)[..., None], (cols - c0)[..., None]
-    r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
-
-    def corner(r, cc):
-        inside = (r >= 0) & (r < h) & (cc >= 0) & (cc < w)
-        v = flat[jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1)]
-        return jnp.where(inside[..., None], v, 0.0)
-
-    return (
-        corner(r0, c0) * (1 - fr) * (1 - fc)
-        + corner(r0, c0 + 1) * (1 - fr) * fc
-        + corner(r0 + 1, c0) * fr * (1 - fc)
-        + corner(r0 + 1, c0 + 1) * fr * fc
-    )
 
 
 def d2(x: jax.Array, k: jax.Array) -> jax.Array:
@@ -374,3 +284,88 @@ def make_eval_loss(cfg: AEConfig, model: AutoEncoder, eye_height_m: float):
         return reconstruction_loss(recon, x, cfg.mask_weight)
 
     return eval_loss
+
+
+def _mean_eval(eval_loss, params, split: dict, batch: int) -> float:
+    """The mean reconstruction loss over a split, in batches."""
+    tot, cnt = 0.0, 0
+    for s in range(0, len(split["label"]), batch):
+        sl = slice(s, s + batch)
+        loss, _ = eval_loss(params, split["rgb"][sl], split["depth"][sl], split["mask"][sl])
+        k = len(split["label"][sl])
+        tot += float(loss) * k
+        cnt += k
+    return tot / max(cnt, 1)
+
+
+def train(
+    cfg: AEConfig,
+    train_split: dict,
+    val_split: dict,
+    eye_height_m: float,
+    ckpt_dir,
+    progress: bool = True,
+) -> tuple[Any, list[dict]]:
+    """Train the autoencoder; return ``(params, history)``.
+
+    ``train_split``/``val_split``: ``{"rgb" (N, H, W, 3) uint8, "depth" (N, H, W) float32,
+    "mask" (N, H, W) uint8, "label" (N,)}`` (:func:`jpg.data.load`). The state is
+    checkpointed into ``ckpt_dir`` after every epoch; a run that finds a checkpoint there
+    continues after its epoch and ends with the same parameters as an uninterrupted one
+    (the batch order of an epoch depends only on ``cfg.seed`` and the epoch). ``history``
+    holds ``{"epoch", "train_loss", "val_loss"}`` per epoch.
+    """
+    from tqdm import tqdm
+
+    n = len(train_split["label"])
+    if n < cfg.batch_size:
+        raise ValueError(f"ae: the train split has {n} attempts, fewer than ae.batch_size = {cfg.batch_size}")
+    model = make_model(cfg, train_split["mask"].shape[1:3])
+    steps_per_epoch = n // cfg.batch_size
+    tx = make_optimizer(cfg, cfg.epochs * steps_per_epoch)
+    state = init_state(cfg, model, tx)
+    start_epoch, history = 0, []
+    if ckpt.latest_step(ckpt_dir) is not None:
+        state = ckpt.restore(ckpt_dir, template={"state": state})["state"]
+        meta = ckpt.metadata(ckpt_dir)["user"]
+        start_epoch, history = meta["epoch"] + 1, meta["history"]
+    step = make_train_step(cfg, model, tx, eye_height_m)
+    eval_loss = make_eval_loss(cfg, model, eye_height_m)
+    bar = tqdm(
+        total=cfg.epochs * steps_per_epoch,
+        initial=start_epoch * steps_per_epoch,
+        desc="ae: steps",
+        disable=not progress,
+        unit="step",
+    )
+    t = train_split
+    for epoch in range(start_epoch, cfg.epochs):
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
+        losses = []
+        for b in range(steps_per_epoch):
+            idx = np.sort(order[b * cfg.batch_size : (b + 1) * cfg.batch_size])
+            state, m = step(state, t["rgb"][idx], t["depth"][idx], t["mask"][idx], t["label"][idx])
+            losses.append(m["loss"])
+            bar.update(1)
+        train_loss = float(jnp.mean(jnp.stack(losses)))
+        has_val = len(val_split["label"]) > 0
+        val_loss = _mean_eval(eval_loss, state.params, val_split, cfg.batch_size) if has_val else float("nan")
+        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss})
+        bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
+        ckpt.save(ckpt_dir, epoch, {"state": state}, {"epoch": epoch, "history": history}, keep=2)
+    bar.close()
+    return jax.device_get(state.params), history
+
+
+def plot_loss(history: list[dict], path) -> None:
+    """Train and validation reconstruction loss per epoch, as a PNG."""
+    fig, ax = plots.subplots(figsize=(6, 4))
+    ax.plot([h["epoch"] + 1 for h in history], [h["train_loss"] for h in history], label="train")
+    ax.plot([h["epoch"] + 1 for h in history], [h["val_loss"] for h in history], label="validation")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("reconstruction loss")
+    ax.set_yscale("log")
+    ax.set_title("Autoencoder")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    plots.save(fig, path)

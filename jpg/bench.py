@@ -14,10 +14,22 @@ import json
 import os
 import platform
 import sys
+import tempfile
 import time
 from collections.abc import Callable
+from pathlib import Path
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+import jpg
+from jpg import autoencoder as ae
+from jpg import replay, rollout
+from jpg.data import CollectConfig, collect
+from jpg.predictor import random_predictor
+from jpg.sac import SAC, SACConfig, transition_example
+from jpg.sim.env import PushGraspEnv
 
 TARGETS = {
     "env": {"reset_ms": 100.0, "push_ms": 100.0, "grasp_ms": 300.0, "memory_growth_mb_500_resets": 20.0},
@@ -49,8 +61,6 @@ def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True
     growth of one env over ``memory_resets`` resets."""
     import gymnasium as gym
     from tqdm import tqdm
-
-    import jpg  # noqa: F401  (registers the env)
 
     env = gym.make(jpg.ENV_ID, render_mode="rgb_array").unwrapped
     rng = np.random.default_rng(0)
@@ -98,11 +108,6 @@ def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True
 def bench_collect(repeats: int = 30, progress: bool = True, attempts: int | None = None) -> dict[str, float]:
     """Labelled grasps per second of the collect stage with 1 and 2 worker processes
     (process start-up included: it is part of what a user waits for)."""
-    import tempfile
-    from pathlib import Path
-
-    from jpg.data import CollectConfig, collect
-
     n = attempts or max(2 * repeats, 8)
     out = {}
     for workers in (1, 2):
@@ -117,10 +122,6 @@ def bench_collect(repeats: int = 30, progress: bool = True, attempts: int | None
 
 def bench_ae(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     """Autoencoder training throughput at batch 128 on 64 x 64 observations (one jitted step)."""
-    import jax
-
-    from jpg import autoencoder as ae
-
     cfg = ae.AEConfig(batch_size=128)
     model = ae.make_model(cfg, (64, 64))
     tx = ae.make_optimizer(cfg, 1000)
@@ -150,8 +151,6 @@ def _fake_batch(n: int, seed: int = 0):
 def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     """``jpg.load_gsp``'s predictor (input checks, encoder and MLP in one jit): latency of
     one observation and throughput at batch 256. Random weights: the cost is the same."""
-    from jpg.predictor import random_predictor
-
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     for i in range(20):
@@ -182,14 +181,6 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     against the time spent inside the env: ``loop_overhead_pct`` is what the loop adds to it,
     and ``bare_push_ms`` the env's push alone, measured in the same run. Untrained encoder and
     GSP weights (the cost is the same); tau > 1 so every episode makes 5 pushes."""
-    import jax
-    import jax.numpy as jnp
-
-    from jpg import replay, rollout
-    from jpg.predictor import random_predictor
-    from jpg.sac import SAC, SACConfig, transition_example
-    from jpg.sim.env import PushGraspEnv
-
     agent = SAC(SACConfig(), 129, 3)
     state = agent.init(jax.random.PRNGKey(0))
     buf = replay.init(10_000, transition_example(129, 3))
@@ -234,16 +225,17 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     pred = random_predictor()
     host = rollout.PushHost(env, 900_000, cfg.max_pushes)
     enc, prob = pred.pure_functions()
-    chunk = rollout.make_chunk(cfg, agent, host, enc, prob, np.zeros(128), np.ones(128))
-    carry = rollout.init_carry(cfg, agent, 128, jax.random.PRNGKey(0))
+    policy = rollout.make_policy(cfg, 128)
+    chunk = rollout.make_chunk(cfg, policy, host, enc, prob)
+    carry = rollout.init_carry(cfg, policy.agent, 128, jax.random.PRNGKey(0))
     carry = chunk(carry, pred.ae_params, pred.gsp_params)  # compile + first scene
-    int(carry["env_steps"])
+    int(carry.env_steps)
     ratios, per_push = [], []
     for _ in range(max(repeats // 6, 3)):
-        e0, n0 = host.env_seconds, int(carry["env_steps"])
+        e0, n0 = host.env_seconds, int(carry.env_steps)
         t0 = time.perf_counter()
         carry = chunk(carry, pred.ae_params, pred.gsp_params)
-        n1 = int(carry["env_steps"])
+        n1 = int(carry.env_steps)
         wall = time.perf_counter() - t0
         env_s = host.env_seconds - e0
         ratios.append(wall / env_s)

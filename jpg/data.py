@@ -36,7 +36,9 @@ from pathlib import Path
 
 import numpy as np
 
+import jpg
 from jpg.config import bounds, config_hash, to_dict
+from jpg.sim.config import load_scene, resolve_scene
 
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
@@ -189,8 +191,6 @@ def _worker_init(scene_path: str, progress) -> None:
     global _worker_env, _worker_progress
     import gymnasium as gym
 
-    import jpg
-
     _worker_env = gym.make(jpg.ENV_ID, scene=scene_path).unwrapped
     _worker_progress = progress
 
@@ -213,8 +213,6 @@ def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress:
     listed but damaged is collected again, with a warning.
     """
     from tqdm import tqdm
-
-    from jpg.sim.config import load_scene, resolve_scene
 
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)

@@ -19,8 +19,8 @@ P (the same GSP for every method) rose / pushes. 95% intervals: Wilson for the r
 a percentile bootstrap (2,000 resamples, fixed seed) for APC.
 
 Episodes run in ``workers`` spawned processes, each with its own env, predictor and
-policies; per-episode records are cached in ``eval/episodes/`` so an interrupted
-evaluation resumes.
+policies; per-episode records are cached in the workdir's ``eval/episodes.jsonl`` so an
+interrupted evaluation resumes.
 """
 
 from __future__ import annotations
@@ -29,36 +29,22 @@ import json
 import math
 import multiprocessing as mp
 import os
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
-from jpg.config import bounds, choices
+from jpg import plots
+from jpg import policy as policy_lib
+from jpg.predictor import load_gsp
+from jpg.recipe import METHODS, Recipe, check_seeds
+from jpg.sim.env import PushGraspEnv
+from jpg.workdir import Workdir
 
-METHODS = ("ours", "heuristic", "sac_no_gsp", "direct")
 PAPER = {  # the paper's Table I, as reported there (its baseline: height heuristic + SAC without GSP)
     "ours": {"gsr": 0.88, "tcr": 0.81, "apc": 1.9, "psr": 0.86},
     "baseline": {"gsr": 0.56, "tcr": 0.44, "apc": 5.0, "psr": 0.58},
 }
-
-
-@dataclass(frozen=True)
-class EvalConfig:
-    """The ``[eval]`` section of a recipe."""
-
-    num_scenes: int = field(default=100, metadata=bounds(1, 100_000))
-    first_seed: int = field(default=3_000_000, metadata=bounds(0, 2**62))  # seeds first_seed + i
-    tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
-    max_pushes: int = field(default=5, metadata=bounds(0, 50))
-    methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*METHODS))
-    sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
-    sweep_scenes: int = field(default=50, metadata=bounds(0, 100_000))  # the first scenes of the list
-    heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
-    workers: int = field(default=0, metadata=bounds(0, 256))  # 0: one per CPU
-
-    def seeds(self) -> list[int]:
-        return [self.first_seed + i for i in range(self.num_scenes)]
 
 
 # ------------------------------------------------------------------ statistics
@@ -151,37 +137,18 @@ def heuristic_point(obs: dict, info: dict, scene_cfg, below_top_m: float = 0.01)
 class Runner:
     """Everything one worker needs: env, predictor, policies (loaded lazily)."""
 
-    def __init__(self, workdir: Path, recipe):
-        import jpg
-        from jpg.sim.env import PushGraspEnv
-
-        self.workdir = Path(workdir)
+    def __init__(self, workdir: str | Path, recipe: Recipe):
+        self.workdir = Workdir(workdir)
         self.recipe = recipe
         self.env = PushGraspEnv(recipe.collect.scene)
-        self.predictor = jpg.load_gsp(workdir)
+        self.predictor = load_gsp(self.workdir.root)
         self._policies = {}
 
     def policy(self, method: str):
+        """``(z, p, mask) -> push point`` of the trained policy ``method`` (its mean action)."""
         if method not in self._policies:
-            import jax
-
-            from jpg import rollout
-
-            cfg = getattr(self.recipe, rollout.POLICIES[method])
-            run_dir = self.workdir / "ckpt" / "sac" / method
-            agent, actor, (mean, std) = rollout.load_policy(run_dir, cfg, self.predictor.ae_cfg.latent_dim)
-            from jpg.autoencoder import aligned_to_world
-
-            use_p = cfg.reward == "gsp"
-            aligned = self.predictor.ae_cfg.align_to_target
-            act = jax.jit(lambda a, o, mask: aligned_to_world(agent.act(a, o), rollout.push_angle(cfg, aligned, mask)))
-
-            def pick(z, p, mask):
-                zn = (z - mean) / std
-                o = np.concatenate([zn, [p]]).astype(np.float32) if use_p else zn.astype(np.float32)
-                return np.asarray(act(actor, o, mask), np.float32)
-
-            self._policies[method] = pick
+            pol, actor = policy_lib.load(self.workdir.sac(method).policy)
+            self._policies[method] = pol.greedy(actor)
         return self._policies[method]
 
     def episode(self, method: str, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
@@ -239,11 +206,9 @@ class Runner:
 _RUNNER: Runner | None = None
 
 
-def _init_worker(workdir: str, recipe_dict: dict) -> None:
+def _init_worker(workdir: str, recipe: Recipe) -> None:
     global _RUNNER
-    from jpg.train import recipe_from_dict
-
-    _RUNNER = Runner(Path(workdir), recipe_from_dict(recipe_dict))
+    _RUNNER = Runner(workdir, recipe)
 
 
 def _job(job: tuple) -> dict:
@@ -258,11 +223,7 @@ def _key(job: tuple) -> str:
 
 def run_jobs(workdir: Path, recipe, jobs: list[tuple], progress: bool = True) -> dict[str, dict]:
     """Run episode jobs (method, seed, tau, max_pushes) in worker processes; cached, resumable."""
-    from tqdm import tqdm
-
-    from jpg.config import to_dict
-
-    cache_path = Path(workdir) / "eval" / "episodes.jsonl"
+    cache_path = Workdir(workdir).eval_episodes
     cache_path.parent.mkdir(parents=True, exist_ok=True)
     done: dict[str, dict] = {}
     if cache_path.exists():
@@ -279,7 +240,7 @@ def run_jobs(workdir: Path, recipe, jobs: list[tuple], progress: bool = True) ->
     if todo:
         with open(cache_path, "a") as f:
             ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, _init_worker, (str(workdir), to_dict(recipe))) as pool:
+            with ctx.Pool(workers, _init_worker, (str(workdir), recipe)) as pool:
                 for job, rec in zip(todo, pool.imap(_job, todo)):
                     rec["max_pushes"] = job[3]
                     f.write(json.dumps(rec) + "\n")
@@ -293,7 +254,7 @@ def run_jobs(workdir: Path, recipe, jobs: list[tuple], progress: bool = True) ->
 def evaluate(workdir: Path, recipe, progress: bool = True) -> dict:
     """Every method on the recipe's evaluation seeds, plus the threshold sweep; returns results.json's dict."""
     cfg = recipe.eval
-    check_seeds_disjoint(workdir, recipe)
+    check_seeds(recipe, workdir)
     seeds = cfg.seeds()
     jobs = [(m, s, cfg.tau_threshold, cfg.max_pushes) for m in cfg.methods for s in seeds]
     sweep_seeds = seeds[: cfg.sweep_scenes]
@@ -320,31 +281,9 @@ def evaluate(workdir: Path, recipe, progress: bool = True) -> dict:
     }
 
 
-def check_seeds_disjoint(workdir: Path, recipe) -> None:
-    """Refuse evaluation seeds that any training stage used."""
-    ev = set(recipe.eval.seeds())
-    c = recipe.collect
-    used = [("collect", c.first_seed, c.first_seed + c.num_attempts)]
-    from jpg.rollout import POLICIES
-
-    for name in POLICIES:
-        summ = Path(workdir) / "sac" / name / "summary.json"  # written by the sac stage
-        if summ.exists():
-            s = json.loads(summ.read_text())
-            used.append((f"sac ({name})", s["first_seed"], s["next_seed"]))
-    for stage, lo, hi in used:
-        clash = [s for s in ev if lo <= s < hi]
-        if clash:
-            raise ValueError(
-                f"eval seeds {min(clash)}.. overlap the {stage} stage's seeds [{lo}, {hi}); move eval.first_seed"
-            )
-
-
 # ------------------------------------------------------------------ report and figures
 def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | None:
     """The paper's Fig. 5: one episode of ``ours`` (the first evaluation scene that needs a push)."""
-    from jpg import plots
-
     runner = Runner(workdir, recipe)
     try:
         cfg = recipe.eval
@@ -379,8 +318,6 @@ def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | 
 
 
 def plot_sweep(results: dict, path: Path) -> None:
-    from jpg import plots
-
     pts = results["sweep"]["points"]
     if not pts:
         return
@@ -457,6 +394,6 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "`figures/threshold_sweep.png` (TCR and APC against tau).",
         "",
     ]
-    path = Path(workdir) / "report.md"
+    path = Workdir(workdir).report
     path.write_text("\n".join(lines))
     return path

@@ -19,7 +19,7 @@ import optax
 from flax import linen as nn
 from flax import struct
 
-from jpg import metrics
+from jpg import metrics, plots
 from jpg.config import bounds, choices
 from jpg.losses import LOSSES, make_loss
 
@@ -198,8 +198,6 @@ def train(
 
 def plot_curves(history: dict, path, title: str = "GSP accuracy during training") -> None:
     """Accuracy per epoch, train and validation (the paper's Fig. 3), as a PNG."""
-    from jpg import plots
-
     fig, ax = plots.subplots(figsize=(6, 4))
     epochs = np.arange(1, len(history["train_accuracy"]) + 1)
     ax.plot(epochs, history["train_accuracy"], label="train accuracy")

@@ -22,6 +22,7 @@ from jpg import autoencoder as ae_lib
 from jpg import ckpt
 from jpg import gsp as gsp_lib
 from jpg.config import from_dict
+from jpg.workdir import Workdir
 
 
 class GraspPredictor:
@@ -124,8 +125,8 @@ def load_gsp(path: str | Path) -> GraspPredictor:
     ``path`` may also be a folder holding ``ae/`` and ``gsp/`` checkpoint folders.
     """
     root = Path(path)
-    base = root / "ckpt" if (root / "ckpt").is_dir() else root
-    ae_dir, gsp_dir = base / "ae", base / "gsp"
+    wd = Workdir(root)
+    ae_dir, gsp_dir = (wd.ae, wd.gsp) if wd.ckpt.is_dir() else (root / "ae", root / "gsp")
     for d, stage in ((ae_dir, "ae"), (gsp_dir, "gsp")):
         if ckpt.latest_step(d) is None:
             raise FileNotFoundError(f"no {stage} checkpoint under {d}: run `python -m jpg.train` (stage {stage}) first")

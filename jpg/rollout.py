@@ -9,9 +9,11 @@ buffer and run the SAC update(s). What the host does depends on the tick's *mode
 decided by the previous tick inside the jit:
 
 * ``PUSH``: push at the action's point; the tick's transition is stored and learnt from.
-* ``END``: the episode is over (P reached tau, 5 pushes, or the target left the
-  workspace): grasp (if the target is still in the workspace), record the outcome, and
-  reset to the next scene.
+  With the latent reward, the episode's last push is followed in the same tick by the
+  grasp, whose outcome is part of that transition's reward.
+* ``END``: the episode is over (P reached tau, ``max_pushes`` pushes, or the target left
+  the workspace): grasp (if the target is still in the workspace and no grasp was made
+  yet), record the outcome, and reset to the next scene.
 * ``SKIP``: the new scene's P is already >= tau, so it needs no push (paper's rule):
   count it and reset to the next scene.
 * ``START``: the first tick of a run: reset to the first scene.
@@ -22,7 +24,13 @@ Two rewards (``SACStageConfig.reward``):
   the episode terminates when ``P(s') >= tau``; the grasp is recorded, not rewarded.
 * ``latent``, the paper's SAC baseline without the predictor: ``+1`` when the latent
   moved (relative change above ``latent_delta``), else ``-1``, and ``grasp_reward``
-  added to the last push when the grasp succeeds; always ``max_pushes`` pushes.
+  added to the last push when the grasp succeeds (the grasp is made in the last push's
+  tick, so no update ever samples that transition without it); always ``max_pushes``
+  pushes.
+
+What the agent sees and where it pushes is :class:`jpg.policy.Policy`'s (shared with the
+evaluation). The scan's state is a :class:`Carry`; each tick sends the host the
+episode's :class:`EpisodeStats` and gets a :class:`HostReply` back.
 
 :func:`train` runs the scan in chunks of ``chunk_ticks`` ticks; between chunks the
 Python loop writes the episodes' JSON lines, updates the progress bar and (every
@@ -37,20 +45,25 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 from jax.experimental import io_callback
+from tqdm import tqdm
 
-from jpg import replay
+from jpg import ckpt, plots, replay
+from jpg import policy as policy_lib
 from jpg.config import bounds, choices, to_dict
-from jpg.sac import SAC, SACConfig, transition_example
+from jpg.policy import Policy
+from jpg.sac import SAC, SACConfig, SACState, transition_example
+from jpg.workdir import SACRun
 
 PUSH, END, SKIP, START = 0, 1, 2, 3
-POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push policies and their recipe sections
 METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q")
 
 
@@ -79,6 +92,28 @@ class SACStageConfig:
         return None
 
 
+# ------------------------------------------------------------------ what crosses the callback
+class EpisodeStats(NamedTuple):
+    """The jitted side's running figures of the episode, sent to the host every tick."""
+
+    ret: jax.Array
+    p_start: jax.Array
+    p_now: jax.Array
+    pushes: jax.Array
+    env_steps: jax.Array
+    alpha: jax.Array
+
+
+class HostReply(NamedTuple):
+    """What the host returns every tick: the observation and what the env said."""
+
+    rgb: jax.Array  # (H, W, 3) uint8
+    depth: jax.Array  # (H, W) float32
+    mask: jax.Array  # (H, W) uint8
+    left_workspace: jax.Array  # bool: the push sent the target out of the workspace
+    grasp_success: jax.Array  # bool: the grasp made in this tick (PUSH with grasp_after) succeeded
+
+
 # ------------------------------------------------------------------ host side
 class PushHost:
     """The env side of the loop; called by ``io_callback`` once per tick.
@@ -100,20 +135,24 @@ class PushHost:
         self.skipped = 0
         self.num_episodes = 0
         self.env_seconds = 0.0
-        self._obs = None
         self._in_ws = True
+        self._grasp: bool | None = None  # the outcome of a grasp made right after the last push
         cam = env.cfg.camera
-        self.shapes = (
+        self.shapes = HostReply(
             jax.ShapeDtypeStruct((cam.height, cam.width, 3), jnp.uint8),
             jax.ShapeDtypeStruct((cam.height, cam.width), jnp.float32),
             jax.ShapeDtypeStruct((cam.height, cam.width), jnp.uint8),
-            jax.ShapeDtypeStruct((3,), jnp.float32),
+            jax.ShapeDtypeStruct((), jnp.bool_),
+            jax.ShapeDtypeStruct((), jnp.bool_),
         )
 
     # --- the callback
-    def __call__(self, mode, action, stats):
+    def __call__(self, mode, action, grasp_after, stats: EpisodeStats) -> HostReply:
+        """PUSH: push at ``action`` (then grasp at once if ``grasp_after`` and the target
+        is still in the workspace); END: finish the episode (grasp unless done) and reset;
+        SKIP/START: reset."""
         mode = int(mode)
-        flags = np.zeros(3, np.float32)  # out of workspace, grasp success, new scene
+        left, success = False, False
         t0 = time.perf_counter()
         if mode == PUSH:
             point = np.asarray(action, np.float32)
@@ -122,52 +161,52 @@ class PushHost:
                 raise RuntimeError("the rollout asked for more pushes than the env allows (max_pushes)")
             self.actions.append(point.tolist())
             self._in_ws = bool(info["target_in_workspace"])
-            flags[0] = not self._in_ws
-            self._obs = obs
+            left = not self._in_ws
+            if bool(grasp_after) and self._in_ws:
+                success = self._grasp = self._do_grasp()
         else:
             if mode == END:
-                flags[1] = self._finish(np.asarray(stats, np.float64))
+                self._finish(stats)
             elif mode == SKIP:
                 self.skipped += 1
             obs = self._reset()
-            flags[2] = 1.0
         self.env_seconds += time.perf_counter() - t0
-        return obs["rgb"], obs["depth"], obs["mask"], flags
+        return HostReply(obs["rgb"], obs["depth"], obs["mask"], np.bool_(left), np.bool_(success))
+
+    def _do_grasp(self) -> bool:
+        _, _, _, _, info = self.env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+        return bool(info["grasp_success"])
 
     def _reset(self):
         self.seed = self.next_seed
         self.next_seed += 1
         self.actions = []
         self._in_ws = True
+        self._grasp = None
         obs, _ = self.env.reset(seed=self.seed)
-        self._obs = obs
         return obs
 
-    def _finish(self, stats) -> bool:
-        ret, p_start, p_now, pushes, env_steps, alpha = stats
-        success, grasped = False, False
-        if self._in_ws:
-            _, _, _, _, info = self.env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
-            success, grasped = bool(info["grasp_success"]), True
-        if success:
-            ret += self.grasp_reward
+    def _finish(self, stats: EpisodeStats) -> None:
+        """Grasp (unless the target left or the grasp was made already) and record the episode."""
+        grasped = self._in_ws
+        success = self._grasp if self._grasp is not None else (self._do_grasp() if grasped else False)
+        ret = float(stats.ret)  # the grasp bonus of the latent reward is in it already
         self.episodes.append(
             {
                 "episode": self.num_episodes,
                 "seed": self.seed,
-                "return": float(ret),
-                "p_before": float(p_start),
-                "p_after": float(p_now),
-                "pushes": int(round(pushes)),
+                "return": ret,
+                "p_before": float(stats.p_start),
+                "p_after": float(stats.p_now),
+                "pushes": int(stats.pushes),
                 "grasped": grasped,
                 "grasp_success": success,
                 "out_of_workspace": not self._in_ws,
-                "env_steps": int(round(env_steps)),
-                "alpha": float(alpha),
+                "env_steps": int(stats.env_steps),
+                "alpha": float(stats.alpha),
             }
         )
         self.num_episodes += 1
-        return success
 
     # --- resume
     def state(self) -> dict:
@@ -175,6 +214,7 @@ class PushHost:
             "next_seed": self.next_seed,
             "seed": self.seed,
             "actions": [list(a) for a in self.actions],
+            "grasp": self._grasp,
             "skipped": self.skipped,
             "num_episodes": self.num_episodes,
         }
@@ -190,140 +230,128 @@ class PushHost:
                 obs, _, _, _, info = self.env.step({"primitive": 0, "point": np.asarray(a, np.float32)})
                 self.actions.append(list(a))
                 self._in_ws = bool(info["target_in_workspace"])
-            self._obs = obs
+        self._grasp = s["grasp"]  # made already: its outcome is all the episode still needs
         self.next_seed = int(s["next_seed"])
 
 
 # ------------------------------------------------------------------ jitted side
-def obs_dim(cfg: SACStageConfig, latent_dim: int) -> int:
-    """The policy's input: the latent, plus P for the GSP-rewarded agent."""
-    return latent_dim + (1 if cfg.reward == "gsp" else 0)
+class Carry(struct.PyTreeNode):
+    """The scan's state between ticks (and what a checkpoint holds)."""
+
+    sac: SACState
+    buf: replay.Replay
+    key: jax.Array
+    z: jax.Array  # the latest observation's latent (latent_dim,)
+    p: jax.Array  # its P
+    theta: jax.Array  # the angle of the policy's frame in that observation (Policy.frame)
+    p_start: jax.Array  # P at the episode's first observation
+    mode: jax.Array  # what the next tick asks of the host: PUSH, END, SKIP or START
+    pushes: jax.Array  # pushes made in this episode
+    ep_return: jax.Array
+    env_steps: jax.Array  # pushes made in the whole run
+    metrics: dict  # the last update's figures (METRICS)
 
 
-def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array) -> dict:
+def make_policy(cfg: SACStageConfig, latent_dim: int, aligned: bool = True, z_mean=None, z_std=None) -> Policy:
+    """The :class:`~jpg.policy.Policy` a run trains; ``z_mean``/``z_std`` default to 0 and 1."""
+    z_mean = np.zeros(latent_dim, np.float32) if z_mean is None else z_mean
+    z_std = np.ones(latent_dim, np.float32) if z_std is None else z_std
+    return Policy.create(cfg.agent, cfg.reward == "gsp", cfg.action_frame, aligned, z_mean, z_std)
+
+
+def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array) -> Carry:
     k_init, k_run = jax.random.split(key)
     buf = replay.init(cfg.agent.buffer_size, transition_example(agent.obs_dim, agent.action_dim))
-    return {
-        "sac": agent.init(k_init),
-        "buf": buf,
-        "key": k_run,
-        "z": jnp.zeros(latent_dim, jnp.float32),
-        "p": jnp.zeros((), jnp.float32),
-        "theta": jnp.zeros((), jnp.float32),
-        "p_start": jnp.zeros((), jnp.float32),
-        "mode": jnp.asarray(START, jnp.int32),
-        "pushes": jnp.zeros((), jnp.int32),
-        "ep_return": jnp.zeros((), jnp.float32),
-        "env_steps": jnp.zeros((), jnp.int32),
-        "metrics": {k: jnp.zeros((), jnp.float32) for k in METRICS},
-    }
+    return Carry(
+        sac=agent.init(k_init),
+        buf=buf,
+        key=k_run,
+        z=jnp.zeros(latent_dim, jnp.float32),
+        p=jnp.zeros((), jnp.float32),
+        theta=jnp.zeros((), jnp.float32),
+        p_start=jnp.zeros((), jnp.float32),
+        mode=jnp.asarray(START, jnp.int32),
+        pushes=jnp.zeros((), jnp.int32),
+        ep_return=jnp.zeros((), jnp.float32),
+        env_steps=jnp.zeros((), jnp.int32),
+        metrics={k: jnp.zeros((), jnp.float32) for k in METRICS},
+    )
 
 
-def push_angle(cfg: SACStageConfig, aligned: bool, mask: jax.Array) -> jax.Array:
-    """The angle that turns the policy's push point into the world's (0 in the world frame)."""
-    from jpg.autoencoder import mask_frame
-
-    if cfg.action_frame == "world" or not aligned:
-        return jnp.zeros((), jnp.float32)
-    return mask_frame(mask)[2]
-
-
-def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_mean, z_std, aligned: bool = True):
+def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob):
     """``chunk(carry, ae_params, gsp_params) -> carry``: ``cfg.chunk_ticks`` ticks, jitted.
 
     ``encode(ae_params, rgb, depth, mask) -> (B, latent)`` and ``prob(gsp_params, z) -> (B,)``
-    are the frozen predictor's pure functions; ``z_mean``/``z_std`` standardise the
-    latent for the policy (statistics of the training split). ``aligned``: the encoder
-    turns its view to the target (then the ``target`` action frame applies).
+    are the frozen predictor's pure functions; ``policy`` says what the agent sees and in
+    which frame it pushes (:func:`make_policy`).
     """
-    from jpg.autoencoder import aligned_to_world
-
+    agent = policy.agent
     sac_cfg = cfg.agent
     use_p = cfg.reward == "gsp"
-    z_mean = jnp.asarray(z_mean, jnp.float32)
-    z_std = jnp.asarray(z_std, jnp.float32)
 
-    def features(z, p):
-        zn = (z - z_mean) / z_std
-        return jnp.concatenate([zn, p[None]]) if use_p else zn
-
-    def tick(c, key, ae_params, gsp_params):
+    def tick(c: Carry, key, ae_params, gsp_params) -> tuple[Carry, None]:
         k_rand, k_act, k_upd = jax.random.split(key, 3)
-        mode = c["mode"]
-        is_push = mode == PUSH
-        o = features(c["z"], c["p"])
+        is_push = c.mode == PUSH
+        o = policy.features(c.z, c.p)
         random_a = jax.random.uniform(k_rand, (agent.action_dim,), minval=-1.0, maxval=1.0)
-        policy_a = agent.act(c["sac"].actor, o, k_act)
-        a = jnp.where(c["env_steps"] < sac_cfg.learning_starts, random_a, policy_a)
-        a_env = aligned_to_world(a, c["theta"])
-        stats = jnp.stack(
-            [
-                c["ep_return"],
-                c["p_start"],
-                c["p"],
-                c["pushes"].astype(jnp.float32),
-                c["env_steps"].astype(jnp.float32),
-                c["metrics"]["alpha"],
-            ]
-        )
-        rgb, depth, mask, flags = io_callback(host, host.shapes, mode, a_env, stats, ordered=True)
-        z2 = encode(ae_params, rgb[None], depth[None], mask[None])[0]
+        policy_a, _ = policy.act(c.sac.actor, c.z, c.p, c.theta, k_act)
+        a = jnp.where(c.env_steps < sac_cfg.learning_starts, random_a, policy_a)
+        pushes2 = c.pushes + 1
+        trunc = pushes2 >= cfg.max_pushes
+        # the latent reward's grasp bonus: grasp in the same tick as the last push, so that
+        # the transition is stored with it before any update can sample it
+        grasp_after = is_push & trunc & (not use_p)
+        stats = EpisodeStats(c.ep_return, c.p_start, c.p, c.pushes, c.env_steps, c.metrics["alpha"])
+        reply = io_callback(host, host.shapes, c.mode, policy.to_world(a, c.theta), grasp_after, stats, ordered=True)
+        z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = prob(gsp_params, z2[None])[0]
-        out = flags[0] > 0.5
-        grasp_ok = flags[1] > 0.5
-        pushes2 = c["pushes"] + 1
-        if use_p:
-            r = jnp.where(p2 > 0.5, 1.0 + p2 - c["p"], -1.0)
+        out = reply.left_workspace
+        if use_p:  # Eq. 2
+            r = jnp.where(p2 > 0.5, 1.0 + p2 - c.p, -1.0)
             term = (p2 >= cfg.tau_threshold) | out
         else:
-            moved = jnp.linalg.norm(z2 - c["z"]) > cfg.latent_delta * (jnp.linalg.norm(c["z"]) + 1e-6)
-            r = jnp.where(moved, 1.0, -1.0)
+            moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)
+            r = jnp.where(moved, 1.0, -1.0) + jnp.where(reply.grasp_success, cfg.grasp_reward, 0.0)
             term = out
-        trunc = pushes2 >= cfg.max_pushes
         trans = {
             "obs": o,
             "action": a,
             "reward": r,
-            "next_obs": features(z2, p2),
+            "next_obs": policy.features(z2, p2),
             "done": term.astype(jnp.float32),
         }
-        buf = c["buf"]
-        if not use_p:  # the grasp's outcome rewards the episode's last push
-            last = replay.last_index(buf)
-            bonus = jnp.where((mode == END) & grasp_ok & (buf.size > 0), cfg.grasp_reward, 0.0)
-            buf = buf._replace(data={**buf.data, "reward": buf.data["reward"].at[last].add(bonus)})
-        buf = replay.add(buf, trans, valid=is_push)
-        env_steps = c["env_steps"] + is_push.astype(jnp.int32)
+        buf = replay.add(c.buf, trans, valid=is_push)
+        env_steps = c.env_steps + is_push.astype(jnp.int32)
         learn = is_push & (env_steps >= sac_cfg.learning_starts) & (buf.size >= 1)
         sac_state, metrics = jax.lax.cond(
             learn,
             lambda s: agent.update_many(s, buf, k_upd, sac_cfg.updates_per_step),
-            lambda s: (s, c["metrics"]),
-            c["sac"],
+            lambda s: (s, c.metrics),
+            c.sac,
         )
         fresh_next = jnp.where(use_p & (p2 >= cfg.tau_threshold), SKIP, PUSH)
         next_mode = jnp.where(is_push, jnp.where(term | trunc, END, PUSH), fresh_next).astype(jnp.int32)
-        new = {
-            "sac": sac_state,
-            "buf": buf,
-            "key": c["key"],
-            "z": z2,
-            "p": p2,
-            "theta": push_angle(cfg, aligned, mask),
-            "p_start": jnp.where(is_push, c["p_start"], p2),
-            "mode": next_mode,
-            "pushes": jnp.where(is_push, pushes2, 0).astype(jnp.int32),
-            "ep_return": jnp.where(is_push, c["ep_return"] + r, 0.0),
-            "env_steps": env_steps,
-            "metrics": metrics,
-        }
+        new = Carry(
+            sac=sac_state,
+            buf=buf,
+            key=c.key,
+            z=z2,
+            p=p2,
+            theta=policy.frame(reply.mask),
+            p_start=jnp.where(is_push, c.p_start, p2),
+            mode=next_mode,
+            pushes=jnp.where(is_push, pushes2, 0).astype(jnp.int32),
+            ep_return=jnp.where(is_push, c.ep_return + r, 0.0),
+            env_steps=env_steps,
+            metrics=metrics,
+        )
         return new, None
 
-    def chunk(c, ae_params, gsp_params):
-        key, sub = jax.random.split(c["key"])
+    def chunk(c: Carry, ae_params, gsp_params) -> Carry:
+        key, sub = jax.random.split(c.key)
         body = lambda carry, k: tick(carry, k, ae_params, gsp_params)
         c, _ = jax.lax.scan(body, c, jax.random.split(sub, cfg.chunk_ticks))
-        return {**c, "key": key}
+        return c.replace(key=key)
 
     return jax.jit(chunk)
 
@@ -332,7 +360,7 @@ def make_chunk(cfg: SACStageConfig, agent: SAC, host: PushHost, encode, prob, z_
 @dataclass
 class RunResult:
     episodes: list[dict]
-    carry: dict
+    carry: Carry
     host: PushHost
     seconds: float
     ticks: int
@@ -342,7 +370,7 @@ def train(
     cfg: SACStageConfig,
     predictor,
     env,
-    out_dir: str | Path,
+    out_dir: str | Path | SACRun,
     z_mean=None,
     z_std=None,
     progress: bool = True,
@@ -350,39 +378,36 @@ def train(
     ckpt_dir: str | Path | None = None,
     bar_position: int = 0,
 ) -> RunResult:
-    """Train one SAC push policy; resumable. Writes ``episodes.jsonl`` (one line per
-    finished episode) and ``summary.json`` under ``out_dir``, and checkpoints (SAC state +
-    buffer + RNG + host counters + the latent's standardisation; the last one holds the
-    final policy) under ``ckpt_dir`` (default ``out_dir/ckpt``). ``stop_after_chunks``
-    stops early (after a checkpoint), to test resuming.
+    """Train one SAC push policy; resumable.
+
+    ``out_dir`` is a :class:`~jpg.workdir.SACRun` (a workdir's ``Workdir.sac(policy)``) or a
+    folder, laid out as ``SACRun.under(out_dir)`` (``ckpt_dir`` overrides its checkpoint
+    folder). Writes the episodes' JSON lines (one per finished episode) and the summary,
+    checkpoints the training state (SAC state + buffer + RNG + host counters) every
+    ``cfg.ckpt_every`` chunks, and at the end the trained policy (:func:`jpg.policy.save`).
+    ``stop_after_chunks`` stops early (after a checkpoint), to test resuming.
     """
-    from tqdm import tqdm
-
-    from jpg import ckpt
-
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    run = out_dir if isinstance(out_dir, SACRun) else SACRun.under(out_dir)
+    if ckpt_dir is not None:
+        run = replace(run, ckpt=Path(ckpt_dir))
+    run.root.mkdir(parents=True, exist_ok=True)
     latent_dim = predictor.ae_cfg.latent_dim
-    agent = SAC(cfg.agent, obs_dim(cfg, latent_dim), 3)
-    z_mean = np.zeros(latent_dim, np.float32) if z_mean is None else np.asarray(z_mean, np.float32)
-    z_std = np.ones(latent_dim, np.float32) if z_std is None else np.asarray(z_std, np.float32)
+    policy = make_policy(cfg, latent_dim, predictor.ae_cfg.align_to_target, z_mean, z_std)
+    agent = policy.agent
     host = PushHost(env, cfg.first_seed, cfg.max_pushes, cfg.grasp_reward if cfg.reward == "latent" else 0.0)
     encode, prob = predictor.pure_functions()
-    chunk = make_chunk(cfg, agent, host, encode, prob, z_mean, z_std, predictor.ae_cfg.align_to_target)
+    chunk = make_chunk(cfg, policy, host, encode, prob)
     carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed))
-    ckpt_dir = out_dir / "ckpt" if ckpt_dir is None else Path(ckpt_dir)
-    log_path = out_dir / "episodes.jsonl"
     chunks_done, seconds = 0, 0.0
-    if ckpt.latest_step(ckpt_dir) is not None:
-        saved = ckpt.restore(ckpt_dir, template={"carry": carry})
-        carry = saved["carry"]
-        meta = ckpt.metadata(ckpt_dir)["user"]
+    if ckpt.latest_step(run.ckpt) is not None:
+        carry = ckpt.restore(run.ckpt, template={"carry": carry})["carry"]
+        meta = ckpt.metadata(run.ckpt)["user"]
         host.restore(meta["host"])
         chunks_done, seconds = meta["chunks"], meta["seconds"]
-        _truncate_lines(log_path, meta["host"]["num_episodes"])
-    elif log_path.exists():
-        log_path.unlink()
-    done_steps = int(carry["env_steps"])
+        _truncate_lines(run.episodes, meta["host"]["num_episodes"])
+    elif run.episodes.exists():
+        run.episodes.unlink()
+    done_steps = int(carry.env_steps)
     bar = tqdm(
         total=cfg.total_steps,
         initial=min(done_steps, cfg.total_steps),
@@ -393,11 +418,11 @@ def train(
     )
     ran = 0
     t_start = time.perf_counter()
-    with open(log_path, "a") as log:
-        while int(carry["env_steps"]) < cfg.total_steps:
+    with open(run.episodes, "a") as log:
+        while int(carry.env_steps) < cfg.total_steps:
             t0 = time.perf_counter()
             carry = chunk(carry, predictor.ae_params, predictor.gsp_params)
-            steps_now = int(carry["env_steps"])  # blocks until the chunk is done
+            steps_now = int(carry.env_steps)  # blocks until the chunk is done
             seconds += time.perf_counter() - t0
             for ep in host.episodes:
                 log.write(json.dumps(ep) + "\n")
@@ -420,16 +445,16 @@ def train(
                     "seconds": seconds,
                     "env_steps": steps_now,
                     "config": to_dict(cfg),
-                    "latent_mean": z_mean.tolist(),
-                    "latent_std": z_std.tolist(),
                 }
-                ckpt.save(ckpt_dir, chunks_done, {"carry": jax.device_get(carry)}, meta, keep=2)
+                ckpt.save(run.ckpt, chunks_done, {"carry": jax.device_get(carry)}, meta, keep=2)
                 if stop_after_chunks is not None and ran >= stop_after_chunks:
                     break
     bar.close()
-    episodes = read_episodes(log_path)
+    if int(carry.env_steps) >= cfg.total_steps:
+        policy_lib.save(run.policy, policy, carry.sac.actor, chunks_done, {"env_steps": int(carry.env_steps)})
+    episodes = read_episodes(run.episodes)
     summary = summarise(episodes, host, seconds, cfg)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+    run.summary.write_text(json.dumps(summary, indent=1))
     return RunResult(episodes, carry, host, time.perf_counter() - t_start, chunks_done * cfg.chunk_ticks)
 
 
@@ -467,21 +492,8 @@ def summarise(episodes: list[dict], host: PushHost, seconds: float, cfg: SACStag
     }
 
 
-def load_policy(ckpt_dir: str | Path, cfg: SACStageConfig, latent_dim: int):
-    """``(agent, actor_params, (latent_mean, latent_std))`` of the latest checkpoint in ``ckpt_dir``."""
-    from jpg import ckpt
-
-    agent = SAC(cfg.agent, obs_dim(cfg, latent_dim), 3)
-    template = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(0))
-    saved = ckpt.restore(ckpt_dir, template={"carry": template})
-    meta = ckpt.metadata(ckpt_dir)["user"]
-    norm = (np.asarray(meta["latent_mean"], np.float32), np.asarray(meta["latent_std"], np.float32))
-    return agent, saved["carry"]["sac"].actor, norm
-
-
 def plot_curves(runs: dict[str, list[dict]], reward_path: Path, success_path: Path, window: int = 50) -> None:
     """The training reward per episode (paper's Fig. 4) and grasp success over training (Fig. 6)."""
-    from jpg import plots
 
     def smooth(x):  # trailing mean over up to ``window`` episodes
         c = np.cumsum(np.insert(np.asarray(x, float), 0, 0.0))

@@ -8,45 +8,35 @@ interrupted one continues from what it saved. Changing a recipe section that a f
 stage used is refused (the results would no longer match the recipe); sections of
 stages still to run may change.
 
-Workdir::
-
-    data/                 shards + manifest (collect)
-    ckpt/ae_train/        autoencoder training state, every epoch (for resuming)
-    ckpt/ae/              the trained autoencoder's parameters
-    ckpt/gsp/             the trained GSP's parameters; with ckpt/ae: jpg.load_gsp(WORKDIR)
-    gsp/latents.npz       the latents and labels of every split (for notebooks)
-    gsp/metrics.json      test-split accuracy, F1, AUC, ECE and the training history
-    figures/gsp_accuracy.png   the paper's Fig. 3
-    ckpt/sac/{ours,sac_no_gsp}/  SAC state, buffer and RNG every few chunks; the last is the policy
-    sac/{ours,sac_no_gsp}/episodes.jsonl, summary.json   the training episodes
-    figures/sac_reward.png, figures/grasp_success_training.png   the paper's Fig. 4 and Fig. 6
-    eval/episodes.jsonl   every evaluation episode (the cache that makes eval resumable)
-    eval/results.json     Table I per method with 95% intervals, the seeds, the threshold sweep
-    report.md             Table I beside the paper's figures
-    figures/filmstrip.png, figures/threshold_sweep.png   the paper's Fig. 5; TCR/APC against tau
-    stages/*.json         what each finished stage reported
+The workdir's layout is :mod:`jpg.workdir`'s (``python -m jpg.train --help`` prints it).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
+import os
 import sys
 import textwrap
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 
+import jax
 import numpy as np
 
-from jpg.autoencoder import AEConfig
-from jpg.config import ConfigError, from_dict, load_toml, to_dict
-from jpg.data import CollectConfig
-from jpg.evaluate import EvalConfig
-from jpg.gsp import GSPConfig
-from jpg.rollout import POLICIES, SACStageConfig
+from jpg import autoencoder as ae_lib
+from jpg import ckpt, data, evaluate, metrics, rollout
+from jpg import gsp as gsp_lib
+from jpg import workdir as layout
+from jpg.config import ConfigError, to_dict
+from jpg.predictor import load_autoencoder, load_gsp
+from jpg.recipe import POLICIES, Recipe, load_recipe
+from jpg.sim.config import load_scene
+from jpg.sim.env import PushGraspEnv
+from jpg.workdir import Workdir
 
-RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
 STAGES = ("collect", "ae", "gsp", "sac", "eval")
 SECTIONS = {  # the recipe sections each stage's results depend on
     "collect": ("collect",),
@@ -56,202 +46,56 @@ SECTIONS = {  # the recipe sections each stage's results depend on
     "eval": ("collect", "ae", "gsp", "sac", "sac_no_gsp", "eval"),
 }
 RESULT_FREE_KEYS = {"collect": {"workers"}, "eval": {"workers"}}  # do not change any result
-
-
-@dataclass(frozen=True)
-class Recipe:
-    """A training recipe (``train/*.toml``): one section per stage."""
-
-    name: str = "default"
-    collect: CollectConfig = field(default_factory=CollectConfig)
-    ae: AEConfig = field(default_factory=AEConfig)
-    gsp: GSPConfig = field(default_factory=GSPConfig)
-    sac: SACStageConfig = field(default_factory=SACStageConfig)
-    sac_no_gsp: SACStageConfig = field(
-        default_factory=lambda: SACStageConfig(reward="latent", first_seed=2_500_000, tau_threshold=1.01)
-    )
-    eval: EvalConfig = field(default_factory=EvalConfig)
-
-
-def recipe_from_dict(d: dict, source: str | None = None) -> Recipe:
-    return from_dict(Recipe, d, source=source)
-
-
-def load_recipe(path: str | Path) -> Recipe:
-    """Load a recipe and check what can be checked before any work starts."""
-    from jpg.sim.config import load_scene, resolve_scene
-
-    path = Path(path)
-    if not path.is_file() and (RECIPES_DIR.parent / path).is_file():
-        path = RECIPES_DIR.parent / path
-    recipe = load_toml(Recipe, path)
-    scene = resolve_scene(recipe.collect.scene)
-    if not Path(scene).is_file():
-        raise ConfigError(f"{path}: 'collect.scene' names {recipe.collect.scene}, which does not exist")
-    cam = load_scene(scene).camera
-    n = len(recipe.ae.channels)
-    if cam.width % (1 << n) or cam.height % (1 << n):
-        raise ConfigError(
-            f"{path}: 'ae.channels' has {n} patch layers, so the camera image ({cam.width} x {cam.height}) "
-            f"must be divisible by {1 << n}"
-        )
-    c = recipe.collect
-    if c.val_percent + c.test_percent >= 100:
-        raise ConfigError(f"{path}: 'collect.val_percent' + 'collect.test_percent' must leave a training split")
-    if recipe.sac.reward != "gsp":
-        raise ConfigError(f"{path}: 'sac.reward' must be 'gsp' (ours); the baseline is [sac_no_gsp]")
-    if recipe.sac_no_gsp.reward != "latent":
-        raise ConfigError(f"{path}: 'sac_no_gsp.reward' must be 'latent' (the SAC baseline without the GSP)")
-    ev = recipe.eval
-    ranges = {
-        "collect": (c.first_seed, c.first_seed + c.num_attempts),
-        "eval": (ev.first_seed, ev.first_seed + ev.num_scenes),
-    }
-    for name in POLICIES.values():  # a SAC run uses at most a few scenes per push; checked again in eval
-        s = getattr(recipe, name).first_seed
-        ranges[name] = (s, s + 1)
-    items = sorted(ranges.items(), key=lambda kv: kv[1][0])
-    for (a, (lo_a, hi_a)), (b, (lo_b, _)) in zip(items, items[1:]):
-        if hi_a > lo_b:
-            raise ConfigError(f"{path}: the scene seeds of '{a}' [{lo_a}, {hi_a}) and '{b}' (from {lo_b}) overlap")
-    return recipe
+__all__ = ["STAGES", "Recipe", "load_recipe", "main", "run", "to_dict"]
 
 
 # ------------------------------------------------------------------ stages
-def _done_file(workdir: Path, stage: str) -> Path:
-    return workdir / "stages" / f"{stage}.json"
-
-
-def _mark_done(workdir: Path, stage: str, report: dict) -> None:
-    d = workdir / "stages"
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".{stage}.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1))
-    tmp.replace(_done_file(workdir, stage))
+def _write_json(path: Path, obj) -> None:
+    """Write ``obj`` as JSON atomically (a temporary sibling, then a rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
 
 
 def stage_collect(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
-    from jpg import data
-
+    wd = Workdir(workdir)
     t0 = time.perf_counter()
-    manifest = data.collect(recipe.collect, workdir / "data", progress=progress)
-    return {
-        "summary": data.summary(workdir / "data"),
-        "counts": manifest["counts"],
-        "seconds": time.perf_counter() - t0,
-    }
-
-
-def _scene_of(recipe: Recipe):
-    from jpg.sim.config import load_scene
-
-    return load_scene(recipe.collect.scene)
+    manifest = data.collect(recipe.collect, wd.data, progress=progress)
+    return {"summary": data.summary(wd.data), "counts": manifest["counts"], "seconds": time.perf_counter() - t0}
 
 
 def stage_ae(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
-    """Train the autoencoder on the train split; checkpoint every epoch; resume."""
-    import jax
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-    from jpg import autoencoder as ae_lib
-    from jpg import ckpt, data
-
+    """Train the autoencoder on the train split (:func:`jpg.autoencoder.train`; resumable)."""
+    wd = Workdir(workdir)
     cfg = recipe.ae
-    scene = _scene_of(recipe)
-    eye = scene.camera.eye_height_m
-    train = data.load(workdir / "data", "train", progress=progress)
-    val = data.load(workdir / "data", "val")
-    n = len(train["label"])
-    if n < cfg.batch_size:
-        raise ValueError(f"ae: the train split has {n} attempts, fewer than ae.batch_size = {cfg.batch_size}")
-    image_shape = train["mask"].shape[1:3]
-    model = ae_lib.make_model(cfg, image_shape)
-    steps_per_epoch = n // cfg.batch_size
-    tx = ae_lib.make_optimizer(cfg, cfg.epochs * steps_per_epoch)
-    state = ae_lib.init_state(cfg, model, tx)
-    train_dir = workdir / "ckpt" / "ae_train"
-    start_epoch, history = 0, []
-    if ckpt.latest_step(train_dir) is not None:
-        saved = ckpt.restore(train_dir, template={"state": state})
-        state = saved["state"]
-        meta = ckpt.metadata(train_dir)["user"]
-        start_epoch, history = meta["epoch"] + 1, meta["history"]
-    step = ae_lib.make_train_step(cfg, model, tx, eye)
-    eval_loss = ae_lib.make_eval_loss(cfg, model, eye)
+    camera = load_scene(recipe.collect.scene).camera
     t0 = time.perf_counter()
-    bar = tqdm(
-        total=cfg.epochs * steps_per_epoch,
-        initial=start_epoch * steps_per_epoch,
-        desc="ae: steps",
-        disable=not progress,
-        unit="step",
-    )
-    for epoch in range(start_epoch, cfg.epochs):
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(n)
-        losses = []
-        for b in range(steps_per_epoch):
-            idx = np.sort(order[b * cfg.batch_size : (b + 1) * cfg.batch_size])
-            state, m = step(state, train["rgb"][idx], train["depth"][idx], train["mask"][idx], train["label"][idx])
-            losses.append(m["loss"])
-            bar.update(1)
-        train_loss = float(jnp.mean(jnp.stack(losses)))
-        val_loss = _mean_eval(eval_loss, state.params, val, cfg.batch_size) if len(val["label"]) else float("nan")
-        history.append({"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss})
-        bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
-        ckpt.save(train_dir, epoch, {"state": state}, {"epoch": epoch, "history": history}, keep=2)
-    bar.close()
+    train_split = data.load(wd.data, "train", progress=progress)
+    val_split = data.load(wd.data, "val")
+    params, history = ae_lib.train(cfg, train_split, val_split, camera.eye_height_m, wd.ae_train, progress)
     meta = {
         "ae": to_dict(cfg),
-        "image_shape": list(image_shape),
-        "eye_height_m": eye,
-        "depth_range_m": [0.0, scene.camera.far_m],
+        "image_shape": list(train_split["mask"].shape[1:3]),
+        "eye_height_m": camera.eye_height_m,
+        "depth_range_m": [0.0, camera.far_m],
         "history": history,
         "scene": recipe.collect.scene,
     }
-    ckpt.save(workdir / "ckpt" / "ae", cfg.epochs, {"params": jax.device_get(state.params)}, meta, keep=1)
-    _plot_ae(history, workdir / "figures" / "ae_loss.png")
+    ckpt.save(wd.ae, cfg.epochs, {"params": params}, meta, keep=1)
+    ae_lib.plot_loss(history, wd.figure("ae_loss"))
     return {"epochs": cfg.epochs, "final": history[-1] if history else None, "seconds": time.perf_counter() - t0}
-
-
-def _mean_eval(eval_loss, params, split: dict, batch: int) -> float:
-    tot, cnt = 0.0, 0
-    for s in range(0, len(split["label"]), batch):
-        sl = slice(s, s + batch)
-        loss, _ = eval_loss(params, split["rgb"][sl], split["depth"][sl], split["mask"][sl])
-        k = len(split["label"][sl])
-        tot += float(loss) * k
-        cnt += k
-    return tot / max(cnt, 1)
-
-
-def _plot_ae(history: list[dict], path: Path) -> None:
-    from jpg import plots
-
-    fig, ax = plots.subplots(figsize=(6, 4))
-    ax.plot([h["epoch"] + 1 for h in history], [h["train_loss"] for h in history], label="train")
-    ax.plot([h["epoch"] + 1 for h in history], [h["val_loss"] for h in history], label="validation")
-    ax.set_xlabel("epoch")
-    ax.set_ylabel("reconstruction loss")
-    ax.set_yscale("log")
-    ax.set_title("Autoencoder")
-    ax.grid(alpha=0.3)
-    ax.legend()
-    plots.save(fig, path)
 
 
 def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dict[str, np.ndarray]:
     """Latents and labels of every split with the trained encoder (cached in gsp/latents.npz)."""
-    from jpg import autoencoder as ae_lib
-    from jpg import data
-    from jpg.predictor import load_autoencoder
-
-    cfg, params, meta = load_autoencoder(workdir / "ckpt" / "ae")
+    wd = Workdir(workdir)
+    cfg, params, meta = load_autoencoder(wd.ae)
     model = ae_lib.make_model(cfg, tuple(meta["image_shape"]))
     encode = ae_lib.make_encode(cfg, model, meta["eye_height_m"])
     out = {}
     for split in ("train", "val", "test"):
-        d = data.load(workdir / "data", split)
+        d = data.load(wd.data, split)
         zs = [
             np.asarray(encode(params, d["rgb"][s : s + batch], d["depth"][s : s + batch], d["mask"][s : s + batch]))
             for s in range(0, len(d["label"]), batch)
@@ -264,15 +108,11 @@ def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dic
 
 def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
     """Encode every split, train the GSP on train with early stopping on val, test on test."""
-    import jax
-
-    from jpg import ckpt, metrics
-    from jpg import gsp as gsp_lib
-
+    wd = Workdir(workdir)
     t0 = time.perf_counter()
     lat = encode_splits(workdir, progress)
-    (workdir / "gsp").mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(workdir / "gsp" / "latents.npz", **lat)
+    wd.latents.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(wd.latents, **lat)
     cfg = recipe.gsp
     params, hist = gsp_lib.train(cfg, lat["z_train"], lat["y_train"], lat["z_val"], lat["y_val"], progress=progress)
     predict = gsp_lib.make_predict(gsp_lib.make_model(cfg))
@@ -281,91 +121,62 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
         if len(lat[f"y_{split}"]):
             result[split] = metrics.summary(lat[f"y_{split}"], predict(params, lat[f"z_{split}"]))
     result["best_epoch"] = hist["best_epoch"]
-    ckpt.save(
-        workdir / "ckpt" / "gsp",
-        hist["best_epoch"] + 1,
-        {"params": jax.device_get(params)},
-        {"gsp": to_dict(cfg), "metrics": result},
-        keep=1,
-    )
-    (workdir / "gsp" / "metrics.json").write_text(json.dumps({**result, "history": hist}, indent=1))
-    (workdir / "figures").mkdir(parents=True, exist_ok=True)
-    gsp_lib.plot_curves(hist, workdir / "figures" / "gsp_accuracy.png")
+    meta = {"gsp": to_dict(cfg), "metrics": result}
+    ckpt.save(wd.gsp, hist["best_epoch"] + 1, {"params": jax.device_get(params)}, meta, keep=1)
+    _write_json(wd.gsp_metrics, {**result, "history": hist})
+    gsp_lib.plot_curves(hist, wd.figure("gsp_accuracy"))
     result["seconds"] = time.perf_counter() - t0
     return result
 
 
-def _latent_norm(workdir: Path) -> tuple[np.ndarray, np.ndarray]:
+def _latent_norm(wd: Workdir) -> tuple[np.ndarray, np.ndarray]:
     """Mean and std of the training split's latents (the policies' input standardisation)."""
-    z = np.load(workdir / "gsp" / "latents.npz")["z_train"]
+    z = np.load(wd.latents)["z_train"]
     return z.mean(axis=0).astype(np.float32), (z.std(axis=0) + 1e-3).astype(np.float32)
 
 
 def _train_policy(args: tuple) -> dict:
     """One SAC run (in its own process when the stage runs both at once)."""
-    import jpg
-    from jpg import rollout
-    from jpg.sim.env import PushGraspEnv
-
-    recipe_dict, workdir, method, progress, position = args
-    recipe = recipe_from_dict(recipe_dict)
-    workdir = Path(workdir)
-    cfg = getattr(recipe, POLICIES[method])
-    predictor = jpg.load_gsp(workdir)
-    mean, std = _latent_norm(workdir)
+    recipe, workdir, method, progress, position = args
+    wd = Workdir(workdir)
+    run = wd.sac(method)
+    mean, std = _latent_norm(wd)
     env = PushGraspEnv(recipe.collect.scene)
     try:
-        res = rollout.train(
-            cfg,
-            predictor,
-            env,
-            workdir / "sac" / method,
-            mean,
-            std,
-            progress=progress,
-            ckpt_dir=workdir / "ckpt" / "sac" / method,
-            bar_position=position,
-        )
+        cfg = recipe.policy(method)
+        res = rollout.train(cfg, load_gsp(wd.root), env, run, mean, std, progress=progress, bar_position=position)
     finally:
         env.close()
-    return json.loads((workdir / "sac" / method / "summary.json").read_text()) | {"wall_seconds": res.seconds}
+    return json.loads(run.summary.read_text()) | {"wall_seconds": res.seconds}
 
 
 def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
     """Train ours (GSP reward) and the sac_no_gsp baseline; both at once when there are 2+ CPUs."""
-    import multiprocessing as mp
-    import os
-
-    from jpg import rollout
-
+    wd = Workdir(workdir)
     t0 = time.perf_counter()
-    jobs = [(to_dict(recipe), str(workdir), method, progress, i) for i, method in enumerate(POLICIES)]
+    jobs = [(recipe, str(workdir), method, progress, i) for i, method in enumerate(POLICIES)]
     if (os.cpu_count() or 1) >= 2:
         with mp.get_context("spawn").Pool(2) as pool:
             out = pool.map(_train_policy, jobs)
     else:
         out = [_train_policy(j) for j in jobs]
-    runs = {m: rollout.read_episodes(workdir / "sac" / m / "episodes.jsonl") for m in POLICIES}
-    rollout.plot_curves(
-        runs, workdir / "figures" / "sac_reward.png", workdir / "figures" / "grasp_success_training.png"
-    )
+    runs = {m: rollout.read_episodes(wd.sac(m).episodes) for m in POLICIES}
+    rollout.plot_curves(runs, wd.figure("sac_reward"), wd.figure("grasp_success_training"))
     return {**dict(zip(POLICIES, out)), "seconds": time.perf_counter() - t0}
 
 
 def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
     """Table I on the recipe's evaluation scenes, the threshold sweep, the filmstrip and report.md."""
-    from jpg import evaluate
-
+    wd = Workdir(workdir)
     t0 = time.perf_counter()
     results = evaluate.evaluate(workdir, recipe, progress=progress)
     results["seconds"] = time.perf_counter() - t0
-    (workdir / "eval").mkdir(parents=True, exist_ok=True)
-    (workdir / "eval" / "results.json").write_text(json.dumps(results, indent=1))
-    evaluate.plot_sweep(results, workdir / "figures" / "threshold_sweep.png")
-    film = evaluate.filmstrip(workdir, recipe, workdir / "figures" / "filmstrip.png")
+    _write_json(wd.results, results)
+    evaluate.plot_sweep(results, wd.figure("threshold_sweep"))
+    film = evaluate.filmstrip(workdir, recipe, wd.figure("filmstrip"))
     extra = {}
     for name in POLICIES:
-        summ = workdir / "sac" / name / "summary.json"
+        summ = wd.sac(name).summary
         if summ.exists():
             s = json.loads(summ.read_text())
             extra[f"SAC training ({name})"] = (
@@ -377,9 +188,8 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
         extra["Filmstrip"] = (
             f"evaluation scene {film['seed']}, {film['pushes']} push(es), P {[round(p, 2) for p in film['p']]}"
         )
-    gsp_metrics = workdir / "gsp" / "metrics.json"
-    if gsp_metrics.exists():
-        t = json.loads(gsp_metrics.read_text()).get("test")
+    if wd.gsp_metrics.exists():
+        t = json.loads(wd.gsp_metrics.read_text()).get("test")
         if t:
             extra["GSP on the test split"] = (
                 f"accuracy {t['accuracy']:.3f}, F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f}"
@@ -396,36 +206,41 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
 STAGE_FUNCS = {"collect": stage_collect, "ae": stage_ae, "gsp": stage_gsp, "sac": stage_sac, "eval": stage_eval}
 
 
+def _check_unchanged(wd: Workdir, now: dict) -> None:
+    """Refuse a recipe whose sections differ from those a finished stage used."""
+    before = json.loads(wd.recipe.read_text())
+    for stage in STAGES:
+        if not wd.stage_done(stage).is_file():
+            continue
+        for sec in SECTIONS[stage]:
+            free = RESULT_FREE_KEYS.get(sec, set())
+            a = {k: v for k, v in before.get(sec, {}).items() if k not in free}
+            b = {k: v for k, v in now.get(sec, {}).items() if k not in free}
+            if sec in before and a != b:
+                raise ConfigError(
+                    f"{wd.root}: the finished stage '{stage}' used another [{sec}] section ({wd.recipe}); "
+                    "use a new --workdir, or --force to go on anyway"
+                )
+
+
 def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, force: bool = False) -> dict:
     """Run ``stages`` in order, skipping finished ones; return each stage's report."""
-    workdir.mkdir(parents=True, exist_ok=True)
-    recipe_file = workdir / "recipe.json"
+    wd = Workdir(workdir)
+    wd.root.mkdir(parents=True, exist_ok=True)
     now = to_dict(recipe)
-    if recipe_file.is_file() and not force:
-        before = json.loads(recipe_file.read_text())
-        for stage in STAGES:
-            if not _done_file(workdir, stage).is_file():
-                continue
-            for sec in SECTIONS[stage]:
-                free = RESULT_FREE_KEYS.get(sec, set())
-                a = {k: v for k, v in before.get(sec, {}).items() if k not in free}
-                b = {k: v for k, v in now.get(sec, {}).items() if k not in free}
-                if sec in before and a != b:
-                    raise ConfigError(
-                        f"{workdir}: the finished stage '{stage}' used another [{sec}] section ({recipe_file}); "
-                        "use a new --workdir, or --force to go on anyway"
-                    )
-    recipe_file.write_text(json.dumps(now, indent=1))
+    if wd.recipe.is_file() and not force:
+        _check_unchanged(wd, now)
+    wd.recipe.write_text(json.dumps(now, indent=1))
     reports = {}
     for stage in stages:
-        done = _done_file(workdir, stage)
+        done = wd.stage_done(stage)
         if done.is_file():
             reports[stage] = json.loads(done.read_text())
             print(f"[{stage}] finished earlier, skipped ({done})")
             continue
         print(f"[{stage}] running")
-        report = STAGE_FUNCS[stage](recipe, workdir, progress=progress)
-        _mark_done(workdir, stage, report)
+        report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress)
+        _write_json(done, report)
         reports[stage] = report
         print(f"[{stage}] done: {json.dumps(report)[:300]}")
     return reports
@@ -444,7 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         epilog=(
             "recipes: train/smoke.toml (tiny, ~1-2 min), train/default.toml (one 2-core machine),\n"
             "train/paper.toml (the paper's scale). The workdir ends up with:\n"
-            + __doc__.split("Workdir::")[1].split('"""')[0].rstrip()
+            + layout.__doc__.split("::")[1].split("``<policy>``")[0].rstrip()
+            + "\n"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -470,15 +286,13 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    workdir = Path(args.workdir) if args.workdir else Path("runs") / recipe.name
-    reports = run(recipe, workdir, stages, progress=not args.no_progress, force=args.force)
-    if (workdir / "eval" / "results.json").is_file() and "eval" in reports:
-        from jpg import evaluate
-
-        results = json.loads((workdir / "eval" / "results.json").read_text())
+    wd = Workdir(args.workdir if args.workdir else Path("runs") / recipe.name)
+    reports = run(recipe, wd.root, stages, progress=not args.no_progress, force=args.force)
+    if wd.results.is_file() and "eval" in reports:
+        results = json.loads(wd.results.read_text())
         print("\nTable I (this run; 95% intervals) beside the paper's reported figures:\n")
         print(evaluate.table(results))
-        print(f"\nreport: {workdir / 'report.md'}")
+        print(f"\nreport: {wd.report}")
     elif "gsp" in reports and "test" in reports["gsp"]:
         t = reports["gsp"]["test"]
         print(

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from jpg import autoencoder as ae
+from jpg import view
 
 
 def test_space_to_depth_inverts_and_groups_patches():
@@ -26,13 +27,13 @@ def test_centre_on_mask_moves_the_target_to_the_middle():
     x = np.zeros((64, 64, 5), np.float32)
     x[10:14, 50:54, 4] = 1.0
     x[10:14, 50:54, 0] = 0.7
-    y = np.asarray(ae.centre_on_mask(jnp.asarray(x)))
+    y = np.asarray(view.centre_on_mask(jnp.asarray(x)))
     rows, cols = np.nonzero(y[..., 4])
     assert abs(rows.mean() - 31.5) <= 0.5 and abs(cols.mean() - 31.5) <= 0.5
     assert y[..., 0].max() == pytest.approx(0.7)
     empty = np.zeros((64, 64, 5), np.float32)
     empty[..., 0] = np.arange(64)[None]
-    np.testing.assert_array_equal(ae.centre_on_mask(jnp.asarray(empty)), empty)
+    np.testing.assert_array_equal(view.centre_on_mask(jnp.asarray(empty)), empty)
 
 
 def test_preprocess_channels():
@@ -115,7 +116,7 @@ def test_align_on_mask_centres_and_turns_the_long_axis_to_the_rows():
     v = ((cc - 45) - (rr - 20)) / np.sqrt(2)
     bar = (np.abs(u) <= 8) & (np.abs(v) <= 2)
     x[bar, 4] = 1.0
-    y = np.asarray(ae.align_on_mask(jnp.asarray(x)))[..., 4] > 0.5
+    y = np.asarray(view.align_on_mask(jnp.asarray(x)))[..., 4] > 0.5
     rows, cols = np.nonzero(y)
     assert abs(rows.mean() - 31.5) < 1.0 and abs(cols.mean() - 31.5) < 1.0
     assert np.ptp(cols) > 3 * np.ptp(rows)  # long along a row, narrow across rows
@@ -135,7 +136,7 @@ def test_bilinear_matches_map_coordinates():
     x = jnp.asarray(rng.random((12, 10, 3)), jnp.float32)
     rows = jnp.asarray(rng.uniform(-2, 13, (7, 9)), jnp.float32)
     cols = jnp.asarray(rng.uniform(-2, 11, (7, 9)), jnp.float32)
-    got = ae.bilinear(x, rows, cols)
+    got = view.bilinear(x, rows, cols)
     for k in range(3):
         ref = ndi.map_coordinates(x[..., k], jnp.stack([rows, cols]), order=1, mode="constant", cval=0.0)
         np.testing.assert_allclose(got[..., k], ref, atol=1e-5)
@@ -147,7 +148,8 @@ def test_aligned_frame_maps_back_to_the_world(env, yaw):
     the tray; the view's column axis is the target's long axis."""
     import jax.numpy as jnp
 
-    from jpg.autoencoder import align_on_mask, aligned_to_world, mask_frame, preprocess
+    from jpg.autoencoder import preprocess
+    from jpg.view import align_on_mask, aligned_to_world, mask_frame
 
     d = np.array([0.05, -0.03])
     scene = [

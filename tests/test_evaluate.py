@@ -64,20 +64,20 @@ def test_heuristic_pushes_the_tallest_neighbour(env):
 def test_eval_seeds_overlapping_training_are_refused(tmp_path):
     from dataclasses import replace
 
-    from jpg.train import load_recipe
+    from jpg.recipe import check_seeds, load_recipe
 
     r = load_recipe("train/smoke.toml")
     (tmp_path / "sac" / "ours").mkdir(parents=True)
     (tmp_path / "sac" / "ours" / "summary.json").write_text(
-        json.dumps({"first_seed": 2_000_000, "next_seed": 3_000_001})
+        json.dumps({"first_seed": 2_600_000, "next_seed": 3_000_001})  # clear of sac_no_gsp
     )
     with pytest.raises(ValueError, match="overlap the sac"):
-        evaluate.check_seeds_disjoint(tmp_path, r)
-    evaluate.check_seeds_disjoint(tmp_path, replace(r, eval=replace(r.eval, first_seed=3_000_001)))
+        check_seeds(r, tmp_path)
+    check_seeds(replace(r, eval=replace(r.eval, first_seed=3_000_001)), tmp_path)
 
 
 def test_smoke_results_table(smoke_workdir):
-    from jpg.train import load_recipe
+    from jpg.recipe import load_recipe
 
     recipe = load_recipe("train/smoke.toml")
     res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
@@ -109,7 +109,7 @@ def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path
     """Half the cached episodes and a line cut mid-write: the rest run again and equal the originals."""
     import shutil
 
-    from jpg.train import load_recipe
+    from jpg.recipe import load_recipe
 
     recipe = load_recipe("train/smoke.toml")
     work = tmp_path / "w"

@@ -35,7 +35,7 @@ def test_resume_equals_uninterrupted(tmp_path, predictor):
     cfg = _cfg()
     full = _run(cfg, predictor, tmp_path / "full")
     part = _run(cfg, predictor, tmp_path / "part", stop_after_chunks=2)
-    assert int(part.carry["env_steps"]) < cfg.total_steps  # it really stopped early
+    assert int(part.carry.env_steps) < cfg.total_steps  # it really stopped early
     resumed = _run(cfg, predictor, tmp_path / "part")
     assert resumed.episodes == full.episodes
     for a, b in zip(
@@ -57,8 +57,8 @@ def test_episode_logic_with_unreachable_threshold(tmp_path, predictor):
         if not e["out_of_workspace"]:
             assert e["pushes"] == 3 and e["grasped"]
     assert [e["seed"] for e in eps] == list(range(cfg.first_seed, cfg.first_seed + len(eps)))
-    buf = res.carry["buf"]
-    assert int(buf.size) == int(res.carry["env_steps"]) >= 9
+    buf = res.carry.buf
+    assert int(buf.size) == int(res.carry.env_steps) >= 9
     # rewards follow Eq. 2 with the stored P: -1 unless P(s') > 0.5, then 1 + dP
     d = {k: np.asarray(v)[: int(buf.size)] for k, v in buf.data.items()}
     p, p_next = d["obs"][:, -1], d["next_obs"][:, -1]
@@ -71,24 +71,24 @@ def test_threshold_zero_skips_every_scene(tmp_path, predictor):
     """tau = 0: every scene already has P >= tau, so nothing is pushed; the loop stops at chunk end."""
     cfg = _cfg(tau_threshold=0.0, total_steps=1)
     env = PushGraspEnv()
-    agent = rollout.SAC(cfg.agent, 129, 3)
+    policy = rollout.make_policy(cfg, 128)
     host = rollout.PushHost(env, cfg.first_seed, cfg.max_pushes)
     enc, prob = predictor.pure_functions()
-    chunk = rollout.make_chunk(cfg, agent, host, enc, prob, np.zeros(128), np.ones(128))
+    chunk = rollout.make_chunk(cfg, policy, host, enc, prob)
     import jax
 
-    carry = rollout.init_carry(cfg, agent, 128, jax.random.PRNGKey(0))
+    carry = rollout.init_carry(cfg, policy.agent, 128, jax.random.PRNGKey(0))
     carry = chunk(carry, predictor.ae_params, predictor.gsp_params)
     env.close()
-    assert int(carry["env_steps"]) == 0
+    assert int(carry.env_steps) == 0
     assert host.skipped == cfg.chunk_ticks - 1  # the first tick is the start
-    assert int(carry["buf"].size) == 0
+    assert int(carry.buf.size) == 0
 
 
 def test_latent_reward_adds_grasp_bonus(tmp_path, predictor):
     cfg = _cfg(reward="latent", grasp_reward=7.0, total_steps=9)
     res = _run(cfg, predictor, tmp_path / "l")
-    d = {k: np.asarray(v)[: int(res.carry["buf"].size)] for k, v in res.carry["buf"].data.items()}
+    d = {k: np.asarray(v)[: int(res.carry.buf.size)] for k, v in res.carry.buf.data.items()}
     assert d["obs"].shape[1] == 128  # no P for the baseline
     base = np.isin(d["reward"], [-1.0, 1.0])
     bonus = np.isin(d["reward"], [6.0, 8.0])

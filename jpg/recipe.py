@@ -1,0 +1,150 @@
+"""Recipes (``train/*.toml``): one section per stage, loaded into a frozen :class:`Recipe`,
+and every check that spans sections, made before any work starts.
+
+Sections: ``[collect]`` (:class:`jpg.data.CollectConfig`), ``[ae]``
+(:class:`jpg.autoencoder.AEConfig`), ``[gsp]`` (:class:`jpg.gsp.GSPConfig`), ``[sac]`` and
+``[sac_no_gsp]`` (:class:`jpg.rollout.SACStageConfig`: our GSP-rewarded policy and the
+baseline without the GSP; :data:`POLICIES` maps each policy to its section) and
+``[eval]`` (:class:`EvalConfig`, kept here because its checks span the others).
+
+:func:`check` is the one place for cross-section rules: the scene exists, the camera
+image suits the autoencoder's patch layers, the splits leave a training split, the
+rewards match their sections, no stage pushes more often than the scene allows, and the
+scene seeds of collection, every SAC run and the evaluation are disjoint. With a
+workdir, it reads the seeds each finished SAC run really used.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from jpg.autoencoder import AEConfig
+from jpg.config import ConfigError, bounds, choices, load_toml
+from jpg.data import CollectConfig
+from jpg.gsp import GSPConfig
+from jpg.rollout import SACStageConfig
+from jpg.sim.config import load_scene, resolve_scene
+from jpg.workdir import Workdir
+
+RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
+POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push policies and their recipe sections
+METHODS = ("ours", "heuristic", "sac_no_gsp", "direct")  # Table I's columns
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """The ``[eval]`` section of a recipe (:mod:`jpg.evaluate`)."""
+
+    num_scenes: int = field(default=100, metadata=bounds(1, 100_000))
+    first_seed: int = field(default=3_000_000, metadata=bounds(0, 2**62))  # seeds first_seed + i
+    tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
+    max_pushes: int = field(default=5, metadata=bounds(0, 50))  # at most the scene's max_pushes (checked)
+    methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*METHODS))
+    sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
+    sweep_scenes: int = field(default=50, metadata=bounds(0, 100_000))  # the first scenes of the list
+    heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
+    workers: int = field(default=0, metadata=bounds(0, 256))  # 0: one per CPU
+
+    def seeds(self) -> list[int]:
+        return [self.first_seed + i for i in range(self.num_scenes)]
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A training recipe (``train/*.toml``): one section per stage."""
+
+    name: str = "default"
+    collect: CollectConfig = field(default_factory=CollectConfig)
+    ae: AEConfig = field(default_factory=AEConfig)
+    gsp: GSPConfig = field(default_factory=GSPConfig)
+    sac: SACStageConfig = field(default_factory=SACStageConfig)
+    sac_no_gsp: SACStageConfig = field(
+        default_factory=lambda: SACStageConfig(reward="latent", first_seed=2_500_000, tau_threshold=1.01)
+    )
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+    def policy(self, name: str) -> SACStageConfig:
+        """The SAC section that trains policy ``name`` (a key of :data:`POLICIES`)."""
+        return getattr(self, POLICIES[name])
+
+
+def load_recipe(path: str | Path) -> Recipe:
+    """Load a recipe (a path, or one relative to the project's root) and :func:`check` it."""
+    path = Path(path)
+    if not path.is_file() and (RECIPES_DIR.parent / path).is_file():
+        path = RECIPES_DIR.parent / path
+    recipe = load_toml(Recipe, path)
+    check(recipe, source=str(path))
+    return recipe
+
+
+def check(recipe: Recipe, workdir: str | Path | None = None, source: str | None = None) -> None:
+    """Every cross-section rule; a :class:`~jpg.config.ConfigError` names the first broken one."""
+    where = f"{source}: " if source else ""
+    scene_path = resolve_scene(recipe.collect.scene)
+    if not Path(scene_path).is_file():
+        raise ConfigError(f"{where}'collect.scene' names {recipe.collect.scene}, which does not exist")
+    scene = load_scene(scene_path)
+    cam = scene.camera
+    n = len(recipe.ae.channels)
+    if cam.width % (1 << n) or cam.height % (1 << n):
+        raise ConfigError(
+            f"{where}'ae.channels' has {n} patch layers, so the camera image ({cam.width} x {cam.height}) "
+            f"must be divisible by {1 << n}"
+        )
+    c = recipe.collect
+    if c.val_percent + c.test_percent >= 100:
+        raise ConfigError(f"{where}'collect.val_percent' + 'collect.test_percent' must leave a training split")
+    if recipe.sac.reward != "gsp":
+        raise ConfigError(f"{where}'sac.reward' must be 'gsp' (ours); the baseline is [sac_no_gsp]")
+    if recipe.sac_no_gsp.reward != "latent":
+        raise ConfigError(f"{where}'sac_no_gsp.reward' must be 'latent' (the SAC baseline without the GSP)")
+    for key, value in (
+        ("collect.max_pushes", c.max_pushes),
+        ("sac.max_pushes", recipe.sac.max_pushes),
+        ("sac_no_gsp.max_pushes", recipe.sac_no_gsp.max_pushes),
+        ("eval.max_pushes", recipe.eval.max_pushes),
+    ):
+        if value > scene.max_pushes:
+            raise ConfigError(
+                f"{where}'{key}' is {value}, but the scene ({recipe.collect.scene}) refuses a push after "
+                f"max_pushes = {scene.max_pushes}; expected at most {scene.max_pushes}"
+            )
+    check_seeds(recipe, workdir, source)
+
+
+def seed_ranges(recipe: Recipe, workdir: str | Path | None = None) -> dict[str, tuple[int, int]]:
+    """``{what: [first, end)}`` of the scene seeds each stage uses.
+
+    A SAC run uses as many scenes as it needs; before it has run only its first seed is
+    known, after (a workdir given, its summary written) the range it really used.
+    """
+    c, ev = recipe.collect, recipe.eval
+    ranges = {
+        "collect": (c.first_seed, c.first_seed + c.num_attempts),
+        "eval": (ev.first_seed, ev.first_seed + ev.num_scenes),
+    }
+    for name in POLICIES:
+        s = recipe.policy(name).first_seed
+        ranges[f"sac ({name})"] = (s, s + 1)
+        if workdir is not None:
+            summary = Workdir(workdir).sac(name).summary
+            if summary.is_file():
+                got = json.loads(summary.read_text())
+                ranges[f"sac ({name})"] = (int(got["first_seed"]), int(got["next_seed"]))
+    return ranges
+
+
+def check_seeds(recipe: Recipe, workdir: str | Path | None = None, source: str | None = None) -> None:
+    """Refuse a recipe whose stages' scene seeds overlap (:func:`seed_ranges`), naming both."""
+    where = f"{source}: " if source else ""
+    items = sorted(seed_ranges(recipe, workdir).items(), key=lambda kv: kv[1][0])
+    for i, (a, (lo_a, hi_a)) in enumerate(items):
+        for b, (lo_b, hi_b) in items[i + 1 :]:
+            if lo_b < hi_a and lo_a < hi_b:
+                raise ConfigError(
+                    f"{where}the scene seeds of '{b}' [{lo_b}, {hi_b}) overlap the {a} stage's seeds "
+                    f"[{lo_a}, {hi_a}); move one of their first_seed"
+                )

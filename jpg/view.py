@@ -1,0 +1,108 @@
+"""The geometry of the overhead view: where the target is in the image and the frame turned
+to it (used by the autoencoder's aligned input and by the push policy's action frame).
+
+Images are (H, W, C) with rows running along world -y and columns along world +x (the
+env's camera looks straight down); channel 4 of the autoencoder's input is the target
+mask. Everything here is pure JAX and traceable.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def centre_on_mask(x: jax.Array) -> jax.Array:
+    """Shift one image (H, W, C) so that its mask's (channel 4) centroid is at the centre.
+
+    What the shift uncovers is zero (black, floor height, no mask). An empty mask
+    leaves the image as it is.
+    """
+    h, w, _ = x.shape
+    m = x[..., 4]
+    total = m.sum()
+    rows = jnp.arange(h, dtype=jnp.float32)
+    cols = jnp.arange(w, dtype=jnp.float32)
+    cy = jnp.where(total > 0, (m.sum(1) * rows).sum() / jnp.maximum(total, 1), (h - 1) / 2)
+    cx = jnp.where(total > 0, (m.sum(0) * cols).sum() / jnp.maximum(total, 1), (w - 1) / 2)
+    dy = jnp.round(cy - (h - 1) / 2).astype(jnp.int32)
+    dx = jnp.round(cx - (w - 1) / 2).astype(jnp.int32)
+    padded = jnp.pad(x, ((h // 2, h // 2), (w // 2, w // 2), (0, 0)))
+    return jax.lax.dynamic_slice(padded, (h // 2 + dy, w // 2 + dx, 0), (h, w, x.shape[-1]))
+
+
+def mask_frame(m: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(row, col) centroid of a mask (H, W) and the angle of its long axis from the image
+    columns, radians in (-pi/2, pi/2] (row-down convention); an empty mask gives the
+    image centre and 0. The frame :func:`align_on_mask` turns the view into."""
+    h, w = m.shape
+    m = m.astype(jnp.float32)
+    total = jnp.maximum(m.sum(), 1e-6)
+    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    has = m.sum() > 0
+    cy = jnp.where(has, (m * rr).sum() / total, (h - 1) / 2)
+    cx = jnp.where(has, (m * cc).sum() / total, (w - 1) / 2)
+    vyy = (m * (rr - cy) ** 2).sum() / total
+    vxx = (m * (cc - cx) ** 2).sum() / total
+    vxy = (m * (rr - cy) * (cc - cx)).sum() / total
+    theta = jnp.where(has, 0.5 * jnp.arctan2(2 * vxy, vxx - vyy), 0.0)
+    return cy, cx, theta
+
+
+def aligned_to_world(a: jax.Array, theta: jax.Array) -> jax.Array:
+    """A push point (..., 3) given in the aligned view's frame (x along its columns, y up
+    its rows, z up) to the world's, for the view turned by ``theta`` (:func:`mask_frame`).
+
+    The image's columns run along world +x and its rows down world y, so the aligned
+    view's column axis is world (cos, -sin) and its up axis world (sin, cos). The turned
+    square is clipped back into [-1, 1].
+    """
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    x = a[..., 0] * c + a[..., 1] * s
+    y = -a[..., 0] * s + a[..., 1] * c
+    return jnp.clip(jnp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
+
+
+def align_on_mask(x: jax.Array, zoom: float = 1.0) -> jax.Array:
+    """Resample one image (H, W, C) so that the mask's centroid is at the centre and its
+    principal (long) axis runs along the image rows; bilinear, zeros outside.
+
+    The grasp closes across the target's narrow side, so after alignment the places
+    where the fingers come down lie at fixed pixels above and below the centre. An
+    empty mask leaves the image centred as it is, unturned. ``zoom`` > 1 magnifies the
+    neighbourhood of the target (the grasp cares about the nearest few centimetres).
+    """
+    h, w, c = x.shape
+    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    cy, cx, theta = mask_frame(x[..., 4])
+    cos, sin = jnp.cos(theta), jnp.sin(theta)
+    # output (r, c) around the centre -> input: turn by theta so the output rows follow the long axis
+    dr, dc = (rr - (h - 1) / 2) / zoom, (cc - (w - 1) / 2) / zoom
+    src_c = cx + dc * cos - dr * sin
+    src_r = cy + dc * sin + dr * cos
+    return bilinear(x, src_r, src_c)
+
+
+def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
+    """Sample the image x (H, W, C) at fractional (rows, cols) (any shape S) -> (*S, C).
+
+    Bilinear, zero outside the image. All channels share the four corner gathers, which
+    makes it several times faster on XLA:CPU than ``map_coordinates`` per channel.
+    """
+    h, w, c = x.shape
+    flat = x.reshape(h * w, c)
+    r0, c0 = jnp.floor(rows), jnp.floor(cols)
+    fr, fc = (rows - r0)[..., None], (cols - c0)[..., None]
+    r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
+
+    def corner(r, cc):
+        inside = (r >= 0) & (r < h) & (cc >= 0) & (cc < w)
+        v = flat[jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1)]
+        return jnp.where(inside[..., None], v, 0.0)
+
+    return (
+        corner(r0, c0) * (1 - fr) * (1 - fc)
+        + corner(r0, c0 + 1) * (1 - fr) * fc
+        + corner(r0 + 1, c0) * fr * (1 - fc)
+        + corner(r0 + 1, c0 + 1) * fr * fc
+    )

@@ -1,0 +1,120 @@
+"""The layout of a run's folder (``python -m jpg.train --workdir DIR``): every path, here.
+
+::
+
+    recipe.json               the recipe the run was started with (checked on every rerun)
+    stages/<stage>.json       what each finished stage reported; its presence marks it done
+    data/                     shards + manifest.json (collect; the layout is jpg.data's)
+    ckpt/ae_train/            autoencoder training state, every epoch (for resuming)
+    ckpt/ae/                  the trained autoencoder's parameters
+    ckpt/gsp/                 the trained GSP's parameters; with ckpt/ae: jpg.load_gsp(DIR)
+    gsp/latents.npz           the latents and labels of every split (for notebooks)
+    gsp/metrics.json          test-split accuracy, F1, AUC, ECE and the training history
+    ckpt/sac/<policy>/        SAC state, buffer and RNG every few chunks (for resuming)
+    ckpt/policy/<policy>/     the trained push policy: actor parameters, its config and the
+                              latent's standardisation (jpg.policy.load)
+    sac/<policy>/episodes.jsonl, summary.json   the training episodes and their summary
+    eval/episodes.jsonl       every evaluation episode (the cache that makes eval resumable)
+    eval/results.json         Table I per method with 95% intervals, the seeds, the sweep
+    report.md                 Table I beside the paper's figures
+    figures/                  gsp_accuracy.png (Fig. 3), ae_loss.png, sac_reward.png (Fig. 4),
+                              filmstrip.png (Fig. 5), grasp_success_training.png (Fig. 6),
+                              threshold_sweep.png
+
+``<policy>`` is ``ours`` or ``sac_no_gsp`` (:data:`jpg.recipe.POLICIES`). Checkpoint
+folders hold ``<step>/state.pkl`` + ``metadata.json`` (:mod:`jpg.ckpt`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class SACRun:
+    """The files of one SAC training run: its log folder and its checkpoint folders."""
+
+    root: Path
+    ckpt: Path
+    policy: Path
+
+    @classmethod
+    def under(cls, root: str | Path) -> SACRun:
+        """A self-contained run folder: ``root/{episodes.jsonl, summary.json, ckpt/, policy/}``."""
+        root = Path(root)
+        return cls(root, root / "ckpt", root / "policy")
+
+    @property
+    def episodes(self) -> Path:
+        return self.root / "episodes.jsonl"
+
+    @property
+    def summary(self) -> Path:
+        return self.root / "summary.json"
+
+
+@dataclass(frozen=True)
+class Workdir:
+    """Every path of a run under ``root`` (the module docstring is the layout)."""
+
+    root: Path
+
+    def __init__(self, root: str | Path):
+        object.__setattr__(self, "root", Path(root))
+
+    # ---------------------------------------------------------------- the run
+    @property
+    def recipe(self) -> Path:
+        return self.root / "recipe.json"
+
+    def stage_done(self, stage: str) -> Path:
+        return self.root / "stages" / f"{stage}.json"
+
+    # ---------------------------------------------------------------- stages
+    @property
+    def data(self) -> Path:
+        return self.root / "data"
+
+    @property
+    def ckpt(self) -> Path:
+        return self.root / "ckpt"
+
+    @property
+    def ae_train(self) -> Path:
+        return self.ckpt / "ae_train"
+
+    @property
+    def ae(self) -> Path:
+        return self.ckpt / "ae"
+
+    @property
+    def gsp(self) -> Path:
+        return self.ckpt / "gsp"
+
+    @property
+    def latents(self) -> Path:
+        return self.root / "gsp" / "latents.npz"
+
+    @property
+    def gsp_metrics(self) -> Path:
+        return self.root / "gsp" / "metrics.json"
+
+    def sac(self, policy: str) -> SACRun:
+        return SACRun(self.root / "sac" / policy, self.ckpt / "sac" / policy, self.ckpt / "policy" / policy)
+
+    @property
+    def eval_episodes(self) -> Path:
+        return self.root / "eval" / "episodes.jsonl"
+
+    @property
+    def results(self) -> Path:
+        return self.root / "eval" / "results.json"
+
+    @property
+    def report(self) -> Path:
+        return self.root / "report.md"
+
+    def figure(self, name: str) -> Path:
+        """``figures/<name>.png``."""
+        return self.root / "figures" / f"{name}.png"
