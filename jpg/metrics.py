@@ -27,24 +27,25 @@ def f1(labels, probs, threshold: float = 0.5) -> jax.Array:
     return jnp.where(denom > 0, 2 * tp / jnp.maximum(denom, 1), 0.0)
 
 
-def _average_ranks(x: jax.Array) -> jax.Array:
-    """1-based ranks of ``x`` with ties sharing their average rank."""
-    s = jnp.sort(x)
-    lo = jnp.searchsorted(s, x, side="left")
-    hi = jnp.searchsorted(s, x, side="right")
-    return (lo + hi + 1) / 2.0
-
-
 def auc_roc(labels, probs) -> jax.Array:
     """Area under the ROC curve: the chance that a random success outranks a random
-    failure (ties count half), by the Mann-Whitney U statistic. NaN with one class only."""
+    failure (ties count half), by the Mann-Whitney U statistic. NaN with one class only.
+
+    Computed as the mean, over the successes, of the fraction of failures each one
+    outranks. Every count is an index below N, exact in float32, and every averaged term
+    lies in [0, 1], so nothing overflows (int32 ``n_pos * (n_pos + 1)`` did past ~46k
+    successes) and there is no cancellation between large rank sums."""
     y = jnp.asarray(labels).astype(bool)
     p = jnp.asarray(probs, jnp.float32)
-    ranks = _average_ranks(p)
     n_pos = jnp.sum(y)
     n_neg = y.shape[0] - n_pos
-    u = jnp.sum(jnp.where(y, ranks, 0.0)) - n_pos * (n_pos + 1) / 2.0
-    return jnp.where((n_pos > 0) & (n_neg > 0), u / jnp.maximum(n_pos * n_neg, 1), jnp.nan)
+    neg_sorted = jnp.sort(jnp.where(y, jnp.inf, p))  # the failures' scores, then +inf padding
+    below = jnp.searchsorted(neg_sorted, p, side="left")  # failures scored strictly lower
+    upto = jnp.minimum(jnp.searchsorted(neg_sorted, p, side="right"), n_neg)  # ... or equal
+    wins = (below + upto) / 2.0  # strictly lower, plus half the ties
+    frac = wins / jnp.maximum(n_neg, 1).astype(wins.dtype)
+    auc = jnp.sum(jnp.where(y, frac, 0.0)) / jnp.maximum(n_pos, 1).astype(wins.dtype)
+    return jnp.where((n_pos > 0) & (n_neg > 0), auc, jnp.nan)
 
 
 def reliability(labels, probs, bins: int = 10) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -1,10 +1,16 @@
 import hashlib
+import io
 import json
 import os
 import pickle
+import pickletools
+import re
+import struct
 import subprocess
 import sys
 import textwrap
+import time
+import tracemalloc
 
 import jax
 import jax.numpy as jnp
@@ -162,4 +168,331 @@ def test_bad_arguments(tmp_path):
         ckpt.save(tmp_path, -1, make_tree())
     with pytest.raises(TypeError, match="not numeric data"):
         ckpt.save(tmp_path, 1, {"f": object()})
+    assert ckpt.latest_step(tmp_path) is None
+
+
+# ------------------------------------------------------------ hostile payloads, by hand
+def _u(s: str) -> bytes:
+    """BINUNICODE: a str by its 4-byte length."""
+    b = s.encode()
+    return b"X" + struct.pack("<I", len(b)) + b
+
+
+def _forged_array(module: bytes, dtype: str, flags: int, elsize: int = -1) -> bytes:
+    """What ``np.ndarray.__reduce__`` writes, with the dtype's state (BUILD -> dtype.__setstate__)
+    chosen by the file: an object dtype without its list-pickle flag, or a void dtype whose
+    flags claim objects, then filled from raw bytes, which become object pointers."""
+    return (
+        b"\x80\x02c" + module + b"\n_reconstruct\ncnumpy\nndarray\nK\x00\x85C\x01b\x87R"
+        b"(K\x01K\x01\x85cnumpy\ndtype\n" + _u(dtype) + b"\x89\x88\x87R"
+        b"(K\x03" + _u("|") + b"NNN" + struct.pack("<BiBiBI", 74, elsize, 74, -1, 74, flags) + b"tb"
+        b"\x89C\x08AAAAAAAAtb."
+    )
+
+
+def _arr(name, shape, raw):
+    """A payload in the new encoding: {"w": <array tuple>} (plain data, so pickle.dumps is exact)."""
+    return pickle.dumps({"w": (ckpt._ARRAY, name, shape, raw)}, protocol=4)
+
+
+def _dag(levels: int) -> bytes:
+    """Lists x_i = [x_{i-1}, x_{i-1}] through the memo: 2**levels paths to walk."""
+    out = b"\x80\x04]\x94"
+    for i in range(1, levels):
+        out += b"]\x94(h" + bytes([i - 1]) + b"h" + bytes([i - 1]) + b"e"
+    return out + b"."
+
+
+_EXT_SETUP = "import copyreg; copyreg.add_extension('os', 'system', 240)"  # as a library might
+
+# name -> (payload given the marker path, regex the CheckpointError must match, setup code for the child)
+HOSTILE = {
+    "GLOBAL os.system": (lambda m: b"cos\nsystem\n(" + _u(f"touch {m}") + b"tR.", "refusing to load os.system", ""),
+    "GLOBAL posix.system": (lambda m: b"cposix\nsystem\n(" + _u(f"touch {m}") + b"tR.", "refusing to load posix", ""),
+    "STACK_GLOBAL posix.system": (
+        lambda m: b"\x80\x04" + _u("posix") + _u("system") + b"\x93" + _u(f"touch {m}") + b"\x85R.",
+        "refusing to load STACK_GLOBAL",
+        "",
+    ),
+    "GLOBAL builtins.eval": (
+        lambda m: b"cbuiltins\neval\n(" + _u(f"__import__('os').system('touch {m}')") + b"tR.",
+        "refusing to load builtins.eval",
+        "",
+    ),
+    "STACK_GLOBAL builtins.open": (
+        lambda m: b"\x80\x04" + _u("builtins") + _u("open") + b"\x93" + _u(str(m)) + _u("w") + b"\x86R.",
+        "refusing to load STACK_GLOBAL",
+        "",
+    ),
+    "GLOBAL subprocess.Popen": (
+        lambda m: b"csubprocess\nPopen\n((" + _u("touch") + _u(str(m)) + b"ltR.",
+        "refusing to load subprocess.Popen",
+        "",
+    ),
+    "INST os.system": (lambda m: b"(" + _u(f"touch {m}") + b"ios\nsystem\n.", "refusing to load INST", ""),
+    "OBJ os.system": (lambda m: b"(cos\nsystem\n" + _u(f"touch {m}") + b"o.", "refusing to load os.system", ""),
+    "REDUCE inside good data": (
+        lambda m: b"\x80\x04}(" + _u("ok") + b"K\x01" + _u("evil") + b"cos\nsystem\n(" + _u(f"touch {m}") + b"tRu.",
+        "refusing to load os.system",
+        "",
+    ),
+    "numpy arange, protocol 4": (lambda m: pickle.dumps(np.arange(3), protocol=4), "refusing to load", ""),
+    "numpy arange in a dict, protocol 2": (
+        lambda m: pickle.dumps({"w": np.arange(3)}, protocol=2),
+        "refusing to load BINPUT",  # the first opcode that is not data; GLOBAL numpy... follows
+        "",
+    ),
+    "numpy scalar": (lambda m: pickle.dumps(np.float32(1.0), protocol=4), "refusing to load", ""),
+    "numpy dtype": (lambda m: pickle.dumps(np.dtype("f4"), protocol=4), "refusing to load", ""),
+    "numpy.core scalar by hand": (
+        lambda m: b"cnumpy.core.multiarray\nscalar\ncnumpy\ndtype\n" + _u("f8") + b"\x85RC\x08AAAAAAAA\x86R.",
+        "refusing to load numpy.core.multiarray.scalar",
+        "",
+    ),
+    "forged object pointer (numpy.core)": (
+        lambda m: _forged_array(b"numpy.core.multiarray", "O8", flags=0),
+        "refusing to load numpy.core.multiarray._reconstruct",
+        "",
+    ),
+    "forged object pointer (numpy._core)": (
+        lambda m: _forged_array(b"numpy._core.multiarray", "O8", flags=0),
+        "refusing to load numpy._core.multiarray._reconstruct",
+        "",
+    ),
+    "void dtype claiming objects": (
+        lambda m: _forged_array(b"numpy._core.multiarray", "V8", flags=61, elsize=8),
+        "refusing to load numpy._core.multiarray._reconstruct",
+        "",
+    ),
+    **{
+        f"dtype {name!r}": (lambda m, name=name: _arr(name, [1], b"AAAAAAAA"), "has dtype", "")
+        for name in [
+            "object",
+            "O",
+            "O8",
+            "V8",
+            "|V8",
+            "[('a', '<i4'), ('b', 'O')]",
+            [["a", "<i4"]],
+            "<U4",
+            "|S4",
+            "datetime64",
+            "datetime64[ns]",
+            "m8",
+            "float128",
+            "bfloat16",
+            "<f4",
+            "FLOAT32",
+        ]
+    },
+    "PERSID": (lambda m: b"Pos.system\n.", "refusing to load PERSID", ""),
+    "BINPERSID": (lambda m: b"\x80\x04" + _u(f"touch {m}") + b"Q.", "refusing to load BINPERSID", ""),
+    "EXT1, registered to os.system": (
+        lambda m: b"\x80\x02\x82\xf0(" + _u(f"touch {m}") + b"tR.",
+        "refusing to load EXT1",
+        _EXT_SETUP,
+    ),
+    "EXT2, registered to os.system": (
+        lambda m: b"\x80\x02\x83\xf0\x00(" + _u(f"touch {m}") + b"tR.",
+        "refusing to load EXT2",
+        _EXT_SETUP,
+    ),
+    "EXT4, unregistered": (lambda m: b"\x80\x02\x84\x01\x02\x03\x04.", "refusing to load EXT4", ""),
+    "100,000 nested lists": (lambda m: b"\x80\x04" + b"]" * 100_000 + b"a" * 99_999 + b".", "nests", ""),
+    "100,000 nested dicts": (lambda m: b"\x80\x04}" + (_u("k") + b"}") * 100_000 + b"s" * 100_000 + b".", "nests", ""),
+    "100,000 nested tuples": (lambda m: b"\x80\x04K\x00" + b"\x85" * 100_000 + b".", "not an encoded array", ""),
+    "a list inside itself": (lambda m: b"\x80\x04]\x94h\x00a.", "already seen", ""),
+    "2**60 paths through shared lists": (lambda m: _dag(60), "already seen", ""),
+    "BINBYTES8 of 2**40": (lambda m: b"\x80\x04\x8e" + struct.pack("<Q", 2**40) + b"abc.", "well-formed", ""),
+    "BINUNICODE8 of 2**40": (lambda m: b"\x80\x04\x8d" + struct.pack("<Q", 2**40) + b"abc.", "well-formed", ""),
+    "BINBYTES of 2**32-1": (lambda m: b"\x80\x04B" + struct.pack("<I", 2**32 - 1) + b"abc.", "well-formed", ""),
+    "BINUNICODE of 2**32-1": (lambda m: b"\x80\x04X" + struct.pack("<I", 2**32 - 1) + b"abc.", "well-formed", ""),
+    "LONG4 of 2**31-1": (lambda m: b"\x80\x04\x8b" + struct.pack("<i", 2**31 - 1) + b"abc.", "well-formed", ""),
+    "FRAME of 2**40": (lambda m: b"\x80\x04\x95" + struct.pack("<Q", 2**40) + b"N.", "frame of", ""),
+    "array bytes short": (lambda m: _arr("float32", [2, 3], b"\0" * 23), r"leaf /w holds 23 bytes.*needs 24", ""),
+    "array bytes long": (lambda m: _arr("float32", [2, 3], b"\0" * 25), r"leaf /w holds 25 bytes.*needs 24", ""),
+    "0-d array bytes long": (lambda m: _arr("float32", [], b"\0" * 8), r"leaf /w holds 8 bytes.*needs 4", ""),
+    "empty array with bytes": (lambda m: _arr("int64", [0, 4], b"\0" * 8), r"leaf /w holds 8 bytes.*needs 0", ""),
+    "negative shape": (lambda m: _arr("uint8", [-1], b""), "leaf /w has shape", ""),
+    "bool in shape": (lambda m: _arr("uint8", [True], b"\0"), "leaf /w has shape", ""),
+    "huge shape with a zero": (lambda m: _arr("uint8", [0, 2**70], b""), "leaf /w has shape", ""),
+    "shape not a list": (lambda m: _arr("uint8", "12", b"\0"), "leaf /w has shape", ""),
+    "data not bytes": (lambda m: _arr("uint8", [1], "A"), "not bytes", ""),
+    "bool array byte 2": (lambda m: _arr("bool", [2], b"\x01\x02"), "bytes other than 0 and 1", ""),
+    "tuple with another tag": (
+        lambda m: pickle.dumps({"w": ("numpy", "uint8", [1], b"\0")}, protocol=4),
+        "not an encoded array",
+        "",
+    ),
+    "int key": (lambda m: pickle.dumps({1: 2}, protocol=4), "a key is int", ""),
+    "bytes leaf": (lambda m: pickle.dumps({"w": b"abc"}, protocol=4), "leaf /w is bytes", ""),
+    "set leaf": (lambda m: pickle.dumps({"w": {1, 2}}, protocol=4), "refusing to load EMPTY_SET", ""),
+    "bytes after STOP": (lambda m: pickle.dumps({"w": 1}, protocol=4) + b"junk", "after its end", ""),
+    "not a pickle": (lambda m: b"\xff\xfe garbage", "well-formed", ""),
+}
+
+_CHILD = textwrap.dedent(
+    """
+    import sys, time
+    exec(sys.argv[2])
+    from jpg import ckpt
+    t = time.perf_counter()
+    try:
+        out = ckpt.restore(sys.argv[1])
+    except ckpt.CheckpointError as e:
+        print("REFUSED", round(time.perf_counter() - t, 3), e)
+    except BaseException as e:
+        print("OTHER", type(e).__name__, str(e)[:500])
+        sys.exit(3)
+    else:
+        print("LOADED", repr(out)[:500])  # touches whatever it holds: a forged pointer segfaults here
+        sys.exit(4)
+    """
+)
+
+
+@pytest.mark.parametrize("case", list(HOSTILE))
+def test_hostile_payload_is_refused_in_a_child_process(tmp_path, case):
+    make, pattern, setup = HOSTILE[case]
+    marker = tmp_path / "pwned"
+    folder = ckpt.save(tmp_path / "ck", 1, {"w": np.zeros(2, np.float32)})
+    _plant(folder, make(marker))  # sha256 matches, format is the new one: the loader itself must refuse
+    assert ckpt.metadata(tmp_path / "ck")["format"] == ckpt.FORMAT
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD, str(tmp_path / "ck"), setup], capture_output=True, text=True, timeout=120
+    )
+    out = proc.stdout + proc.stderr
+    assert proc.returncode == 0, f"child exited {proc.returncode} (-11: a segfault): {out}"
+    assert out.startswith("REFUSED"), out
+    seconds, message = out.split(maxsplit=2)[1:]
+    assert re.search(pattern, message), message
+    assert float(seconds) < 10, f"refusing took {seconds}s"
+    assert not marker.exists(), "the payload's code ran"
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        "GLOBAL os.system",
+        "STACK_GLOBAL posix.system",
+        "INST os.system",
+        "numpy arange, protocol 4",
+        "forged object pointer (numpy._core)",
+        "PERSID",
+        "BINPERSID",
+        "EXT1, registered to os.system",
+    ],
+)
+def test_unpickler_alone_refuses_every_global_persistent_id_and_extension(tmp_path, case):
+    """The second gate, without the opcode scan in front of it: find_class and persistent_load refuse."""
+    import copyreg
+
+    marker = tmp_path / "pwned"
+    payload = HOSTILE[case][0](marker)
+    copyreg.add_extension("os", "system", 240)  # registered: get_extension goes through find_class
+    try:
+        with pytest.raises(CheckpointError, match="refusing to load"):
+            ckpt._DataOnlyUnpickler(io.BytesIO(payload)).load()
+    finally:
+        copyreg.remove_extension("os", "system", 240)
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("case", [c for c in HOSTILE if "2**" in c and "paths" not in c])
+def test_huge_declared_length_allocates_nothing(case):
+    payload = HOSTILE[case][0]("unused")
+    tracemalloc.start()
+    try:
+        t = time.perf_counter()
+        with pytest.raises(CheckpointError):
+            ckpt._load(payload)
+        seconds = time.perf_counter() - t
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert seconds < 1 and peak < 1 << 20, (seconds, peak)
+
+
+def test_round_trip_is_bit_exact_and_keeps_dtypes(tmp_path):
+    nan = np.array([0x7FC01234, 0xFFFFFFFF, 0x80000000], np.uint32).view(np.float32)  # NaN payloads, -0.0
+    tree = {
+        "params": make_tree()["params"],
+        "meta": {"epoch": 3, "lr": 0.5, "done": True, "none": None, "name": "ae", "big": 2**70, "neg": -7},
+        "zero_d": {"f32": np.float32(1.5), "f64": np.float64(-2.25), "i64": np.asarray(7, np.int64), "b": np.bool_(1)},
+        "bool": np.array([[True, False], [False, True]]),
+        "uint8": np.arange(256, dtype=np.uint8).reshape(16, 16),
+        "int64": np.array([-(2**63), 2**63 - 1, 0], np.int64),
+        "uint64": np.array([2**64 - 1], np.uint64),
+        "f16": np.array([1e-4, 65504], np.float16),
+        "c64": np.array([1 + 2j], np.complex64),
+        "nan": nan,
+        "big_endian": np.arange(4, dtype=">i4"),
+        "fortran": np.asfortranarray(np.arange(6, dtype=np.float64).reshape(2, 3)),
+        "empty": np.zeros((0, 3), np.float32),
+        "tuple": (np.int8(-1), [np.uint16(9)]),
+        np.str_("np_key"): 1,
+    }
+    ckpt.save(tmp_path, 1, tree)
+    ops = {op.name for op, _, _ in pickletools.genops((tmp_path / "1" / "state.pkl").read_bytes())}
+    assert ops <= ckpt._DATA_OPCODES and not ops & {"GLOBAL", "STACK_GLOBAL", "REDUCE", "BUILD"}
+    back = ckpt.restore(tmp_path)
+    want = ckpt.to_plain(tree)
+
+    def check(w, g, path):
+        if isinstance(w, dict):
+            assert type(g) is dict and list(g) == list(w), path
+            for k in w:
+                check(w[k], g[k], f"{path}/{k}")
+        elif isinstance(w, list):
+            assert type(g) is list and len(g) == len(w), path
+            for i, (a, b) in enumerate(zip(w, g)):
+                check(a, b, f"{path}/{i}")
+        elif isinstance(w, np.ndarray):
+            assert type(g) is np.ndarray and g.flags.writeable, path
+            assert g.dtype == w.dtype.newbyteorder("=") and g.shape == w.shape, path
+            assert g.tobytes() == w.astype(g.dtype).tobytes(), path
+        else:
+            assert type(g) is type(w) and g == w, path
+
+    check(want, back, "")
+    assert back["zero_d"]["f64"].shape == () and back["zero_d"]["f64"].dtype == np.float64
+    assert back["tuple"]["1"]["0"].dtype == np.uint16  # flax: tuples as dicts and back["big_endian"].dtype == np.int32
+    np.testing.assert_array_equal(back["big_endian"], [0, 1, 2, 3])
+    assert back["nan"].view(np.uint32).tolist() == [0x7FC01234, 0xFFFFFFFF, 0x80000000]
+    assert type(next(k for k in back if k == "np_key")) is str
+
+
+def test_old_format_is_refused_with_what_to_do(tmp_path):
+    marker = tmp_path / "pwned"
+    folder = ckpt.save(tmp_path / "ck", 1, make_tree())
+    _plant(folder, pickle.dumps({"w": np.arange(3), "evil": _Evil(marker)}, protocol=4))
+    meta = json.loads((folder / "metadata.json").read_text())
+    meta["format"] = "jpg-ckpt-1"
+    (folder / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(
+        CheckpointError, match=r"old format 'jpg-ckpt-1'.*no longer loaded.*forge object pointers.*Retrain"
+    ):
+        ckpt.restore(tmp_path / "ck", template=make_tree())
+    assert not marker.exists()
+    meta["format"] = "jpg-ckpt-99"
+    (folder / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="unknown format 'jpg-ckpt-99'"):
+        ckpt.restore(tmp_path / "ck")
+
+
+@pytest.mark.parametrize(
+    "leaf",
+    [
+        np.array(["ab"]),
+        np.array([b"ab"]),
+        np.array([1], "datetime64[s]"),
+        np.zeros(2, [("a", "<i4")]),
+        np.zeros(2, "V8"),
+        jnp.zeros(2, jnp.bfloat16),
+    ],
+    ids=["str", "bytes", "datetime", "structured", "void", "bfloat16"],
+)
+def test_save_refuses_dtypes_restore_would_not_load(tmp_path, leaf):
+    with pytest.raises(TypeError, match="cannot hold"):
+        ckpt.save(tmp_path, 1, {"w": leaf})
     assert ckpt.latest_step(tmp_path) is None

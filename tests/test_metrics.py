@@ -39,3 +39,18 @@ def test_calibration():
     mean_p, rate, count = metrics.reliability(y, p, bins=10)
     assert float(count.sum()) == 200_000
     np.testing.assert_allclose(np.asarray(rate), np.asarray(mean_p), atol=0.01)
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_auc_with_many_positives_does_not_overflow(ties):
+    # 100,000 positives: n_pos * (n_pos + 1) and n_pos * n_neg overflow int32 (past ~46k positives).
+    rng = np.random.default_rng(7)
+    y = np.concatenate([np.ones(100_000, np.int32), np.zeros(50_000, np.int32)])
+    p = np.concatenate([rng.normal(0.6, 0.15, 100_000), rng.normal(0.4, 0.15, 50_000)]).clip(0, 1)
+    p = p.astype(np.float32)
+    if ties:  # coarse scores: every value shared by many of both classes
+        p = np.round(p * 20) / 20
+    expected = roc_auc_score(y, p)
+    assert 0.7 < expected < 0.9
+    assert float(metrics.auc_roc(y, p)) == pytest.approx(expected, abs=1e-5)
+    assert float(metrics.summary(y, p)["auc"]) == pytest.approx(expected, abs=1e-5)
