@@ -39,6 +39,7 @@ from flax import struct
 from jpg import ckpt, plots
 from jpg.config import bounds
 from jpg.losses import focal_loss
+from jpg.progress import bar as progress_bar
 from jpg.view import align_on_mask, centre_on_mask
 
 IN_CHANNELS = 5
@@ -315,8 +316,6 @@ def train(
     (the batch order of an epoch depends only on ``cfg.seed`` and the epoch). ``history``
     holds ``{"epoch", "train_loss", "val_loss"}`` per epoch.
     """
-    from tqdm import tqdm
-
     n = len(train_split["label"])
     if n < cfg.batch_size:
         raise ValueError(f"ae: the train split has {n} attempts, fewer than ae.batch_size = {cfg.batch_size}")
@@ -331,11 +330,11 @@ def train(
         start_epoch, history = meta["epoch"] + 1, meta["history"]
     step = make_train_step(cfg, model, tx, eye_height_m)
     eval_loss = make_eval_loss(cfg, model, eye_height_m)
-    bar = tqdm(
+    bar = progress_bar(
         total=cfg.epochs * steps_per_epoch,
         initial=start_epoch * steps_per_epoch,
         desc="ae: steps",
-        disable=not progress,
+        progress=progress,
         unit="step",
     )
     t = train_split

@@ -28,6 +28,7 @@ from jpg import autoencoder as ae
 from jpg import replay, rollout
 from jpg.data import CollectConfig, collect
 from jpg.predictor import random_predictor
+from jpg.progress import bar as progress_bar
 from jpg.sac import SAC, SACConfig, transition_example
 from jpg.sim.env import PushGraspEnv
 
@@ -60,12 +61,11 @@ def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True
     """Reset (drop + settle), push, grasp, observation capture and render times; memory
     growth of one env over ``memory_resets`` resets."""
     import gymnasium as gym
-    from tqdm import tqdm
 
     env = gym.make(jpg.ENV_ID, render_mode="rgb_array").unwrapped
     rng = np.random.default_rng(0)
     resets, pushes, grasps, captures, renders = [], [], [], [], []
-    for i in tqdm(range(repeats), desc="env: reset/push/grasp", disable=not progress):
+    for i in progress_bar(range(repeats), desc="env: reset/push/grasp", progress=progress):
         t0 = time.perf_counter()
         env.reset(seed=10_000 + i)
         resets.append(time.perf_counter() - t0)
@@ -88,7 +88,7 @@ def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True
         env.reset(seed=i)
     gc.collect()
     before = _rss_mb()
-    for i in tqdm(range(memory_resets), desc="env: memory over resets", disable=not progress):
+    for i in progress_bar(range(memory_resets), desc="env: memory over resets", progress=progress):
         env.reset(seed=20_000 + i)
     gc.collect()
     growth = _rss_mb() - before

@@ -38,6 +38,7 @@ import numpy as np
 
 import jpg
 from jpg.config import bounds, config_hash, to_dict
+from jpg.progress import bar as progress_bar
 from jpg.sim.config import load_scene, resolve_scene
 
 MANIFEST = "manifest.json"
@@ -212,8 +213,6 @@ def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress:
     Returns the manifest. Shards already in the manifest (and intact) are kept; a shard
     listed but damaged is collected again, with a warning.
     """
-    from tqdm import tqdm
-
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     for stale in directory.glob(".shard_*.tmp-*"):  # left by a collection that was stopped
@@ -270,7 +269,7 @@ def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress:
     workers = cfg.workers or os.cpu_count() or 1
     workers = min(workers, len(todo))
     total = sum(len(t[1]) for t in todo)
-    bar = tqdm(total=total, desc="collect: grasp attempts", unit="grasp", disable=not progress, smoothing=0.05)
+    bar = progress_bar(total=total, desc="collect: grasp attempts", unit="grasp", progress=progress, smoothing=0.05)
     ctx = mp.get_context("spawn")  # fork after JAX has started can deadlock
     prog = ctx.Queue()
     with ctx.Pool(workers, initializer=_worker_init, initargs=(scene_path, prog)) as pool:
@@ -302,15 +301,13 @@ def load(directory: str | Path, split: str | None = None, progress: bool = False
     Returns ``{"rgb", "depth", "mask", "label", "seed", "pushes"}`` with a leading
     attempt axis, in seed order.
     """
-    from tqdm import tqdm
-
     if split is not None and split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS} or None, got {split!r}")
     directory = Path(directory)
     manifest = read_manifest(directory)
     c = manifest["collect"]
     parts = {k: [] for k in ARRAYS}
-    for entry in tqdm(manifest["shards"], desc="load shards", disable=not progress):
+    for entry in progress_bar(manifest["shards"], desc="load shards", progress=progress):
         arrays = read_shard(directory, entry)
         if split is not None:
             keep = np.array([split_of(s, c["val_percent"], c["test_percent"]) == split for s in arrays["seed"]])

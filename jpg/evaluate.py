@@ -32,11 +32,11 @@ import os
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from jpg import plots
 from jpg import policy as policy_lib
 from jpg.predictor import load_gsp
+from jpg.progress import bar as progress_bar
 from jpg.recipe import METHODS, Recipe, check_seeds
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
@@ -168,6 +168,8 @@ class Runner:
             else:
                 a = self.policy(method)(z, p, obs["mask"])
             obs, _, _, _, info = env.step({"primitive": 0, "point": a})
+            if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
+                raise RuntimeError(f"the env refused push {len(points) + 1} of {method} on scene {seed}")
             points.append(a.tolist())
             z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
             p = float(pred.predict_latent(z[None])[0])
@@ -236,7 +238,9 @@ def run_jobs(workdir: Path, recipe, jobs: list[tuple], progress: bool = True) ->
     todo = [j for j in jobs if _key(j) not in done]
     workers = recipe.eval.workers or os.cpu_count() or 1
     workers = max(1, min(workers, len(todo)))
-    bar = tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", disable=not progress)
+    bar = progress_bar(
+        total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
+    )
     if todo:
         with open(cache_path, "a") as f:
             ctx = mp.get_context("spawn")

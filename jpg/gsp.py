@@ -22,6 +22,7 @@ from flax import struct
 from jpg import metrics, plots
 from jpg.config import bounds, choices
 from jpg.losses import LOSSES, make_loss
+from jpg.progress import bar as progress_bar
 
 
 @dataclass(frozen=True)
@@ -154,8 +155,6 @@ def train(
     ``val_auc``, ``val_f1``, and ``best_epoch``. ``on_epoch(epoch, state, history)`` is
     called after every epoch (for checkpoints).
     """
-    from tqdm import tqdm
-
     if len(z_val) == 0:
         raise ValueError("need a validation split for early stopping; got 0 validation latents")
     if len(z_train) < cfg.batch_size:
@@ -171,7 +170,7 @@ def train(
     zv, yv = jnp.asarray(z_val, jnp.float32), jnp.asarray(y_val)
     hist: dict[str, Any] = {k: [] for k in ("train_loss", "train_accuracy", "val_accuracy", "val_auc", "val_f1")}
     best, best_auc, best_epoch, stale = state.params, -1.0, -1, 0
-    bar = tqdm(range(cfg.epochs), desc="gsp: epochs", disable=not progress)
+    bar = progress_bar(range(cfg.epochs), desc="gsp: epochs", progress=progress)
     for epoch in bar:
         state, loss = train_epoch(state, zt, yt)
         p_train = predict(state.params, zt)

@@ -54,12 +54,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 from jax.experimental import io_callback
-from tqdm import tqdm
 
 from jpg import ckpt, plots, replay
 from jpg import policy as policy_lib
 from jpg.config import bounds, choices, to_dict
 from jpg.policy import Policy
+from jpg.progress import bar as progress_bar
 from jpg.sac import SAC, SACConfig, SACState, transition_example
 from jpg.workdir import SACRun
 
@@ -408,12 +408,12 @@ def train(
     elif run.episodes.exists():
         run.episodes.unlink()
     done_steps = int(carry.env_steps)
-    bar = tqdm(
+    bar = progress_bar(
         total=cfg.total_steps,
         initial=min(done_steps, cfg.total_steps),
         desc=f"sac ({cfg.reward} reward)",
         unit="push",
-        disable=not progress,
+        progress=progress,
         position=bar_position,
     )
     ran = 0

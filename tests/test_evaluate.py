@@ -123,3 +123,33 @@ def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path
     got = evaluate.run_jobs(work, recipe, jobs, progress=False)
     assert list(got.values()) == original  # deterministic: the re-run episodes are the same
     assert len([x for x in cache.read_text().splitlines() if x.startswith("{") and x.endswith("}")]) >= len(lines)
+
+
+def test_results_recomputed_from_the_episode_records(smoke_workdir):
+    """Every figure of results.json follows from eval/episodes.jsonl, recomputed here by hand."""
+    from jpg.recipe import load_recipe
+
+    cfg = load_recipe("train/smoke.toml").eval
+    res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
+    eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    for method, m in res["methods"].items():
+        mine = [e for e in eps if e["method"] == method and e["tau"] == cfg.tau_threshold]
+        assert sorted(e["seed"] for e in mine) == res["seeds"]
+        grasps = [e for e in mine if e["grasped"]]
+        n_succ = sum(1 for e in mine if e["grasp_success"])
+        pushes = [len(e["points"]) for e in mine]
+        rises = sum(1 for e in mine for i in range(len(e["p"]) - 1) if e["p"][i + 1] > e["p"][i])
+        assert m["episodes"] == len(mine) and m["grasps"] == len(grasps) and m["successes"] == n_succ
+        assert m["tcr"] == pytest.approx(n_succ / len(mine))
+        assert m["gsr"] == pytest.approx(n_succ / len(grasps)) if grasps else math.isnan(m["gsr"])
+        assert m["apc"] == pytest.approx(sum(pushes) / len(mine))
+        assert m["psr"] == pytest.approx(rises / sum(pushes)) if sum(pushes) else math.isnan(m["psr"])
+        assert m["out_of_workspace"] == sum(1 for e in mine if not e["grasped"])
+        lo, hi = m["ci"]["tcr"]
+        assert lo <= m["tcr"] <= hi
+    for point in res["sweep"]["points"]:
+        mine = [e for e in eps if e["method"] == "ours" and e["tau"] == point["tau"]]
+        mine = [e for e in mine if e["seed"] in res["seeds"][: res["sweep"]["scenes"]]]
+        assert len(mine) == res["sweep"]["scenes"]
+        assert point["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
+        assert point["apc"] == pytest.approx(sum(len(e["points"]) for e in mine) / len(mine))

@@ -1,6 +1,7 @@
 """The jitted host-callback step loop: episode logic, logs, and resume == no resume."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -95,3 +96,106 @@ def test_latent_reward_adds_grasp_bonus(tmp_path, predictor):
     assert np.all(base | bonus)
     n_success = sum(e["grasp_success"] for e in res.episodes)
     assert bonus.sum() == n_success
+
+
+class _ScriptedEnv:
+    """An env whose observations encode a scripted P: every pixel of rgb is 255 * P.
+
+    ``script[seed]`` lists P after the reset and after each push; ``"out"`` in place of a
+    value means that push sent the target out of the workspace (its P is then 0.1).
+    """
+
+    def __init__(self, script: dict, grasp_ok: bool = True):
+        self.script, self.grasp_ok = script, grasp_ok
+        self.cfg = SimpleNamespace(camera=SimpleNamespace(height=8, width=8))
+
+    def _obs(self, p):
+        v = np.uint8(round(255 * p))
+        return {
+            "rgb": np.full((8, 8, 3), v, np.uint8),
+            "depth": np.zeros((8, 8), np.float32),
+            "mask": np.zeros((8, 8), np.uint8),
+        }
+
+    def reset(self, seed):
+        self.seed, self.k = seed, 0
+        return self._obs(self.script[seed][0]), {}
+
+    def step(self, action):
+        if action["primitive"] == 1:
+            return None, 0.0, True, False, {"grasp_success": self.grasp_ok}
+        self.k += 1
+        p = self.script[self.seed][self.k]
+        out = p == "out"
+        return self._obs(0.1 if out else p), 0.0, out, False, {"target_in_workspace": not out}
+
+
+def test_eq2_both_branches_and_terminal_transitions():
+    """Scripted P: rewards follow Eq. 2 on both sides of P(s') = 0.5; a transition is terminal
+    when P(s') >= tau or the target left the workspace, and not when the episode is truncated."""
+    import jax
+    import jax.numpy as jnp
+
+    seed0 = 2_000_000
+    script = {
+        seed0: [0.3, 0.6, 0.4, 0.8],  # rises above 0.5, falls, then reaches tau: terminal
+        seed0 + 1: [0.9],  # P >= tau at the start: skipped
+        seed0 + 2: [0.2, 0.3, "out"],  # the target leaves: terminal
+        seed0 + 3: [0.1, 0.2, 0.2, 0.2, 0.2],  # truncated after max_pushes: not terminal
+        seed0 + 4: [0.4, 0.4, 0.4, 0.4, 0.4],
+    }
+    cfg = _cfg(tau_threshold=0.7, max_pushes=3, total_steps=8, chunk_ticks=12, first_seed=seed0)
+    latent = 4
+    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
+        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], latent)
+    )
+    prob = lambda params, z: z[:, 0]
+    policy = rollout.make_policy(cfg, latent, aligned=False)
+    host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
+    chunk = rollout.make_chunk(cfg, policy, host, encode, prob)
+    carry = chunk(rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0)), None, None)
+    n = int(carry.buf.size)
+    d = {k: np.asarray(v)[:n] for k, v in carry.buf.data.items()}
+    q = lambda x: np.round(x * 255) / 255  # P as the scripted pixels carry it
+    want_p = q(np.array([0.3, 0.6, 0.4, 0.2, 0.3, 0.1, 0.2, 0.2]))
+    want_next = q(np.array([0.6, 0.4, 0.8, 0.3, 0.1, 0.2, 0.2, 0.2]))
+    np.testing.assert_allclose(d["obs"][:, -1], want_p, atol=1e-6)
+    np.testing.assert_allclose(d["next_obs"][:, -1], want_next, atol=1e-6)
+    want_r = np.where(want_next > 0.5, 1.0 + want_next - want_p, -1.0)
+    np.testing.assert_allclose(d["reward"], want_r, atol=1e-5)
+    assert (want_next > 0.5).sum() == 2 and (want_next <= 0.5).sum() == 6  # both branches
+    np.testing.assert_array_equal(d["done"], [0, 0, 1, 0, 1, 0, 0, 0])
+    assert host.skipped == 1
+    eps = host.episodes
+    assert [(e["seed"], e["pushes"], e["out_of_workspace"], e["grasped"]) for e in eps] == [
+        (seed0, 3, False, True),
+        (seed0 + 2, 2, True, False),
+    ]
+    assert eps[0]["return"] == pytest.approx(float(want_r[:3].sum()), abs=1e-5)
+
+
+@pytest.mark.parametrize("grasp_ok", [True, False])
+def test_latent_grasp_bonus_is_stored_before_any_update_samples_it(grasp_ok):
+    """The last push's tick grasps and stores its transition with the bonus already in
+    it: after START + 3 pushes (before the END tick) the buffer holds the final reward."""
+    import jax
+    import jax.numpy as jnp
+
+    seed0 = 2_500_000
+    script = {seed0: [0.2, 0.3, 0.4, 0.5], seed0 + 1: [0.2, 0.2, 0.2, 0.2]}
+    cfg = _cfg(reward="latent", grasp_reward=7.0, max_pushes=3, chunk_ticks=4, first_seed=seed0)
+    latent = 4
+    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
+        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], latent)
+    )
+    policy = rollout.make_policy(cfg, latent, aligned=False)
+    host = rollout.PushHost(_ScriptedEnv(script, grasp_ok=grasp_ok), seed0, cfg.max_pushes, cfg.grasp_reward)
+    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
+    carry = chunk(rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0)), None, None)
+    assert int(carry.mode) == rollout.END and host.episodes == []  # the episode is not closed yet
+    rewards = np.asarray(carry.buf.data["reward"])[: int(carry.buf.size)]
+    np.testing.assert_array_equal(rewards, [1.0, 1.0, 1.0 + (7.0 if grasp_ok else 0.0)])  # the latent moved each time
+    carry = chunk(carry, None, None)  # END, then the next scene's pushes
+    ep = host.episodes[0]
+    assert ep["grasp_success"] is grasp_ok and ep["return"] == pytest.approx(3.0 + (7.0 if grasp_ok else 0.0))
+    np.testing.assert_array_equal(np.asarray(carry.buf.data["reward"])[2], rewards[2])  # no second bonus

@@ -86,6 +86,9 @@ def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monk
         ("[eval]\nmethods = ['ours', 'oracle']\n", "eval.methods"),
         ("[sac.agent]\nbatch_size = 512\nbuffer_size = 100\n", "cannot exceed agent.buffer_size"),
         ("[sac]\ntau_threshold = 2.0\n", "sac.tau_threshold"),
+        ("[eval]\nmax_pushes = 6\n", "'eval.max_pushes' is 6, but the scene"),
+        ("[sac_no_gsp]\nreward = 'latent'\nmax_pushes = 7\n", "'sac_no_gsp.max_pushes' is 7, but the scene"),
+        ("[sac]\nfirst_seed = 2500000\n", "overlap"),
     ],
 )
 def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
