@@ -17,6 +17,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -29,11 +30,12 @@ from jpg import replay, rollout
 from jpg.data import CollectConfig, collect
 from jpg.predictor import random_predictor
 from jpg.progress import bar as progress_bar
+from jpg.recipe import load_recipe
 from jpg.sac import SAC, SACConfig, transition_example
 from jpg.sim.env import PushGraspEnv
 
 TARGETS = {
-    "env": {"reset_ms": 100.0, "push_ms": 100.0, "grasp_ms": 300.0, "memory_growth_mb_500_resets": 20.0},
+    "env": {"reset_floors": 0.8, "push_floors": 1.0, "grasp_floors": 1.0, "memory_growth_mb": 20.0},
     "collect": {"grasps_per_s_2_workers": 4.0},
     "ae": {"train_samples_per_s": 200.0},
     "gsp": {"one_observation_ms": 1.0, "batch256_observations_per_s": 2000.0},
@@ -57,32 +59,54 @@ def _median_ms(samples: list[float]) -> float:
     return float(np.median(samples) * 1000) if samples else float("nan")
 
 
-def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True) -> dict[str, float]:
-    """Reset (drop + settle), push, grasp, observation capture and render times; memory
-    growth of one env over ``memory_resets`` resets."""
+FLOOR_STEPS = 240  # one simulated second at 240 Hz
+
+
+def _floor_s(env) -> float:
+    """One *floor*: the time of ``FLOOR_STEPS`` bare ``stepSimulation`` calls and one
+    observation capture on ``env``'s own client (a scene at rest, nothing else)."""
+    pb = env.world.pb
+    t0 = time.perf_counter()
+    for _ in range(FLOOR_STEPS):
+        pb.stepSimulation()
+    env.world.capture()
+    return time.perf_counter() - t0
+
+
+def bench_env(repeats: int = 30, memory_resets: int = 10_000, progress: bool = True) -> dict[str, float]:
+    """Reset (drop + settle), push, grasp, observation capture and render times, each also
+    in *floors* (:func:`_floor_s`, timed on a second env holding the same scene right after
+    the primitive it divides; the median of those paired ratios); memory growth of one env
+    over ``memory_resets`` resets."""
     import gymnasium as gym
 
     env = gym.make(jpg.ENV_ID, render_mode="rgb_array").unwrapped
+    floor_env = PushGraspEnv()
     rng = np.random.default_rng(0)
-    resets, pushes, grasps, captures, renders = [], [], [], [], []
+    t = {k: [] for k in ("reset", "push", "grasp", "capture", "render", "floor")}
+    ratio = {k: [] for k in ("reset", "push", "grasp")}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        out = fn()
+        t[name].append(time.perf_counter() - t0)
+        floor = _floor_s(floor_env)
+        t["floor"].append(floor)
+        if name in ratio:
+            ratio[name].append(t[name][-1] / floor)
+        return out
+
     for i in progress_bar(range(repeats), desc="env: reset/push/grasp", progress=progress):
-        t0 = time.perf_counter()
-        env.reset(seed=10_000 + i)
-        resets.append(time.perf_counter() - t0)
+        seed = 10_000 + i
+        floor_env.reset(seed=seed)
+        timed("reset", lambda seed=seed: env.reset(seed=seed))
         point = rng.uniform(-1, 1, size=3).astype(np.float32)
-        t0 = time.perf_counter()
-        _, _, terminated, _, _ = env.step({"primitive": 0, "point": point})
-        pushes.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        env.world.capture()
-        captures.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        env.render()
-        renders.append(time.perf_counter() - t0)
+        _, _, terminated, _, _ = timed("push", lambda point=point: env.step({"primitive": 0, "point": point}))
+        timed("capture", env.world.capture)
+        timed("render", env.render)
         if not terminated:
-            t0 = time.perf_counter()
-            env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
-            grasps.append(time.perf_counter() - t0)
+            timed("grasp", lambda: env.step({"primitive": 1, "point": np.zeros(3, np.float32)}))
+    floor_env.close()
     # Memory: warm up, then count growth over many resets of the same env.
     for i in range(20):
         env.reset(seed=i)
@@ -93,16 +117,10 @@ def bench_env(repeats: int = 30, memory_resets: int = 500, progress: bool = True
     gc.collect()
     growth = _rss_mb() - before
     env.close()
-    return {
-        "reset_ms": _median_ms(resets),
-        "push_ms": _median_ms(pushes),
-        "grasp_ms": _median_ms(grasps),
-        "capture_ms": _median_ms(captures),
-        "render_ms": _median_ms(renders),
-        # scaled to 500 resets when fewer were measured (the target is per 500)
-        "memory_growth_mb_500_resets": float(growth) * 500 / memory_resets,
-        "repeats": float(repeats),
-    }
+    out = {f"{k}_ms": _median_ms(v) for k, v in t.items()}
+    out |= {f"{k}_floors": float(np.median(v)) if v else float("nan") for k, v in ratio.items()}
+    out |= {"memory_growth_mb": float(growth), "memory_resets": float(memory_resets), "repeats": float(repeats)}
+    return out
 
 
 def bench_collect(repeats: int = 30, progress: bool = True, attempts: int | None = None) -> dict[str, float]:
@@ -219,8 +237,9 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         pushes.append(time.perf_counter() - t0)
     out["bare_push_ms"] = _median_ms(pushes)
 
+    recipe_agent = load_recipe("train/default.toml").sac.agent  # the loop as the default recipe runs it
     cfg = rollout.SACStageConfig(
-        tau_threshold=1.01, chunk_ticks=12, agent=SACConfig(buffer_size=2000, learning_starts=0, batch_size=256)
+        tau_threshold=1.01, chunk_ticks=12, agent=replace(recipe_agent, buffer_size=2000, learning_starts=0)
     )
     pred = random_predictor()
     host = rollout.PushHost(env, 900_000, cfg.max_pushes)
@@ -241,6 +260,7 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         ratios.append(wall / env_s)
         per_push.append(wall / max(n1 - n0, 1))
     env.close()
+    out["loop_updates_per_push"] = float(cfg.agent.updates_per_step)
     out["loop_ms_per_push"] = 1000 * float(np.median(per_push))
     out["loop_overhead_pct"] = 100 * (float(np.median(ratios)) - 1)
     return out
@@ -278,7 +298,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON {bench: {figure: value}}")
     parser.add_argument("--repeats", type=int, default=30, help="timed repeats per figure (default 30)")
     parser.add_argument(
-        "--memory-resets", type=int, default=500, help="env: resets over which memory growth is measured (default 500)"
+        "--memory-resets",
+        type=int,
+        default=10_000,
+        help="env: resets over which memory growth is measured (default 10,000, the target's count)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     args = parser.parse_args(argv)

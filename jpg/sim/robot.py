@@ -41,6 +41,7 @@ TIP_HALF_THICKNESS_M = 0.009  # closed fingertips, across the jaw axis, at their
 # solutions on one branch, elbow up, across the whole reachable floor.
 IK_SEED = (0.0, 1.02, 0.0, -1.55, 0.0, 0.58, 0.0)
 IK_ROUNDS = 3
+IK_KNOT_M = 0.01  # move_linear solves IK every centimetre and interpolates the joints between
 JOINT_MARGIN = 0.02
 
 ARM_FORCE_N = 300.0
@@ -168,14 +169,26 @@ class Kuka:
     def move_linear(self, start, end, speed_mps: float, dt: float, until=None) -> int:
         """Drive the wrist along the straight segment ``start``-``end`` at ``speed_mps``.
 
-        Each simulation step gets a new IK target on the segment. ``until(step)`` may end
-        the motion early by returning True. Returns the number of steps simulated.
+        The joint targets of every simulation step lie on the segment: IK is solved at
+        knots ``IK_KNOT_M`` apart along it (one solve costs as much as a simulation step)
+        and the targets in between are interpolated in joint space, which over a
+        centimetre keeps the wrist on the line to within micrometres. ``until(step)`` may
+        end the motion early by returning True. Returns the number of steps simulated.
         """
         start = np.asarray(start, float)
         end = np.asarray(end, float)
-        n = max(1, int(math.ceil(np.linalg.norm(end - start) / (speed_mps * dt))))
+        per_step = speed_mps * dt
+        n = max(1, int(math.ceil(np.linalg.norm(end - start) / per_step)))
+        every = max(1, int(IK_KNOT_M / per_step))  # steps between two IK solves
+        lo, q_lo = 0, np.asarray(self._arm_targets, float)
+        hi, q_hi = 0, q_lo
         for i in range(1, n + 1):
-            self._arm_targets = self._ik(start + (end - start) * (i / n))
+            if i > hi:  # the next knot: solved from the arm's state here
+                lo, q_lo = hi, q_hi
+                hi = min(lo + every, n)
+                q_hi = np.asarray(self._ik(start + (end - start) * (hi / n)))
+            q = q_lo + (q_hi - q_lo) * ((i - lo) / (hi - lo))
+            self._arm_targets = [float(v) for v in q]
             self._command()
             self._step()
             if until is not None and until(i):

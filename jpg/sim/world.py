@@ -63,25 +63,33 @@ class World:
     def __init__(self, cfg: SceneConfig):
         self.cfg = cfg
         self.pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        # New clutter is dropped and settled in a client of its own with the tray and no
+        # arm (the parked arm touches nothing but costs a third of every step), then the
+        # blocks are created here at the poses and velocities they came to rest with.
+        self.scene_pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
         self._build()
 
     # ------------------------------------------------------------ building
-    def _build(self) -> None:
-        pb, cfg = self.pb, self.cfg
+    def _setup(self, pb) -> None:
         pb.resetSimulation()
         pb.setAdditionalSearchPath(pybullet_data.getDataPath())
         pb.setGravity(0, 0, -9.81)
-        pb.setTimeStep(cfg.timestep_s)
+        pb.setTimeStep(self.cfg.timestep_s)
         pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1, solverResidualThreshold=0.0)
-        self._shapes: dict[tuple, tuple[int, int]] = {}
-        self.blocks: list[int] = []
-        self._make_tray()
-        self.robot = Kuka(pb, ARM_BASE, pb.stepSimulation)
-        self.camera = Camera(pb, cfg.camera)
+        self._make_tray(pb)
 
-    def _make_tray(self) -> None:
+    def _build(self) -> None:
+        for pb in (self.pb, self.scene_pb):
+            self._setup(pb)
+        self._shapes: dict[tuple, tuple[int, int]] = {}
+        self._scene_shapes: dict[tuple, int] = {}
+        self.blocks: list[int] = []
+        self.robot = Kuka(self.pb, ARM_BASE, self.pb.stepSimulation)
+        self.camera = Camera(self.pb, self.cfg.camera)
+
+    def _make_tray(self, pb) -> None:
         """A flat floor (top at z = 0) with four walls, built of boxes."""
-        pb, cfg = self.pb, self.cfg
+        cfg = self.cfg
         h = cfg.tray_half_extent_m
         t, wall = 0.01, cfg.tray_wall_height_m
         parts = [((h + t, h + t, t), (0, 0, -t))]
@@ -103,8 +111,10 @@ class World:
             visualFramePositions=[p[1] for p in parts],
             rgbaColors=[TRAY_RGBA] * len(parts),
         )
-        self.tray = pb.createMultiBody(0, col, vis, basePosition=(0, 0, 0))
-        pb.changeDynamics(self.tray, -1, lateralFriction=1.0)
+        tray = pb.createMultiBody(0, col, vis, basePosition=(0, 0, 0))
+        pb.changeDynamics(tray, -1, lateralFriction=1.0)
+        if pb is self.pb:
+            self.tray = tray
 
     def _shape(self, half_extents) -> tuple[int, int]:
         key = tuple(round(float(v), 6) for v in half_extents)
@@ -112,6 +122,7 @@ class World:
             col = self.pb.createCollisionShape(self.pb.GEOM_BOX, halfExtents=key)
             vis = self.pb.createVisualShape(self.pb.GEOM_BOX, halfExtents=key, rgbaColor=[1, 1, 1, 1])
             self._shapes[key] = (col, vis)
+            self._scene_shapes[key] = self.scene_pb.createCollisionShape(self.scene_pb.GEOM_BOX, halfExtents=key)
         return self._shapes[key]
 
     # -------------------------------------------------------------- blocks
@@ -122,13 +133,15 @@ class World:
         if len(self._shapes) > MAX_CACHED_SHAPES:
             self._build()
 
-    def add_block(self, spec: BlockSpec) -> int:
+    def add_block(self, spec: BlockSpec, velocity=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))) -> int:
         col, vis = self._shape(spec.half_extents)
         uid = self.pb.createMultiBody(
             self.cfg.blocks.mass_kg, col, vis, basePosition=spec.position, baseOrientation=spec.orientation
         )
         self.pb.changeVisualShape(uid, -1, rgbaColor=spec.rgba)
         self.pb.changeDynamics(uid, -1, lateralFriction=self.cfg.blocks.lateral_friction)
+        if velocity != ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0)):
+            self.pb.resetBaseVelocity(uid, *velocity)
         self.blocks.append(uid)
         return uid
 
@@ -170,46 +183,79 @@ class World:
 
         A block appears every ``drop_interval_steps`` at its drop height, or just above
         whatever is already under it (the pile, or the block still falling) so that no
-        two blocks ever overlap when they appear.
+        two blocks ever overlap when they appear. Simulated in the arm-free scene client.
         """
-        b = self.cfg.blocks
-        steps = 0
-        for i, spec in enumerate(specs):
-            if i:
-                for _ in range(b.drop_interval_steps):
-                    self.pb.stepSimulation()
-                steps += b.drop_interval_steps
-            r = float(np.linalg.norm(spec.half_extents))  # any orientation fits in this sphere
-            x, y, z = spec.position
-            for uid in self.blocks:
-                lo, hi = self.pb.getAABB(uid)
-                if lo[0] - r <= x <= hi[0] + r and lo[1] - r <= y <= hi[1] + r and lo[2] - r <= z:
-                    z = max(z, hi[2] + r + 0.002)
-            self.add_block(BlockSpec(spec.half_extents, (x, y, z), spec.orientation, spec.rgba))
-        return steps + self.settle()
+        b, pb = self.cfg.blocks, self.scene_pb
+        steps, uids = 0, []
+        try:
+            for i, spec in enumerate(specs):
+                if i:
+                    for _ in range(b.drop_interval_steps):
+                        pb.stepSimulation()
+                    steps += b.drop_interval_steps
+                r = float(np.linalg.norm(spec.half_extents))  # any orientation fits in this sphere
+                x, y, z = spec.position
+                for uid in uids:
+                    lo, hi = pb.getAABB(uid)
+                    if lo[0] - r <= x <= hi[0] + r and lo[1] - r <= y <= hi[1] + r and lo[2] - r <= z:
+                        z = max(z, hi[2] + r + 0.002)
+                uids.append(self._scene_block(BlockSpec(spec.half_extents, (x, y, z), spec.orientation, spec.rgba)))
+            steps += self.settle(pb, uids)
+            self._bring_over(specs, uids)
+        finally:
+            for uid in uids:
+                pb.removeBody(uid)
+        return steps
 
     def place(self, specs: list[BlockSpec]) -> int:
-        """Create all blocks at once at their given poses, then settle."""
-        for spec in specs:
-            self.add_block(spec)
-        return self.settle()
+        """Create all blocks at once at their given poses, then settle (in the scene client)."""
+        uids = []
+        try:
+            uids = [self._scene_block(spec) for spec in specs]
+            steps = self.settle(self.scene_pb, uids)
+            self._bring_over(specs, uids)
+        finally:
+            for uid in uids:
+                self.scene_pb.removeBody(uid)
+        return steps
 
-    def at_rest(self) -> bool:
+    def _scene_block(self, spec: BlockSpec) -> int:
+        self._shape(spec.half_extents)
+        col = self._scene_shapes[tuple(round(float(v), 6) for v in spec.half_extents)]
+        pb = self.scene_pb
+        uid = pb.createMultiBody(self.cfg.blocks.mass_kg, col, -1, spec.position, spec.orientation)
+        pb.changeDynamics(uid, -1, lateralFriction=self.cfg.blocks.lateral_friction)
+        return uid
+
+    def _bring_over(self, specs: list[BlockSpec], scene_uids: list[int]) -> None:
+        """Create the scene client's blocks here, with their poses and velocities."""
+        pb = self.scene_pb
+        for spec, uid in zip(specs, scene_uids):
+            pos, orn = pb.getBasePositionAndOrientation(uid)
+            lin, ang = pb.getBaseVelocity(uid)
+            self.add_block(BlockSpec(spec.half_extents, pos, orn, spec.rgba), (tuple(lin), tuple(ang)))
+
+    def at_rest(self, pb=None, uids=None) -> bool:
         s = self.cfg.settle
-        for uid in self.blocks:
-            lin, ang = self.pb.getBaseVelocity(uid)
+        pb = self.pb if pb is None else pb
+        for uid in self.blocks if uids is None else uids:
+            lin, ang = pb.getBaseVelocity(uid)
             if lin[0] ** 2 + lin[1] ** 2 + lin[2] ** 2 > s.linear_mps**2:
                 return False
             if ang[0] ** 2 + ang[1] ** 2 + ang[2] ** 2 > s.angular_radps**2:
                 return False
         return True
 
-    def settle(self) -> int:
-        """Step until every block is at rest (checked every few steps), at most ``max_steps``."""
+    def settle(self, pb=None, uids=None) -> int:
+        """Step until every block is at rest (checked every few steps), at most ``max_steps``.
+
+        ``pb``/``uids``: another client and its blocks (default: this world's).
+        """
         s = self.cfg.settle
+        pb = self.pb if pb is None else pb
         for i in range(1, s.max_steps + 1):
-            self.pb.stepSimulation()
-            if i >= s.min_steps and i % s.check_every == 0 and self.at_rest():
+            pb.stepSimulation()
+            if i >= s.min_steps and i % s.check_every == 0 and self.at_rest(pb, uids):
                 return i
         return s.max_steps
 
@@ -361,4 +407,5 @@ class World:
     def close(self) -> None:
         if self.pb is not None:
             self.pb.disconnect()
+            self.scene_pb.disconnect()
             self.pb = None
