@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import gc
+import importlib.util
 import json
 import os
 import platform
@@ -28,6 +29,7 @@ import jpg
 from jpg import autoencoder as ae
 from jpg import replay, rollout
 from jpg.data import CollectConfig, collect
+from jpg.executor import Executor, RunConfig
 from jpg.predictor import random_predictor
 from jpg.progress import bar as progress_bar
 from jpg.recipe import load_recipe
@@ -36,11 +38,13 @@ from jpg.sim.env import PushGraspEnv
 
 TARGETS = {
     "env": {"reset_floors": 0.8, "push_floors": 1.0, "grasp_floors": 1.0, "memory_growth_mb": 20.0},
-    "collect": {"grasps_per_s_2_workers": 4.0},
+    "collect": {"grasps_per_s_2_workers": 12.0, "ray_over_local_pct": 90.0, "ray_start_s": 10.0},
     "ae": {"train_samples_per_s": 200.0},
     "gsp": {"one_observation_ms": 1.0, "batch256_observations_per_s": 2000.0},
     "sac": {"updates_per_s": 150.0, "loop_overhead_pct": 10.0},
 }
+
+HIGHER_IS_BETTER = {"ray_over_local_pct"}  # besides every "_per_s" figure
 
 
 def _rss_mb() -> float:
@@ -124,16 +128,29 @@ def bench_env(repeats: int = 30, memory_resets: int = 10_000, progress: bool = T
 
 
 def bench_collect(repeats: int = 30, progress: bool = True, attempts: int | None = None) -> dict[str, float]:
-    """Labelled grasps per second of the collect stage with 1 and 2 worker processes
-    (process start-up included: it is part of what a user waits for)."""
+    """Labelled grasps per second of the collect stage with 1 and 2 local worker processes
+    (process start-up included: it is part of what a user waits for), and with Ray on 2
+    CPUs of this machine when Ray is installed: its start-up (``ray_start_s``) apart, its
+    workers' start-up included, and its rate as a share of the local pool's."""
     n = attempts or max(2 * repeats, 8)
     out = {}
-    for workers in (1, 2):
-        with tempfile.TemporaryDirectory() as tmp:
-            cfg = CollectConfig(num_attempts=n, shard_size=max(n // 8, 1), workers=workers)
+    runs = [("local", 1), ("local", 2)]
+    if importlib.util.find_spec("ray") is not None:
+        runs.append(("ray", 2))
+    for kind, workers in runs:
+        with tempfile.TemporaryDirectory() as tmp, Executor(RunConfig(executor=kind, workers=workers)) as ex:
+            if kind == "ray":
+                t0 = time.perf_counter()
+                ex.ray()
+                out["ray_start_s"] = time.perf_counter() - t0
+            cfg = CollectConfig(num_attempts=n, shard_size=max(n // 8, 1))
             t0 = time.perf_counter()
-            collect(cfg, Path(tmp), progress=progress)
-            out[f"grasps_per_s_{workers}_worker{'s' if workers > 1 else ''}"] = n / (time.perf_counter() - t0)
+            collect(cfg, Path(tmp), progress=progress, executor=ex)
+            rate = n / (time.perf_counter() - t0)
+        prefix = "ray_" if kind == "ray" else ""
+        out[f"{prefix}grasps_per_s_{workers}_worker{'s' if workers > 1 else ''}"] = rate
+    if "ray_grasps_per_s_2_workers" in out:
+        out["ray_over_local_pct"] = 100 * out["ray_grasps_per_s_2_workers"] / out["grasps_per_s_2_workers"]
     out["attempts"] = float(n)
     return out
 
@@ -283,8 +300,9 @@ def _table(results: dict[str, dict[str, float]]) -> str:
             if target is None:
                 t, ok = "", ""
             else:
-                t = f"{'>=' if '_per_s' in name else '<='}{target:g}"
-                ok = "yes" if (value >= target if "_per_s" in name else value <= target) else "NO"
+                higher = "_per_s" in name or name in HIGHER_IS_BETTER
+                t = f"{'>=' if higher else '<='}{target:g}"
+                ok = "yes" if (value >= target if higher else value <= target) else "NO"
             lines.append(f"{bench:<8} {name:<30} {value:>12.2f} {t:>10}  {ok}")
     return "\n".join(lines)
 

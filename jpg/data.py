@@ -28,9 +28,8 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import multiprocessing as mp
 import os
-import queue
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +37,7 @@ import numpy as np
 
 import jpg
 from jpg.config import bounds, config_hash, to_dict
+from jpg.executor import Executor
 from jpg.progress import bar as progress_bar
 from jpg.sim.config import load_scene, resolve_scene
 
@@ -64,7 +64,6 @@ class CollectConfig:
     val_percent: int = field(default=10, metadata=bounds(0, 50))
     test_percent: int = field(default=10, metadata=bounds(0, 50))
     scene: str = "envs/clutter11.toml"
-    workers: int = field(default=0, metadata=bounds(0, 256))  # 0: the CPU count
 
 
 def split_of(seed: int, val_percent: int = 10, test_percent: int = 10) -> str:
@@ -128,19 +127,32 @@ def _write_atomic(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def write_shard(path: Path, records: list[dict]) -> dict:
-    """Write ``records`` as one compressed shard (atomically); return its manifest entry."""
+def shard_bytes(records: list[dict]) -> bytes:
+    """``records`` as the bytes of one compressed shard (an ``.npz``), the same bytes for the
+    same records whenever and wherever they are made (the zip entries carry a fixed date)."""
     arrays = {k: np.stack([r[k] for r in records]) for k in ARRAYS}
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
-    _write_atomic(path, buf.getvalue())
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
+    return buf.getvalue()
+
+
+def write_shard(path: Path, data: bytes) -> dict:
+    """Write one shard's bytes (:func:`shard_bytes`) atomically; return its manifest entry."""
+    _write_atomic(path, data)
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        labels, seeds = z["label"], z["seed"]
     return {
         "file": path.name,
-        "count": len(records),
-        "positives": int(arrays["label"].sum()),
-        "first_seed": int(arrays["seed"][0]),
-        "bytes": path.stat().st_size,
-        "sha256": _sha256(path),
+        "count": len(labels),
+        "positives": int(labels.sum()),
+        "first_seed": int(seeds[0]),
+        "bytes": len(data),
+        "sha256": hashlib.sha256(data).hexdigest(),
     }
 
 
@@ -183,35 +195,35 @@ def _write_manifest(directory: Path, manifest: dict) -> None:
     _write_atomic(directory / MANIFEST, json.dumps(manifest, indent=1).encode())
 
 
+def _shard_name(index: int) -> str:
+    return f"shard_{index:05d}.npz"
+
+
 # ------------------------------------------------------------------- collection
 _worker_env = None
-_worker_progress = None
 
 
-def _worker_init(scene_path: str, progress) -> None:
-    global _worker_env, _worker_progress
+def _worker_init(scene_path: str) -> None:
+    global _worker_env
     import gymnasium as gym
 
     _worker_env = gym.make(jpg.ENV_ID, scene=scene_path).unwrapped
-    _worker_progress = progress
 
 
-def _collect_shard(args) -> tuple[int, dict]:
-    index, seeds, cfg, directory = args
-    records = []
-    for s in seeds:
-        records.append(attempt(_worker_env, s, cfg))
-        if _worker_progress is not None:
-            _worker_progress.put(1)
-    entry = write_shard(Path(directory) / f"shard_{index:05d}.npz", records)
-    return index, entry
+def _collect_shard(args) -> tuple[int, bytes]:
+    """One shard's attempts, as shard bytes (the driver writes them)."""
+    index, seeds, cfg = args
+    return index, shard_bytes([attempt(_worker_env, s, cfg) for s in seeds])
 
 
-def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress: bool = True) -> dict:
+def collect(
+    cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress: bool = True, executor: Executor | None = None
+) -> dict:
     """Collect ``cfg.num_attempts`` attempts into ``directory``; continue a stopped run.
 
     Returns the manifest. Shards already in the manifest (and intact) are kept; a shard
-    listed but damaged is collected again, with a warning.
+    listed but damaged is collected again, with a warning. The shards are made by
+    ``executor``'s workers (default: a local pool, one process per CPU) and written here.
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -260,36 +272,26 @@ def collect(cfg: CollectConfig, directory: str | Path, scene_cfg=None, progress:
         if k in done and done[k]["count"] == count:
             continue
         done.pop(k, None)
-        todo.append((k, [cfg.first_seed + start + j for j in range(count)], cfg, str(directory)))
+        todo.append((k, [cfg.first_seed + start + j for j in range(count)], cfg))
     manifest["shards"] = [done[k] for k in sorted(done)]
     _write_manifest(directory, manifest)
     if not todo:
         return manifest
 
-    workers = cfg.workers or os.cpu_count() or 1
-    workers = min(workers, len(todo))
     total = sum(len(t[1]) for t in todo)
     bar = progress_bar(total=total, desc="collect: grasp attempts", unit="grasp", progress=progress, smoothing=0.05)
-    ctx = mp.get_context("spawn")  # fork after JAX has started can deadlock
-    prog = ctx.Queue()
-    with ctx.Pool(workers, initializer=_worker_init, initargs=(scene_path, prog)) as pool:
-        results = pool.imap_unordered(_collect_shard, todo)
-        finished = 0
-        while finished < len(todo):
-            try:
-                index, entry = results.next(timeout=0.2)
-            except mp.TimeoutError:
-                pass
-            else:
-                done[index] = entry
-                manifest["shards"] = [done[k] for k in sorted(done)]
-                _write_manifest(directory, manifest)
-                finished += 1
-            while True:
-                try:
-                    bar.update(prog.get_nowait())
-                except queue.Empty:
-                    break
+    own = executor is None
+    executor = Executor() if own else executor
+    try:
+        # shards come back as bytes, in any order; each is written, then listed, at once
+        for index, data in executor.map(_collect_shard, todo, _worker_init, (scene_path,), ordered=False):
+            done[index] = write_shard(directory / _shard_name(index), data)
+            manifest["shards"] = [done[k] for k in sorted(done)]
+            _write_manifest(directory, manifest)
+            bar.update(done[index]["count"])
+    finally:
+        if own:
+            executor.close()
     bar.close()
     return manifest
 

@@ -18,23 +18,24 @@ the target grasped / episodes; APC = mean pushes per episode; PSR = pushes after
 P (the same GSP for every method) rose / pushes. 95% intervals: Wilson for the rates,
 a percentile bootstrap (2,000 resamples, fixed seed) for APC.
 
-Episodes run in ``workers`` spawned processes, each with its own env, predictor and
-policies; per-episode records are cached in the workdir's ``eval/episodes.jsonl`` so an
-interrupted evaluation resumes.
+Episodes run on the ``[run]`` executor's workers (:mod:`jpg.executor`), each with its own
+env, predictor and policies (sent by the driver); per-episode records are cached in the
+workdir's ``eval/episodes.jsonl`` so an interrupted evaluation resumes.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import multiprocessing as mp
-import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from jpg import executor as executor_lib
 from jpg import plots
 from jpg import policy as policy_lib
+from jpg.executor import Executor
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
 from jpg.recipe import METHODS, Recipe, check_seeds
@@ -206,16 +207,21 @@ class Runner:
 
 
 _RUNNER: Runner | None = None
+_RUNNER_DIR = None
 
 
-def _init_worker(workdir: str, recipe: Recipe) -> None:
-    global _RUNNER
-    _RUNNER = Runner(workdir, recipe)
+def _init_worker(files: dict[str, bytes], recipe: Recipe) -> None:
+    """A worker's Runner, on the trained models the driver sent (``executor.pack``)."""
+    global _RUNNER, _RUNNER_DIR
+    _RUNNER_DIR = tempfile.TemporaryDirectory(prefix="jpg-eval-")
+    _RUNNER = Runner(executor_lib.unpack(files, _RUNNER_DIR.name), recipe)
 
 
 def _job(job: tuple) -> dict:
     method, seed, tau, max_pushes = job
-    return _RUNNER.episode(method, seed, tau, max_pushes)
+    rec = _RUNNER.episode(method, seed, tau, max_pushes)
+    rec["max_pushes"] = max_pushes
+    return rec
 
 
 def _key(job: tuple) -> str:
@@ -223,9 +229,14 @@ def _key(job: tuple) -> str:
     return f"{method}|{seed}|{tau:.4f}|{max_pushes}"
 
 
-def run_jobs(workdir: Path, recipe, jobs: list[tuple], progress: bool = True) -> dict[str, dict]:
-    """Run episode jobs (method, seed, tau, max_pushes) in worker processes; cached, resumable."""
-    cache_path = Workdir(workdir).eval_episodes
+def run_jobs(
+    workdir: Path, recipe: Recipe, jobs: list[tuple], progress: bool = True, executor: Executor | None = None
+) -> dict[str, dict]:
+    """Run episode jobs (method, seed, tau, max_pushes) on the executor's workers (default: a
+    local pool); every finished episode is appended to the cache at once, so an interrupted
+    evaluation resumes."""
+    wd = Workdir(workdir)
+    cache_path = wd.eval_episodes
     cache_path.parent.mkdir(parents=True, exist_ok=True)
     done: dict[str, dict] = {}
     if cache_path.exists():
@@ -236,26 +247,28 @@ def run_jobs(workdir: Path, recipe, jobs: list[tuple], progress: bool = True) ->
                 continue
             done[_key((rec["method"], rec["seed"], rec["tau"], rec["max_pushes"]))] = rec
     todo = [j for j in jobs if _key(j) not in done]
-    workers = recipe.eval.workers or os.cpu_count() or 1
-    workers = max(1, min(workers, len(todo)))
     bar = progress_bar(
         total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
     )
     if todo:
-        with open(cache_path, "a") as f:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, _init_worker, (str(workdir), recipe)) as pool:
-                for job, rec in zip(todo, pool.imap(_job, todo)):
-                    rec["max_pushes"] = job[3]
+        models = executor_lib.pack(wd.root, [p.relative_to(wd.root) for p in (wd.ae, wd.gsp, wd.policies)])
+        own = executor is None
+        executor = Executor(recipe.run) if own else executor
+        try:
+            with open(cache_path, "a") as f:
+                for job, rec in zip(todo, executor.map(_job, todo, _init_worker, (models, recipe))):
                     f.write(json.dumps(rec) + "\n")
                     f.flush()
                     done[_key(job)] = rec
                     bar.update(1)
+        finally:
+            if own:
+                executor.close()
     bar.close()
     return {_key(j): done[_key(j)] for j in jobs}
 
 
-def evaluate(workdir: Path, recipe, progress: bool = True) -> dict:
+def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
     """Every method on the recipe's evaluation seeds, plus the threshold sweep; returns results.json's dict."""
     cfg = recipe.eval
     check_seeds(recipe, workdir)
@@ -264,7 +277,7 @@ def evaluate(workdir: Path, recipe, progress: bool = True) -> dict:
     sweep_seeds = seeds[: cfg.sweep_scenes]
     sweep_taus = [t for t in cfg.sweep_taus if not math.isclose(t, cfg.tau_threshold)] if "ours" in cfg.methods else []
     sweep_jobs = [("ours", s, t, cfg.max_pushes) for t in sweep_taus for s in sweep_seeds]
-    recs = run_jobs(workdir, recipe, jobs + sweep_jobs, progress)
+    recs = run_jobs(workdir, recipe, jobs + sweep_jobs, progress, executor)
     methods = {}
     for m in cfg.methods:
         eps = [recs[_key((m, s, cfg.tau_threshold, cfg.max_pushes))] for s in seeds]

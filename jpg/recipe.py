@@ -1,7 +1,8 @@
 """Recipes (``train/*.toml``): one section per stage, loaded into a frozen :class:`Recipe`,
 and every check that spans sections, made before any work starts.
 
-Sections: ``[collect]`` (:class:`jpg.data.CollectConfig`), ``[ae]``
+Sections: ``[run]`` (:class:`jpg.executor.RunConfig`: where the parallel stages run),
+``[collect]`` (:class:`jpg.data.CollectConfig`), ``[ae]``
 (:class:`jpg.autoencoder.AEConfig`), ``[gsp]`` (:class:`jpg.gsp.GSPConfig`), ``[sac]`` and
 ``[sac_no_gsp]`` (:class:`jpg.rollout.SACStageConfig`: our GSP-rewarded policy and the
 baseline without the GSP; :data:`POLICIES` maps each policy to its section) and
@@ -23,6 +24,7 @@ from pathlib import Path
 from jpg.autoencoder import AEConfig
 from jpg.config import ConfigError, bounds, choices, load_toml
 from jpg.data import CollectConfig
+from jpg.executor import RunConfig
 from jpg.gsp import GSPConfig
 from jpg.rollout import SACStageConfig
 from jpg.sim.config import load_scene, resolve_scene
@@ -45,7 +47,6 @@ class EvalConfig:
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
     sweep_scenes: int = field(default=50, metadata=bounds(0, 100_000))  # the first scenes of the list
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
-    workers: int = field(default=0, metadata=bounds(0, 256))  # 0: one per CPU
 
     def seeds(self) -> list[int]:
         return [self.first_seed + i for i in range(self.num_scenes)]
@@ -56,6 +57,7 @@ class Recipe:
     """A training recipe (``train/*.toml``): one section per stage."""
 
     name: str = "default"
+    run: RunConfig = field(default_factory=RunConfig)
     collect: CollectConfig = field(default_factory=CollectConfig)
     ae: AEConfig = field(default_factory=AEConfig)
     gsp: GSPConfig = field(default_factory=GSPConfig)

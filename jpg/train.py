@@ -14,10 +14,10 @@ The workdir's layout is :mod:`jpg.workdir`'s (``python -m jpg.train --help`` pri
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
-import multiprocessing as mp
-import os
 import sys
+import tempfile
 import textwrap
 import time
 from dataclasses import replace
@@ -28,10 +28,13 @@ import numpy as np
 
 from jpg import autoencoder as ae_lib
 from jpg import ckpt, data, evaluate, metrics, rollout
+from jpg import executor as executor_lib
 from jpg import gsp as gsp_lib
 from jpg import workdir as layout
-from jpg.config import ConfigError, to_dict
+from jpg.config import ConfigError, from_dict, to_dict
+from jpg.executor import Executor, RunConfig
 from jpg.predictor import load_autoencoder, load_gsp
+from jpg.progress import bar as progress_bar
 from jpg.recipe import POLICIES, Recipe, load_recipe
 from jpg.sim.config import load_scene
 from jpg.sim.env import PushGraspEnv
@@ -45,7 +48,7 @@ SECTIONS = {  # the recipe sections each stage's results depend on
     "sac": ("collect", "ae", "gsp", "sac", "sac_no_gsp"),
     "eval": ("collect", "ae", "gsp", "sac", "sac_no_gsp", "eval"),
 }
-RESULT_FREE_KEYS = {"collect": {"workers"}, "eval": {"workers"}}  # do not change any result
+RESULT_FREE_SECTIONS = {"run"}  # where the work runs changes no result
 __all__ = ["STAGES", "Recipe", "load_recipe", "main", "run", "to_dict"]
 
 
@@ -58,14 +61,15 @@ def _write_json(path: Path, obj) -> None:
     tmp.replace(path)
 
 
-def stage_collect(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
+def stage_collect(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
     wd = Workdir(workdir)
     t0 = time.perf_counter()
-    manifest = data.collect(recipe.collect, wd.data, progress=progress)
+    with _executor(recipe, executor) as ex:
+        manifest = data.collect(recipe.collect, wd.data, progress=progress, executor=ex)
     return {"summary": data.summary(wd.data), "counts": manifest["counts"], "seconds": time.perf_counter() - t0}
 
 
-def stage_ae(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
+def stage_ae(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
     """Train the autoencoder on the train split (:func:`jpg.autoencoder.train`; resumable)."""
     wd = Workdir(workdir)
     cfg = recipe.ae
@@ -106,7 +110,7 @@ def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dic
     return out
 
 
-def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
+def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
     """Encode every split, train the GSP on train with early stopping on val, test on test."""
     wd = Workdir(workdir)
     t0 = time.perf_counter()
@@ -135,41 +139,66 @@ def _latent_norm(wd: Workdir) -> tuple[np.ndarray, np.ndarray]:
     return z.mean(axis=0).astype(np.float32), (z.std(axis=0) + 1e-3).astype(np.float32)
 
 
-def _train_policy(args: tuple) -> dict:
-    """One SAC run (in its own process when the stage runs both at once)."""
-    recipe, workdir, method, progress, position = args
-    wd = Workdir(workdir)
+def _train_policy(job: tuple) -> dict:
+    """One SAC run, in a worker process: in the workdir itself when the worker shares the
+    driver's filesystem, else in a temporary folder whose files go back to the driver."""
+    recipe, workdir, files, method, mean, std, progress, position = job
+    with tempfile.TemporaryDirectory(prefix="jpg-sac-") as tmp:
+        wd = Workdir(workdir if workdir is not None else executor_lib.unpack(files, tmp))
+        run = wd.sac(method)
+        env = PushGraspEnv(recipe.collect.scene)
+        try:
+            cfg = recipe.policy(method)
+            res = rollout.train(cfg, load_gsp(wd.root), env, run, mean, std, progress=progress, bar_position=position)
+        finally:
+            env.close()
+        out = {"summary": json.loads(run.summary.read_text()) | {"wall_seconds": res.seconds}}
+        if workdir is None:
+            out["files"] = executor_lib.pack(wd.root, _sac_folders(wd, method))
+        return out
+
+
+def _sac_folders(wd: Workdir, method: str) -> list[Path]:
     run = wd.sac(method)
-    mean, std = _latent_norm(wd)
-    env = PushGraspEnv(recipe.collect.scene)
-    try:
-        cfg = recipe.policy(method)
-        res = rollout.train(cfg, load_gsp(wd.root), env, run, mean, std, progress=progress, bar_position=position)
-    finally:
-        env.close()
-    return json.loads(run.summary.read_text()) | {"wall_seconds": res.seconds}
+    return [p.relative_to(wd.root) for p in (run.root, run.ckpt, run.policy)]
 
 
-def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
-    """Train ours (GSP reward) and the sac_no_gsp baseline; both at once when there are 2+ CPUs."""
+def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
+    """Train ours (GSP reward) and the sac_no_gsp baseline, in parallel on the executor's workers."""
     wd = Workdir(workdir)
     t0 = time.perf_counter()
-    jobs = [(recipe, str(workdir), method, progress, i) for i, method in enumerate(POLICIES)]
-    if (os.cpu_count() or 1) >= 2:
-        with mp.get_context("spawn").Pool(2) as pool:
-            out = pool.map(_train_policy, jobs)
-    else:
-        out = [_train_policy(j) for j in jobs]
+    mean, std = _latent_norm(wd)
+    with _executor(recipe, executor) as ex:
+        shared = ex.shares_filesystem
+        jobs = []
+        for i, method in enumerate(POLICIES):
+            files = None if shared else executor_lib.pack(wd.root, ["ckpt/ae", "ckpt/gsp", *_sac_folders(wd, method)])
+            local_bar = progress and ex.kind == "local"
+            jobs.append((recipe, str(wd.root) if shared else None, files, method, mean, std, local_bar, i))
+        out = {}
+        bar = progress_bar(total=len(jobs), desc="sac: runs", unit="run", progress=progress and ex.kind != "local")
+        for method, res in zip(POLICIES, ex.map(_train_policy, jobs)):
+            if "files" in res:
+                executor_lib.unpack(res["files"], wd.root)
+            out[method] = res["summary"]
+            bar.update(1)
+        bar.close()
     runs = {m: rollout.read_episodes(wd.sac(m).episodes) for m in POLICIES}
     rollout.plot_curves(runs, wd.figure("sac_reward"), wd.figure("grasp_success_training"))
-    return {**dict(zip(POLICIES, out)), "seconds": time.perf_counter() - t0}
+    return {**out, "seconds": time.perf_counter() - t0}
 
 
-def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True) -> dict:
+def _executor(recipe: Recipe, executor: Executor | None):
+    """The run's executor, or (when a stage runs on its own) one made from ``[run]``."""
+    return contextlib.nullcontext(executor) if executor is not None else Executor(recipe.run)
+
+
+def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
     """Table I on the recipe's evaluation scenes, the threshold sweep, the filmstrip and report.md."""
     wd = Workdir(workdir)
     t0 = time.perf_counter()
-    results = evaluate.evaluate(workdir, recipe, progress=progress)
+    with _executor(recipe, executor) as ex:
+        results = evaluate.evaluate(workdir, recipe, progress=progress, executor=ex)
     results["seconds"] = time.perf_counter() - t0
     _write_json(wd.results, results)
     evaluate.plot_sweep(results, wd.figure("threshold_sweep"))
@@ -213,10 +242,7 @@ def _check_unchanged(wd: Workdir, now: dict) -> None:
         if not wd.stage_done(stage).is_file():
             continue
         for sec in SECTIONS[stage]:
-            free = RESULT_FREE_KEYS.get(sec, set())
-            a = {k: v for k, v in before.get(sec, {}).items() if k not in free}
-            b = {k: v for k, v in now.get(sec, {}).items() if k not in free}
-            if sec in before and a != b:
+            if sec in before and sec not in RESULT_FREE_SECTIONS and before[sec] != now.get(sec):
                 raise ConfigError(
                     f"{wd.root}: the finished stage '{stage}' used another [{sec}] section ({wd.recipe}); "
                     "use a new --workdir, or --force to go on anyway"
@@ -232,17 +258,18 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
         _check_unchanged(wd, now)
     wd.recipe.write_text(json.dumps(now, indent=1))
     reports = {}
-    for stage in stages:
-        done = wd.stage_done(stage)
-        if done.is_file():
-            reports[stage] = json.loads(done.read_text())
-            print(f"[{stage}] finished earlier, skipped ({done})")
-            continue
-        print(f"[{stage}] running")
-        report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress)
-        _write_json(done, report)
-        reports[stage] = report
-        print(f"[{stage}] done: {json.dumps(report)[:300]}")
+    with Executor(recipe.run) as ex:  # started on first use (Ray once for the whole run)
+        for stage in stages:
+            done = wd.stage_done(stage)
+            if done.is_file():
+                reports[stage] = json.loads(done.read_text())
+                print(f"[{stage}] finished earlier, skipped ({done})")
+                continue
+            print(f"[{stage}] running")
+            report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress, executor=ex)
+            _write_json(done, report)
+            reports[stage] = report
+            print(f"[{stage}] done: {json.dumps(report)[:300]}")
     return reports
 
 
@@ -268,8 +295,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workdir", default=None, help="output folder (default: runs/<recipe name>)")
     parser.add_argument("--stages", default=",".join(STAGES), help=f"comma-separated subset of {','.join(STAGES)}")
     parser.add_argument(
-        "--workers", type=int, default=None, help="collection worker processes (default: the recipe's; 0 = CPU count)"
+        "--workers",
+        type=int,
+        default=None,
+        help="worker processes (default: the recipe's [run] workers; 0 = CPU count)",
     )
+    parser.add_argument(
+        "--executor", choices=("local", "ray"), default=None, help="where the parallel stages run (default: [run])"
+    )
+    parser.add_argument("--address", default=None, help="ray: 'auto' or host:port of a running cluster")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     parser.add_argument("--force", action="store_true", help="go on in a workdir made by another recipe")
     args = parser.parse_args(argv)
@@ -278,7 +312,11 @@ def main(argv: list[str] | None = None) -> int:
         if args.workers is not None:
             if args.workers < 0:
                 raise ConfigError(f"--workers must be 0 (one per CPU) or more, got {args.workers}")
-            recipe = replace(recipe, collect=replace(recipe.collect, workers=args.workers))
+            recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
+        if args.executor is not None or args.address is not None:
+            address = args.address if args.address is not None else recipe.run.address
+            run_cfg = replace(recipe.run, executor=args.executor or recipe.run.executor, address=address)
+            recipe = replace(recipe, run=from_dict(RunConfig, to_dict(run_cfg), source="--executor/--address"))
         stages = [s.strip() for s in args.stages.split(",") if s.strip()]
         bad = [s for s in stages if s not in STAGES]
         if bad:

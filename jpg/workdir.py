@@ -100,8 +100,13 @@ class Workdir:
     def gsp_metrics(self) -> Path:
         return self.root / "gsp" / "metrics.json"
 
+    @property
+    def policies(self) -> Path:
+        """``ckpt/policy``: every trained push policy's inference checkpoint."""
+        return self.ckpt / "policy"
+
     def sac(self, policy: str) -> SACRun:
-        return SACRun(self.root / "sac" / policy, self.ckpt / "sac" / policy, self.ckpt / "policy" / policy)
+        return SACRun(self.root / "sac" / policy, self.ckpt / "sac" / policy, self.policies / policy)
 
     @property
     def eval_episodes(self) -> Path:

@@ -12,8 +12,9 @@ import pytest
 
 from jpg import data
 from jpg.data import CollectConfig, DataError
+from jpg.executor import Executor, RunConfig
 
-CFG = CollectConfig(num_attempts=12, shard_size=4, push_share=0.5, max_pushes=2, workers=2)
+CFG = CollectConfig(num_attempts=12, shard_size=4, push_share=0.5, max_pushes=2)
 
 
 @pytest.fixture(scope="module")
@@ -40,10 +41,15 @@ def test_manifest_and_shards(collected):
 
 
 def test_same_seeds_same_data_whatever_the_workers(collected, tmp_path):
-    data.collect(replace(CFG, workers=1), tmp_path, progress=False)
+    with Executor(RunConfig(workers=1)) as one:
+        data.collect(CFG, tmp_path, progress=False, executor=one)
     a, b = data.load(collected), data.load(tmp_path)
     for k in data.ARRAYS:
         np.testing.assert_array_equal(a[k], b[k])
+    # the shards are the same bytes, not only the same arrays
+    assert [e["sha256"] for e in data.read_manifest(tmp_path)["shards"]] == [
+        e["sha256"] for e in data.read_manifest(collected)["shards"]
+    ]
 
 
 def test_splits_are_disjoint_by_seed(collected):
@@ -107,7 +113,7 @@ def test_ctrl_c_then_resume_equals_one_run(collected, tmp_path):
         f"""
         from jpg.data import CollectConfig, collect
         if __name__ == "__main__":
-            collect(CollectConfig(num_attempts=12, shard_size=4, push_share=0.5, max_pushes=2, workers=1),
+            collect(CollectConfig(num_attempts=12, shard_size=4, push_share=0.5, max_pushes=2),
                     {str(tmp_path)!r}, progress=False)
         """
     )

@@ -87,13 +87,70 @@ def test_update_moves_target_by_tau_towards_new_critic():
     assert int(new.step) == 1
 
 
-def test_critic_ensemble_has_two_independent_heads():
+def _head(params, i):
+    """Head ``i``'s parameters, as a lone :class:`sac.QNet` takes them."""
+    (inner,) = params.values()  # the vmapped QNet's scope
+    return jax.tree_util.tree_map(lambda x: x[i], inner)
+
+
+def _perturb_head(params, i, by):
+    return jax.tree_util.tree_map(lambda x: x.at[i].add(by), params)
+
+
+def test_critic_ensemble_is_two_separately_parametrised_qnets():
     agent = _agent()
     state = agent.init(jax.random.key(0))
     b = _batch(jax.random.key(1), 5)
     q = agent.critic_net.apply({"params": state.critic}, b["obs"], b["action"])
     assert q.shape == (2, 5)
-    assert not np.allclose(q[0], q[1])
+    # every parameter is stacked, one slice per head, and the ensemble's output i is a
+    # plain QNet applied with slice i (not one head broadcast, not shared weights)
+    for leaf in jax.tree_util.tree_leaves(state.critic):
+        assert leaf.shape[0] == 2
+    qnet = sac.QNet(tuple(agent.cfg.hidden))
+    for i in range(2):
+        alone = qnet.apply({"params": _head(state.critic, i)}, b["obs"], b["action"])
+        np.testing.assert_allclose(q[i], alone, rtol=1e-6, atol=1e-6)
+    # changing head 0's parameters changes its Q values and leaves head 1's exactly as they were
+    q2 = agent.critic_net.apply({"params": _perturb_head(state.critic, 0, 0.05)}, b["obs"], b["action"])
+    assert np.abs(np.asarray(q2[0] - q[0])).min() > 1e-3
+    np.testing.assert_array_equal(q2[1], q[1])
+
+
+def test_critic_heads_are_trained_each_on_its_own_loss():
+    """The critic loss is a sum of one MSE per head: head 1's update cannot depend on head 0."""
+    agent = _agent()
+    state = agent.init(jax.random.key(0))
+    batch, key = _batch(jax.random.key(1), 8), jax.random.key(2)
+    # the same state but for head 0 of the online critic (the targets stay the same)
+    other = state.replace(critic=_perturb_head(state.critic, 0, 0.05))
+    update = jax.jit(agent.update)
+    new, _ = update(state, batch, key)
+    new_other, _ = update(other, batch, key)
+    for i in range(2):
+        moved = [
+            np.abs(np.asarray(n - o)).max()
+            for n, o in zip(
+                jax.tree_util.tree_leaves(_head(new.critic, i)), jax.tree_util.tree_leaves(_head(state.critic, i))
+            )
+        ]
+        assert max(moved) > 1e-5, i  # each head is trained
+    for n, o in zip(
+        jax.tree_util.tree_leaves(_head(new.critic, 1)), jax.tree_util.tree_leaves(_head(new_other.critic, 1))
+    ):
+        np.testing.assert_allclose(n, o, rtol=0, atol=1e-7)
+    diff0 = [
+        np.abs(np.asarray(n - o - 0.05)).max()
+        for n, o in zip(
+            jax.tree_util.tree_leaves(_head(new_other.critic, 0)), jax.tree_util.tree_leaves(_head(new.critic, 0))
+        )
+    ]
+    assert max(diff0) > 1e-7  # head 0's own update did change with its parameters
+    # after several updates the two heads are still two different networks
+    for k in range(3, 8):
+        new, _ = update(new, _batch(jax.random.key(k), 8), jax.random.key(100 + k))
+    q = np.asarray(agent.critic_net.apply({"params": new.critic}, batch["obs"], batch["action"]))
+    assert np.abs(q[0] - q[1]).min() > 1e-4
 
 
 def test_temperature_falls_when_entropy_exceeds_target():
@@ -140,11 +197,48 @@ def test_sac_learns_a_continuous_bandit():
     assert int(state.step) == 3000
 
 
-def test_act_is_deterministic_without_key_and_in_range():
+def test_act_is_tanh_of_the_actor_mean_or_of_the_keyed_sample():
     agent = _agent()
     state = agent.init(jax.random.key(0))
-    obs = jnp.ones((7, 4)) * 30.0
+    obs = jnp.concatenate([jax.random.normal(jax.random.key(5), (6, 4)), jnp.ones((1, 4)) * 30.0])
     a1, a2 = agent.act(state.actor, obs), agent.act(state.actor, obs)
     np.testing.assert_array_equal(a1, a2)
-    s = agent.act(state.actor, obs, jax.random.key(3))
-    assert s.shape == (7, 3) and np.all(np.abs(np.asarray(s)) <= 1.0)
+    mean, log_std = agent.actor_net.apply({"params": state.actor}, obs)
+    assert a1.shape == (7, 3)
+    np.testing.assert_allclose(a1, np.tanh(np.asarray(mean, np.float64)), rtol=1e-5, atol=1e-6)
+    # with a key: tanh of mean + std * the key's own standard normal draw
+    key = jax.random.key(3)
+    s = agent.act(state.actor, obs, key)
+    u = np.asarray(mean, np.float64) + np.exp(np.asarray(log_std, np.float64)) * np.asarray(
+        jax.random.normal(key, mean.shape), np.float64
+    )
+    assert s.shape == (7, 3)
+    np.testing.assert_allclose(s, np.tanh(u), rtol=1e-5, atol=1e-5)
+    assert not np.allclose(s[:6], a1[:6], atol=1e-3)
+
+
+def _ref_squashed_log_prob(u, mean, log_std):
+    """float64 reference; log(1 - tanh(u)^2) = log(sech(u)^2) = log 4 - 2|u| - 2 log1p(exp(-2|u|))."""
+    u, m, ls = (np.asarray(x, np.float64) for x in (u, mean, log_std))
+    z = (u - m) / np.exp(ls)
+    jac = math.log(4.0) - 2 * np.abs(u) - 2 * np.log1p(np.exp(-2 * np.abs(u)))
+    return np.sum(-0.5 * z**2 - ls - 0.5 * math.log(2 * math.pi) - jac, axis=-1)
+
+
+@pytest.mark.parametrize(
+    "mean, log_std",
+    [
+        ([[0.3, -1.2, 2.0], [0.0, 0.5, -0.7]], [[-0.5, 0.2, -1.0], [0.0, -2.0, 0.3]]),
+        ([[40.0, -35.0, 12.0]], [[-4.0, -3.0, -5.0]]),  # saturated: tanh(u) is +-1 in float32
+    ],
+)
+def test_sample_action_log_prob_is_that_of_its_own_u(mean, log_std):
+    mean, log_std = jnp.array(mean), jnp.array(log_std)
+    key = jax.random.key(7)
+    a, logp = sac.sample_action(key, mean, log_std)
+    u = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+    np.testing.assert_allclose(a, np.tanh(np.asarray(u, np.float64)), rtol=1e-6, atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(logp)))
+    ref = _ref_squashed_log_prob(u, mean, log_std)
+    np.testing.assert_allclose(logp, ref, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(sac.squashed_log_prob(u, mean, log_std), ref, rtol=1e-5, atol=1e-3)

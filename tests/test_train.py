@@ -126,8 +126,8 @@ def test_sections_of_unfinished_stages_may_change(tmp_path):
     worse = replace(changed, collect=replace(recipe.collect, num_attempts=81))
     with pytest.raises(ConfigError, match=r"\[collect\]"):
         train.run(worse, work, stages=(), progress=False)
-    more_workers = replace(changed, collect=replace(recipe.collect, workers=5))
-    train.run(more_workers, work, stages=(), progress=False)  # the worker count changes no result
+    more_workers = replace(changed, run=replace(recipe.run, workers=5, executor="ray"))
+    train.run(more_workers, work, stages=(), progress=False)  # where the work runs changes no result
 
 
 def test_bad_workers_flag(tmp_path, capsys):

@@ -71,21 +71,98 @@ def test_grasp_terminates_and_reports(env):
     assert terminated and not truncated
     assert isinstance(info["grasp_success"], bool)
     assert reward == float(info["grasp_success"])
-    if info["grasp_success"]:
-        assert info["num_blocks"] == 10 and obs["mask"].sum() == 0
+    # a grasped target is removed; a missed one stays in the scene
+    assert info["num_blocks"] == 11 - int(info["grasp_success"])
+    assert (info["target_position"] is None) == info["grasp_success"]
+    assert (info["grasp_lift_m"] >= env.cfg.grasp.success_height_m) or not info["grasp_success"]
+
+
+def _block(half, pos, yaw=0.0):
+    return {"half_extents": list(half), "position": list(pos), "yaw": yaw}
+
+
+def test_grasp_of_a_lone_block_succeeds_and_removes_it(env):
+    # a free block on the floor (lone-block grasps succeed, tests/sim/test_physics.py), and
+    # a far neighbour that must stay where it is
+    scene = [
+        _block((0.0125, 0.02, 0.015), (0.02, -0.01, 0.015), 0.5),
+        _block((0.015, 0.02, 0.0125), (-0.08, 0.08, 0.0125)),
+    ]
+    obs0, info0 = env.reset(seed=0, options={"scene": scene, "target": 0})
+    target, neighbour = env.world.blocks
+    neighbour_pos = env.world.pose(neighbour)[0]
+    assert info0["target_index"] == 0 and info0["num_blocks"] == 2 and obs0["mask"].sum() > 20
+    obs, reward, terminated, truncated, info = env.step(grasp_action())
+    assert info["grasp_success"] is True and reward == 1.0
+    assert terminated and not truncated
+    # lifted by at least the success height, and by no more than the lift itself
+    g = env.cfg.grasp
+    assert g.success_height_m <= info["grasp_lift_m"] <= g.lift_m + 0.01
+    # removed: gone from the world, the info and the mask; the neighbour is untouched
+    assert env.world.blocks == [neighbour] and info["num_blocks"] == 1
+    assert info["target_position"] is None and not info["target_in_workspace"]
+    assert obs["mask"].sum() == 0
+    np.testing.assert_allclose(env.world.pose(neighbour)[0], neighbour_pos, atol=1e-4)
+
+
+def test_grasp_of_a_boxed_in_block_fails_and_leaves_it(env):
+    # taller neighbours 0.5 mm from both sides of the narrow axis: the open jaw cannot get
+    # down beside the target
+    w, h = 0.03, 0.015
+    scene = [
+        _block((w / 2, 0.025, h), (0.0, 0.0, h)),
+        _block((0.03, 0.04, 0.02), (w / 2 + 0.03 + 0.0005, 0.0, 0.02)),
+        _block((0.03, 0.04, 0.02), (-w / 2 - 0.03 - 0.0005, 0.0, 0.02)),
+    ]
+    obs0, info0 = env.reset(seed=0, options={"scene": scene, "target": 0})
+    obs, reward, terminated, truncated, info = env.step(grasp_action())
+    assert info["grasp_success"] is False and reward == 0.0
+    assert terminated and not truncated
+    assert info["grasp_lift_m"] < env.cfg.grasp.success_height_m
+    # the target is still there, still the target, about where it was
+    assert info["num_blocks"] == 3 and info["target_index"] == 0 and info["target_in_workspace"]
+    np.testing.assert_allclose(info["target_position"], info0["target_position"], atol=5e-3)
+    assert obs["mask"].sum() > 0.5 * obs0["mask"].sum()
+
+
+def _poses(env):
+    return [np.concatenate(env.world.pose(u)) for u in env.world.blocks]
 
 
 def test_truncated_after_max_pushes_plus_one(env):
-    env.reset(seed=11)
-    rng = np.random.default_rng(0)
-    for i in range(5):
-        _, _, terminated, truncated, info = env.step(push_action(*rng.uniform(-1, 1, 3)))
-        if terminated:
-            pytest.skip("the target left the workspace before the limit (seed-dependent)")
-        assert not truncated and info["num_pushes"] == i + 1
-    _, _, terminated, truncated, info = env.step(push_action(0.0, 0.0, 0.0))
-    assert truncated and not terminated
+    h = 0.015
+    # the target at the centre and a neighbour 2 cm off its +x face
+    scene = [_block((h, h, h), (0.0, 0.0, h)), _block((h, 0.02, h), (2 * h + 0.02, 0.0, h))]
+    half_box = np.asarray(env.cfg.push.box_m) / 2
+    # the push asked for on the refused step: contact on the neighbour's face, radial +x.
+    # Carried out, it moves the neighbour several centimetres:
+    refused = push_action((h + 0.02) / half_box[0], 0.0, 0.0)
+    env.reset(seed=0, options={"scene": scene, "target": 0})
+    start = _poses(env)
+    env.step(refused)
+    assert np.linalg.norm(_poses(env)[1][:2] - start[1][:2]) > 0.02
+
+    env.reset(seed=0, options={"scene": scene, "target": 0})
+    # five pushes at far corners of the push box on the -x side, travelling away from
+    # the target: they touch no block, so the target certainly stays in the workspace
+    clear = [(-0.9, -0.9, 0.0), (-0.9, 0.0, 0.0), (-0.9, 0.9, 0.0), (-0.9, -0.5, 0.5), (-0.9, 0.5, -0.5)]
+    for i, point in enumerate(clear):
+        obs, _, terminated, truncated, info = env.step(push_action(*point))
+        assert not terminated and not truncated and info["num_pushes"] == i + 1
+        assert not info.get("push_refused", False) and "push_start" in info
+    for a, b in zip(_poses(env), start):
+        np.testing.assert_allclose(a[:3], b[:3], atol=2e-3)  # the layout of the control push
+    before = _poses(env)
+    obs6, reward, terminated, truncated, info = env.step(refused)
+    assert truncated and not terminated and reward == 0.0
     assert info["push_refused"] and info["num_pushes"] == 5
+    # the sixth push was not carried out: nothing moved, no push was reported
+    assert "push_start" not in info and "push_end" not in info
+    for a, b in zip(_poses(env), before):
+        np.testing.assert_array_equal(a, b)
+    assert _obs_equal(obs, obs6)
+    with pytest.raises(RuntimeError, match="after the episode ended"):
+        env.step(refused)
 
 
 def test_fixed_direction_push_can_push_target_out_of_workspace():

@@ -1,0 +1,109 @@
+"""The Ray executor: the same shards and episodes as the local pool, a killed worker loses
+nothing, and an address nobody answers at fails in seconds."""
+
+import json
+import shutil
+import threading
+import time
+
+import pytest
+
+ray = pytest.importorskip("ray")  # in the test extra; CI runs these
+
+from jpg import data, evaluate  # noqa: E402
+from jpg.config import ConfigError, from_dict  # noqa: E402
+from jpg.data import CollectConfig  # noqa: E402
+from jpg.executor import Executor, RunConfig  # noqa: E402
+from jpg.recipe import load_recipe  # noqa: E402
+
+CFG = CollectConfig(num_attempts=24, shard_size=3, push_share=0.5, max_pushes=2)
+
+
+@pytest.fixture(scope="module")
+def ray_executor():
+    with Executor(RunConfig(executor="ray", workers=2)) as ex:
+        ex.ray()
+        yield ex
+
+
+@pytest.fixture(scope="module")
+def local_data(tmp_path_factory):
+    d = tmp_path_factory.mktemp("local")
+    data.collect(CFG, d, progress=False)
+    return data.read_manifest(d)
+
+
+def _shards(manifest):
+    return [(e["file"], e["count"], e["sha256"]) for e in manifest["shards"]]
+
+
+def test_ray_and_local_give_byte_identical_shards(ray_executor, local_data, tmp_path):
+    data.collect(CFG, tmp_path, progress=False, executor=ray_executor)
+    got = data.read_manifest(tmp_path)
+    assert _shards(got) == _shards(local_data)
+    assert got["counts"] == local_data["counts"]
+
+
+def _ray_task_workers():
+    import psutil
+
+    out = []
+    for p in psutil.process_iter(["pid", "cmdline"]):
+        cmd = " ".join(p.info["cmdline"] or [])
+        if cmd.startswith("ray::_run_item"):
+            out.append(p)
+    return out
+
+
+def test_a_killed_worker_loses_no_shard(ray_executor, local_data, tmp_path):
+    """Kill a Ray worker in the middle of a collection: its task runs again elsewhere, the
+    stage completes, and the manifest equals a clean run's."""
+    killed = []
+
+    def killer():
+        deadline = time.time() + 120
+        while time.time() < deadline and not killed:
+            m = tmp_path / "manifest.json"
+            if m.is_file() and json.loads(m.read_text())["shards"]:
+                for p in _ray_task_workers():
+                    p.kill()
+                    killed.append(p.pid)
+                    break
+            time.sleep(0.01)
+
+    t = threading.Thread(target=killer)
+    t.start()
+    data.collect(CFG, tmp_path, progress=False, executor=ray_executor)
+    t.join()
+    assert killed, "no Ray worker was running a task to kill"
+    assert _shards(data.read_manifest(tmp_path)) == _shards(local_data)
+
+
+def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_path):
+    recipe = load_recipe("train/smoke.toml")
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "episodes.jsonl"))
+    local = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    jobs = [(e["method"], e["seed"], e["tau"], e["max_pushes"]) for e in local]
+    got = evaluate.run_jobs(work, recipe, jobs, progress=False, executor=ray_executor)
+    assert list(got.values()) == local
+
+
+def test_an_unreachable_address_fails_in_seconds_naming_it():
+    t0 = time.perf_counter()
+    with pytest.raises(ConnectionError, match="127.0.0.1:9"):
+        Executor(RunConfig(executor="ray", address="127.0.0.1:9")).ray()
+    assert time.perf_counter() - t0 < 10
+
+
+@pytest.mark.parametrize(
+    "section, words",
+    [
+        ({"executor": "local", "address": "auto"}, "'address' is for executor = 'ray'"),
+        ({"executor": "ray", "address": "somewhere"}, "'auto' or 'host:port'"),
+        ({"executor": "slurm"}, "executor"),
+    ],
+)
+def test_bad_run_section(section, words):
+    with pytest.raises(ConfigError, match=words):
+        from_dict(RunConfig, section, source="r.toml")
