@@ -156,7 +156,7 @@ class Runner:
         env, pred = self.env, self.predictor
         obs, info = env.reset(seed=seed)
         z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
-        p = float(pred.predict_latent(z[None])[0])
+        p = float(pred.predict_latent(z[None], obs["mask"][None])[0])
         ps, points, shots = [p], [], []
         in_ws = True
         stop_at_tau = method == "ours"
@@ -173,7 +173,7 @@ class Runner:
                 raise RuntimeError(f"the env refused push {len(points) + 1} of {method} on scene {seed}")
             points.append(a.tolist())
             z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
-            p = float(pred.predict_latent(z[None])[0])
+            p = float(pred.predict_latent(z[None], obs["mask"][None])[0])
             ps.append(p)
             if not info["target_in_workspace"]:
                 in_ws = False

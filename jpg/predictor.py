@@ -5,7 +5,8 @@
     p = predictor(rgb_batch, depth_batch, mask_batch)          # (B,) array
     z = predictor.encode(obs["rgb"], obs["depth"], obs["mask"])  # (128,) latent
 
-Inputs are checked before they reach the network: rgb uint8 (H, W, 3), depth float32
+P is 0 for a view without any target pixel (:func:`without_target_is_zero`). Inputs are
+checked before they reach the network: rgb uint8 (H, W, 3), depth float32
 (H, W) metres, finite, within the camera's range, mask uint8 (H, W) of 0/1, the same
 leading batch shape for all three and the image size the autoencoder was trained on.
 """
@@ -23,6 +24,15 @@ from jpg import ckpt
 from jpg import gsp as gsp_lib
 from jpg.config import from_dict
 from jpg.workdir import Workdir
+
+
+def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
+    """P (B,) with 0 where the view (mask (B, H, W)) shows no pixel of the target.
+
+    The GSP never saw such a view in training (every recorded attempt had its target in
+    the workspace), so it says nothing there; a target out of sight cannot be grasped.
+    """
+    return jnp.where(jnp.any(mask > 0, axis=(-2, -1)), p, 0.0)
 
 
 class GraspPredictor:
@@ -43,7 +53,7 @@ class GraspPredictor:
 
         def predict(ae_p, g_p, rgb, depth, mask):
             z = encode(ae_p, rgb, depth, mask)
-            return jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z))
+            return without_target_is_zero(jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z)), mask)
 
         self._pure_encode = encode
         self._pure_prob = lambda g_p, z: jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z))
@@ -104,9 +114,11 @@ class GraspPredictor:
         z = np.asarray(self._encode(self.ae_params, rgb, depth, mask))
         return z[0] if single else z
 
-    def predict_latent(self, z):
-        """P(success) from latents (B, latent_dim) (for code that encodes once)."""
-        return np.asarray(jax.nn.sigmoid(self._gsp_model.apply({"params": self.gsp_params}, jnp.asarray(z))))
+    def predict_latent(self, z, mask=None):
+        """P(success) from latents (B, latent_dim) (for code that encodes once); with the
+        observations' masks (B, H, W), 0 for a view without target pixels."""
+        p = jax.nn.sigmoid(self._gsp_model.apply({"params": self.gsp_params}, jnp.asarray(z)))
+        return np.asarray(p if mask is None else without_target_is_zero(p, jnp.asarray(mask)))
 
 
 def load_autoencoder(ae_dir: str | Path):

@@ -22,6 +22,11 @@ Two rewards (``SACStageConfig.reward``):
 
 * ``gsp``, the paper's Eq. 2: ``R = 1 + (P(s') - P(s))`` if ``P(s') > 0.5`` else ``-1``;
   the episode terminates when ``P(s') >= tau``; the grasp is recorded, not rewarded.
+
+With either reward, a push that sends the target out of the workspace is a failure: the
+transition is terminal with reward -1 (Eq. 2's failure value), and P of a view without
+target pixels is 0 (:func:`jpg.predictor.without_target_is_zero`), not the GSP's guess on
+a view it never saw.
 * ``latent``, the paper's SAC baseline without the predictor: ``+1`` when the latent
   moved (relative change above ``latent_delta``), else ``-1``, and ``grasp_reward``
   added to the last push when the grasp succeeds (the grasp is made in the last push's
@@ -59,6 +64,7 @@ from jpg import ckpt, plots, replay
 from jpg import policy as policy_lib
 from jpg.config import bounds, choices, to_dict
 from jpg.policy import Policy
+from jpg.predictor import without_target_is_zero
 from jpg.progress import bar as progress_bar
 from jpg.sac import SAC, SACConfig, SACState, transition_example
 from jpg.workdir import SACRun
@@ -304,7 +310,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         stats = EpisodeStats(c.ep_return, c.p_start, c.p, c.pushes, c.env_steps, c.metrics["alpha"])
         reply = io_callback(host, host.shapes, c.mode, policy.to_world(a, c.theta), grasp_after, stats, ordered=True)
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
-        p2 = prob(gsp_params, z2[None])[0]
+        p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
         out = reply.left_workspace
         if use_p:  # Eq. 2
             r = jnp.where(p2 > 0.5, 1.0 + p2 - c.p, -1.0)
@@ -313,6 +319,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
             moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)
             r = jnp.where(moved, 1.0, -1.0) + jnp.where(reply.grasp_success, cfg.grasp_reward, 0.0)
             term = out
+        r = jnp.where(out, -1.0, r)  # pushing the target out of the workspace fails the episode
         trans = {
             "obs": o,
             "action": a,

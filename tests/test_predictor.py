@@ -66,3 +66,20 @@ def test_bad_input_is_refused(predictor, obs, change, exc, words):
 def test_missing_checkpoints(tmp_path):
     with pytest.raises(FileNotFoundError, match="no ae checkpoint"):
         jpg.load_gsp(tmp_path)
+
+
+def test_a_view_without_the_target_has_p_zero():
+    """P of a view with no target pixel is 0 (defined, not the GSP's guess); any pixel restores it."""
+    from jpg.predictor import random_predictor
+
+    pred = random_predictor(0)
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
+    depth = rng.uniform(0.55, 0.6, (2, 64, 64)).astype(np.float32)
+    mask = np.zeros((2, 64, 64), np.uint8)
+    mask[1, 30:33, 30:33] = 1
+    p = pred(rgb, depth, mask)
+    assert p[0] == 0.0 and 0.0 < p[1] < 1.0
+    z = pred.encode(rgb, depth, mask)
+    np.testing.assert_array_equal(pred.predict_latent(z, mask), p)
+    assert pred.predict_latent(z)[0] > 0.0  # without the masks: the network's own value

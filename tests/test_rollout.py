@@ -102,19 +102,22 @@ class _ScriptedEnv:
     """An env whose observations encode a scripted P: every pixel of rgb is 255 * P.
 
     ``script[seed]`` lists P after the reset and after each push; ``"out"`` in place of a
-    value means that push sent the target out of the workspace (its P is then 0.1).
+    value means that push sent the target out of the workspace and out of view: the
+    picture then says P = 0.9 but the mask is empty.
     """
 
     def __init__(self, script: dict, grasp_ok: bool = True):
         self.script, self.grasp_ok = script, grasp_ok
         self.cfg = SimpleNamespace(camera=SimpleNamespace(height=8, width=8))
 
-    def _obs(self, p):
+    def _obs(self, p, visible=True):
         v = np.uint8(round(255 * p))
+        mask = np.zeros((8, 8), np.uint8)
+        mask[3:5, 3:5] = visible
         return {
             "rgb": np.full((8, 8, 3), v, np.uint8),
             "depth": np.zeros((8, 8), np.float32),
-            "mask": np.zeros((8, 8), np.uint8),
+            "mask": mask,
         }
 
     def reset(self, seed):
@@ -127,7 +130,7 @@ class _ScriptedEnv:
         self.k += 1
         p = self.script[self.seed][self.k]
         out = p == "out"
-        return self._obs(0.1 if out else p), 0.0, out, False, {"target_in_workspace": not out}
+        return self._obs(0.9 if out else p, visible=not out), 0.0, out, False, {"target_in_workspace": not out}
 
 
 def test_eq2_both_branches_and_terminal_transitions():
@@ -158,7 +161,8 @@ def test_eq2_both_branches_and_terminal_transitions():
     d = {k: np.asarray(v)[:n] for k, v in carry.buf.data.items()}
     q = lambda x: np.round(x * 255) / 255  # P as the scripted pixels carry it
     want_p = q(np.array([0.3, 0.6, 0.4, 0.2, 0.3, 0.1, 0.2, 0.2]))
-    want_next = q(np.array([0.6, 0.4, 0.8, 0.3, 0.1, 0.2, 0.2, 0.2]))
+    # the view after the target left shows no target: its P is 0, not the picture's 0.9
+    want_next = q(np.array([0.6, 0.4, 0.8, 0.3, 0.0, 0.2, 0.2, 0.2]))
     np.testing.assert_allclose(d["obs"][:, -1], want_p, atol=1e-6)
     np.testing.assert_allclose(d["next_obs"][:, -1], want_next, atol=1e-6)
     want_r = np.where(want_next > 0.5, 1.0 + want_next - want_p, -1.0)
