@@ -1,9 +1,15 @@
-"""Table I: every method on the same held-out scenes (paper IV).
+"""Table I: every method on the same held-out scenes (paper IV), with tau chosen on others.
 
-Methods (each episode starts from ``env.reset(seed=s)`` for the same list of seeds):
+The protocol (:class:`jpg.recipe.SeedBlocks`): tau is chosen on the validation scenes (a
+sweep of ``ours`` over ``eval.sweep_taus``, the rule ``eval.tau_rule``); then every
+method runs once on the test scenes with that tau. Methods (each episode starts from
+``env.reset(seed=s)``, the same seeds for every method):
 
 * ``ours``: while P < tau and fewer than ``max_pushes`` pushes, push with the SAC
   policy's mean action; then grasp.
+* ``heuristic_gsp``, ``random_gsp`` (ablations, gated exactly like ours): the height
+  heuristic's push point, or a uniform random one, while P < tau; then grasp. Ours
+  against them tells the learnt push point from the gate.
 * ``heuristic``: the paper's height baseline: push at the highest point of the depth
   image inside the push box around the target (the target's own pixels excluded, since
   the point is to clear what stands around it), ``max_pushes`` pushes, then grasp.
@@ -16,7 +22,9 @@ An episode also ends, without a grasp, when a push sends the target out of the w
 Metrics (README): GSR = successful grasps / grasp attempts; TCR = episodes ending with
 the target grasped / episodes; APC = mean pushes per episode; PSR = pushes after which
 P (the same GSP for every method) rose / pushes. 95% intervals: Wilson for the rates,
-a percentile bootstrap (2,000 resamples, fixed seed) for APC.
+a percentile bootstrap (2,000 resamples, fixed seed) for APC. Ours against each other
+method, paired by scene: the difference in TCR with a bootstrap interval over scenes and
+the exact McNemar p-value (:func:`paired_tcr`).
 
 Episodes run on the ``[run]`` executor's workers (:mod:`jpg.executor`), each with its own
 env, predictor and policies (sent by the driver); per-episode records are cached in the
@@ -38,7 +46,7 @@ from jpg import policy as policy_lib
 from jpg.executor import Executor
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import METHODS, Recipe, check_seeds
+from jpg.recipe import GATED, METHODS, Recipe, check_seeds
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
 
@@ -68,6 +76,34 @@ def bootstrap_mean(x, n_boot: int = 2000, seed: int = 0, level: float = 0.95) ->
     means = x[rng.integers(0, len(x), (n_boot, len(x)))].mean(axis=1)
     a = (1 - level) / 2
     return (float(np.quantile(means, a)), float(np.quantile(means, 1 - a)))
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """Two-sided exact McNemar p-value for ``b`` and ``c`` discordant pairs (binomial, p = 1/2)."""
+    n = b + c
+    if n == 0:
+        return 1.0
+    k = min(b, c)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def paired_tcr(ours: list[dict], other: list[dict], n_boot: int = 2000, seed: int = 0) -> dict:
+    """Ours against another method on the same scenes: the paired difference in task
+    completion, its 95% interval (percentile bootstrap over scenes) and the exact McNemar p."""
+    if [e["seed"] for e in ours] != [e["seed"] for e in other]:
+        raise ValueError("paired statistics need the same scenes in the same order for both methods")
+    a = np.array([e["grasp_success"] for e in ours], float)
+    b = np.array([e["grasp_success"] for e in other], float)
+    d = a - b
+    return {
+        "diff": float(d.mean()) if len(d) else math.nan,
+        "ci": bootstrap_mean(d, n_boot, seed),
+        "mcnemar_p": mcnemar_exact(int(np.sum((a == 1) & (b == 0))), int(np.sum((a == 0) & (b == 1)))),
+        "n": len(d),
+        "ours_only": int(np.sum((a == 1) & (b == 0))),
+        "other_only": int(np.sum((a == 0) & (b == 1))),
+    }
 
 
 def metrics(episodes: list[dict]) -> dict:
@@ -159,13 +195,16 @@ class Runner:
         p = float(pred.predict_latent(z[None], obs["mask"][None])[0])
         ps, points, shots = [p], [], []
         in_ws = True
-        stop_at_tau = method == "ours"
+        stop_at_tau = method in GATED
         n_push = 0 if method == "direct" else max_pushes
+        rng = np.random.default_rng([seed, 11])  # random_gsp's points: the same for a scene, whatever runs it
         while len(points) < n_push and not (stop_at_tau and p >= tau):
             if frames:
                 shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push"})
-            if method == "heuristic":
+            if method in ("heuristic", "heuristic_gsp"):
                 a = heuristic_point(obs, info, env.cfg, self.recipe.eval.heuristic_below_top_m)
+            elif method == "random_gsp":
+                a = rng.uniform(-1.0, 1.0, 3).astype(np.float32)
             else:
                 a = self.policy(method)(z, p, obs["mask"])
             obs, _, _, _, info = env.step({"primitive": 0, "point": a})
@@ -268,45 +307,63 @@ def run_jobs(
     return {_key(j): done[_key(j)] for j in jobs}
 
 
+def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
+    """The tau a rule picks from a validation sweep (``[{"tau", "tcr", "apc"}, ...]``):
+    ``fixed``: ``fixed``; ``max_tcr``: the highest TCR, ties going to fewer pushes, then to
+    the lower tau."""
+    if rule == "fixed" or not sweep:
+        return fixed
+    if rule == "max_tcr":
+        return min(sweep, key=lambda q: (-q["tcr"], q["apc"], q["tau"]))["tau"]
+    raise ValueError(f"unknown tau rule {rule!r}; expected one of fixed, max_tcr")
+
+
 def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
-    """Every method on the recipe's evaluation seeds, plus the threshold sweep; returns results.json's dict."""
+    """Choose tau on the validation scenes, then run every method once on the test scenes;
+    returns results.json's dict (see the module docstring)."""
     cfg = recipe.eval
-    check_seeds(recipe, workdir)
-    seeds = cfg.seeds()
-    jobs = [(m, s, cfg.tau_threshold, cfg.max_pushes) for m in cfg.methods for s in seeds]
-    sweep_seeds = seeds[: cfg.sweep_scenes]
-    sweep_taus = [t for t in cfg.sweep_taus if not math.isclose(t, cfg.tau_threshold)] if "ours" in cfg.methods else []
-    sweep_jobs = [("ours", s, t, cfg.max_pushes) for t in sweep_taus for s in sweep_seeds]
-    recs = run_jobs(workdir, recipe, jobs + sweep_jobs, progress, executor)
-    methods = {}
-    for m in cfg.methods:
-        eps = [recs[_key((m, s, cfg.tau_threshold, cfg.max_pushes))] for s in seeds]
-        methods[m] = metrics(eps)
+    check_seeds(recipe, workdir, require_sac="ours" in cfg.methods or "sac_no_gsp" in cfg.methods)
+    val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
+    taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
     sweep = []
-    if "ours" in cfg.methods and sweep_seeds:
-        for t in sorted(set(cfg.sweep_taus) | {cfg.tau_threshold}):
-            eps = [recs[_key(("ours", s, t, cfg.max_pushes))] for s in sweep_seeds]
-            m = metrics(eps)
+    if "ours" in cfg.methods and val_seeds:
+        val_jobs = [("ours", s, t, cfg.max_pushes) for t in taus for s in val_seeds]
+        recs = run_jobs(workdir, recipe, val_jobs, progress, executor)
+        for t in taus:
+            m = metrics([recs[_key(("ours", s, t, cfg.max_pushes))] for s in val_seeds])
             sweep.append({"tau": t, "tcr": m["tcr"], "apc": m["apc"], "gsr": m["gsr"], "ci": m["ci"]})
+    tau = choose_tau(sweep, cfg.tau_rule, cfg.tau_threshold)
+    jobs = [(m, s, tau, cfg.max_pushes) for m in cfg.methods for s in test_seeds]
+    recs = run_jobs(workdir, recipe, jobs, progress, executor)
+    episodes = {m: [recs[_key((m, s, tau, cfg.max_pushes))] for s in test_seeds] for m in cfg.methods}
+    methods = {m: metrics(eps) for m, eps in episodes.items()}
+    paired = {}
+    if "ours" in episodes:
+        for m, eps in episodes.items():
+            if m != "ours":
+                paired[m] = paired_tcr(episodes["ours"], eps)
     return {
         "methods": methods,
-        "seeds": seeds,
-        "tau": cfg.tau_threshold,
+        "seeds": test_seeds,
+        "seed_blocks": recipe.seeds.as_dict(),
+        "validation_seeds": [val_seeds[0], val_seeds[-1]] if val_seeds else [],
+        "tau": {"value": tau, "rule": cfg.tau_rule, "validation_scenes": len(val_seeds), "sweep": sweep},
+        "paired": paired,
         "max_pushes": cfg.max_pushes,
-        "sweep": {"scenes": len(sweep_seeds), "points": sweep},
         "paper": PAPER,
     }
 
 
 # ------------------------------------------------------------------ report and figures
-def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | None:
-    """The paper's Fig. 5: one episode of ``ours`` (the first evaluation scene that needs a push)."""
+def filmstrip(workdir: Path, recipe, path: Path, tau: float, max_seeds: int = 30) -> dict | None:
+    """The paper's Fig. 5: one episode of ``ours`` (the first test scene that needs a push)."""
     runner = Runner(workdir, recipe)
     try:
         cfg = recipe.eval
         rec = None
-        for s in cfg.seeds()[:max_seeds]:
-            r = runner.episode("ours", s, cfg.tau_threshold, cfg.max_pushes, frames=True)
+        first = recipe.seeds.test[0]  # the test block's first scenes (an illustration, no figure of the table)
+        for s in range(first, min(first + max_seeds, recipe.seeds.test[1] + 1)):
+            r = runner.episode("ours", s, tau, cfg.max_pushes, frames=True)
             if r["pushes"] >= 1:
                 rec = r
                 break
@@ -327,7 +384,7 @@ def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | 
         ax.set_title(title, fontsize=9)
         ax.axis("off")
     fig.suptitle(
-        f"Our policy on evaluation scene {rec['seed']} (the overhead observation at each step; white: the target)",
+        f"Our policy on test scene {rec['seed']} (the overhead observation at each step; white: the target)",
         fontsize=10,
     )
     plots.save(fig, path, dpi=110, rect=(0, 0, 1, 0.9))
@@ -335,7 +392,8 @@ def filmstrip(workdir: Path, recipe, path: Path, max_seeds: int = 30) -> dict | 
 
 
 def plot_sweep(results: dict, path: Path) -> None:
-    pts = results["sweep"]["points"]
+    """TCR and APC of ours against tau on the validation scenes, the chosen tau marked."""
+    pts = results["tau"]["sweep"]
     if not pts:
         return
     t = [q["tau"] for q in pts]
@@ -352,7 +410,12 @@ def plot_sweep(results: dict, path: Path) -> None:
     ax2.plot(t, [q["apc"] for q in pts], "s--", color="tab:red", label="APC")
     ax2.set_ylabel("average push count", color="tab:red")
     ax2.set_ylim(0, max(5.0, max(q["apc"] for q in pts)))
-    ax.set_title(f"Threshold sweep ({results['sweep']['scenes']} evaluation scenes)")
+    ax.axvline(results["tau"]["value"], color="grey", ls=":", lw=1, label="chosen")
+    ax.set_title(
+        f"Threshold sweep on {results['tau']['validation_scenes']} validation scenes "
+        f"(chosen: {results['tau']['value']:g}, rule {results['tau']['rule']})",
+        fontsize=10,
+    )
     ax.grid(alpha=0.3)
     plots.save(fig, path)
 
@@ -382,9 +445,24 @@ def table(results: dict) -> str:
         rows.append(f"| {label} | " + " | ".join(cells + paper) + " |")
     n = ms[names[0]]["episodes"] if names else 0
     return "\n".join([head, sep, *rows]) + (
-        f"\n\nMeasured in this run on {n} evaluation scenes per method (brackets: 95% intervals); "
+        f"\n\nMeasured in this run on {n} test scenes per method (brackets: 95% intervals); "
         "the 'paper:' columns are the paper's reported figures."
     )
+
+
+def paired_table(results: dict) -> str:
+    """Markdown: ours against every other method on the same test scenes."""
+    rows = ["| ours vs | TCR difference [95%] | ours only / other only | McNemar p (exact) |", "|---|---|---|---|"]
+    for m in METHODS:
+        q = results.get("paired", {}).get(m)
+        if q is None:
+            continue
+        lo, hi = q["ci"]
+        rows.append(
+            f"| {m} | {100 * q['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] points | "
+            f"{q['ours_only']} / {q['other_only']} | {q['mcnemar_p']:.3g} |"
+        )
+    return "\n".join(rows)
 
 
 def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
@@ -395,11 +473,18 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "",
         "Metrics: GSR = successful grasps / grasp attempts; TCR = episodes that end with the target grasped /",
         "episodes; APC = pushes per episode; PSR = pushes after which P rose / pushes (the same GSP for every",
-        f"method). tau = {results['tau']}, at most {results['max_pushes']} pushes. The paper's columns are its",
-        "reported figures (its baseline is a height heuristic with a SAC trained without the GSP), not ours.",
+        f"method). tau = {results['tau']['value']:g}, chosen by the rule '{results['tau']['rule']}' on "
+        f"{results['tau']['validation_scenes']} validation scenes; at most {results['max_pushes']} pushes. The",
+        "paper's columns are its reported figures (its baseline is a height heuristic with a SAC trained without",
+        "the GSP), not ours. heuristic_gsp and random_gsp push at the heuristic's or random points but stop like",
+        "ours (P >= tau), so ours against them isolates the learnt push point from the gate.",
         "",
-        f"Evaluation seeds: {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])} scenes),"
-        " disjoint from every training seed.",
+        "Paired on the same test scenes (the bootstrap interval and the exact McNemar test use the scene pairs):",
+        "",
+        paired_table(results),
+        "",
+        f"Test scenes: seeds {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])}); seed "
+        f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked).",
         "",
     ]
     for k, v in extra.items():
@@ -408,7 +493,7 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "",
         "Figures: `figures/gsp_accuracy.png` (Fig. 3), `figures/sac_reward.png` (Fig. 4),",
         "`figures/filmstrip.png` (Fig. 5), `figures/grasp_success_training.png` (Fig. 6),",
-        "`figures/threshold_sweep.png` (TCR and APC against tau).",
+        "`figures/threshold_sweep.png` (TCR and APC against tau, validation scenes).",
         "",
     ]
     path = Workdir(workdir).report

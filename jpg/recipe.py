@@ -32,24 +32,58 @@ from jpg.workdir import Workdir
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
 POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push policies and their recipe sections
-METHODS = ("ours", "heuristic", "sac_no_gsp", "direct")  # Table I's columns
+# Table I's columns: ours, the gated ablations (ours' stop with other push points), the paper's baselines
+METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
+GATED = ("ours", "heuristic_gsp", "random_gsp")  # stop pushing once P >= tau
+TAU_RULES = ("fixed", "max_tcr")
+
+
+@dataclass(frozen=True)
+class SeedBlocks:
+    """The ``[seeds]`` section: three disjoint blocks of scene seeds, ``[first, last]`` each.
+
+    ``train``: collection and every SAC run; ``validation``: the scenes every choice is
+    made on (tau, sweeps, comparisons); ``test``: the scenes Table I is reported on, run
+    once with the chosen settings.
+    """
+
+    train: tuple[int, int] = (1_000_000, 2_999_999)
+    validation: tuple[int, int] = (4_000_000, 4_999_999)
+    test: tuple[int, int] = (3_000_000, 3_999_999)
+
+    def _check(self) -> str | None:
+        blocks = {"train": self.train, "validation": self.validation, "test": self.test}
+        for name, (lo, hi) in blocks.items():
+            if not 0 <= lo <= hi:
+                return f"'{name}' must be [first, last] with 0 <= first <= last, got [{lo}, {hi}]"
+        items = sorted(blocks.items(), key=lambda kv: kv[1][0])
+        for (a, (_, hi_a)), (b, (lo_b, _)) in zip(items, items[1:]):
+            if lo_b <= hi_a:
+                return f"the blocks '{a}' {list(blocks[a])} and '{b}' {list(blocks[b])} overlap"
+        return None
+
+    def as_dict(self) -> dict:
+        return {"train": list(self.train), "validation": list(self.validation), "test": list(self.test)}
 
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """The ``[eval]`` section of a recipe (:mod:`jpg.evaluate`)."""
+    """The ``[eval]`` section of a recipe (:mod:`jpg.evaluate`).
 
-    num_scenes: int = field(default=100, metadata=bounds(1, 100_000))
-    first_seed: int = field(default=3_000_000, metadata=bounds(0, 2**62))  # seeds first_seed + i
+    Tau is chosen on ``validation_scenes`` scenes of the validation block by ``tau_rule``:
+    ``fixed`` keeps ``tau_threshold``; ``max_tcr`` takes the tau of ``sweep_taus`` (and
+    ``tau_threshold``) with the highest task completion on them, ties going to fewer
+    pushes, then to the lower tau. Table I then runs once on ``num_scenes`` test scenes.
+    """
+
+    num_scenes: int = field(default=200, metadata=bounds(1, 1_000_000))  # test scenes: the block's first
+    validation_scenes: int = field(default=100, metadata=bounds(0, 1_000_000))  # the validation block's first
     tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
+    tau_rule: str = field(default="max_tcr", metadata=choices(*TAU_RULES))
     max_pushes: int = field(default=5, metadata=bounds(0, 50))  # at most the scene's max_pushes (checked)
     methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*METHODS))
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
-    sweep_scenes: int = field(default=50, metadata=bounds(0, 100_000))  # the first scenes of the list
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
-
-    def seeds(self) -> list[int]:
-        return [self.first_seed + i for i in range(self.num_scenes)]
 
 
 @dataclass(frozen=True)
@@ -58,6 +92,7 @@ class Recipe:
 
     name: str = "default"
     run: RunConfig = field(default_factory=RunConfig)
+    seeds: SeedBlocks = field(default_factory=SeedBlocks)
     collect: CollectConfig = field(default_factory=CollectConfig)
     ae: AEConfig = field(default_factory=AEConfig)
     gsp: GSPConfig = field(default_factory=GSPConfig)
@@ -70,6 +105,14 @@ class Recipe:
     def policy(self, name: str) -> SACStageConfig:
         """The SAC section that trains policy ``name`` (a key of :data:`POLICIES`)."""
         return getattr(self, POLICIES[name])
+
+    def test_seeds(self) -> list[int]:
+        """The scenes of Table I: the test block's first ``eval.num_scenes``."""
+        return list(range(self.seeds.test[0], self.seeds.test[0] + self.eval.num_scenes))
+
+    def validation_seeds(self) -> list[int]:
+        """The scenes every choice is made on: the validation block's first ``eval.validation_scenes``."""
+        return list(range(self.seeds.validation[0], self.seeds.validation[0] + self.eval.validation_scenes))
 
 
 def load_recipe(path: str | Path) -> Recipe:
@@ -117,32 +160,52 @@ def check(recipe: Recipe, workdir: str | Path | None = None, source: str | None 
     check_seeds(recipe, workdir, source)
 
 
-def seed_ranges(recipe: Recipe, workdir: str | Path | None = None) -> dict[str, tuple[int, int]]:
-    """``{what: [first, end)}`` of the scene seeds each stage uses.
+def seed_ranges(recipe: Recipe, workdir: str | Path | None = None, require_sac: bool = False) -> dict:
+    """``{what: (block, [first, end))}``: the scene seeds each stage uses and the block they
+    must lie in.
 
     A SAC run uses as many scenes as it needs; before it has run only its first seed is
-    known, after (a workdir given, its summary written) the range it really used.
+    known; with a workdir, the range it really used (its summary). ``require_sac``: a SAC
+    run without a summary is an error (the evaluation needs every record).
     """
-    c, ev = recipe.collect, recipe.eval
+    c = recipe.collect
+    test, val = recipe.test_seeds(), recipe.validation_seeds()
     ranges = {
-        "collect": (c.first_seed, c.first_seed + c.num_attempts),
-        "eval": (ev.first_seed, ev.first_seed + ev.num_scenes),
+        "collect": ("train", (c.first_seed, c.first_seed + c.num_attempts)),
+        "eval (test scenes)": ("test", (test[0], test[-1] + 1)),
     }
+    if val:
+        ranges["eval (validation scenes)"] = ("validation", (val[0], val[-1] + 1))
     for name in POLICIES:
         s = recipe.policy(name).first_seed
-        ranges[f"sac ({name})"] = (s, s + 1)
+        span = (s, s + 1)
         if workdir is not None:
             summary = Workdir(workdir).sac(name).summary
             if summary.is_file():
                 got = json.loads(summary.read_text())
-                ranges[f"sac ({name})"] = (int(got["first_seed"]), int(got["next_seed"]))
+                span = (int(got["first_seed"]), int(got["next_seed"]))
+            elif require_sac:
+                raise ConfigError(f"{summary} is missing: the seeds the SAC run '{name}' used are unknown")
+        ranges[f"sac ({name})"] = ("train", span)
     return ranges
 
 
-def check_seeds(recipe: Recipe, workdir: str | Path | None = None, source: str | None = None) -> None:
-    """Refuse a recipe whose stages' scene seeds overlap (:func:`seed_ranges`), naming both."""
+def check_seeds(
+    recipe: Recipe, workdir: str | Path | None = None, source: str | None = None, require_sac: bool = False
+) -> None:
+    """Refuse a recipe whose stages use seeds outside their block (:class:`SeedBlocks`) or
+    each other's seeds (:func:`seed_ranges`), naming both."""
     where = f"{source}: " if source else ""
-    items = sorted(seed_ranges(recipe, workdir).items(), key=lambda kv: kv[1][0])
+    blocks = recipe.seeds.as_dict()
+    ranges = seed_ranges(recipe, workdir, require_sac)
+    for what, (block, (lo, hi)) in ranges.items():
+        first, last = blocks[block]
+        if lo < first or hi - 1 > last:
+            raise ConfigError(
+                f"{where}the scene seeds of '{what}' [{lo}, {hi}) leave the {block} block [{first}, {last}] "
+                "([seeds] in the recipe)"
+            )
+    items = sorted(((k, span) for k, (_, span) in ranges.items()), key=lambda kv: kv[1][0])
     for i, (a, (lo_a, hi_a)) in enumerate(items):
         for b, (lo_b, hi_b) in items[i + 1 :]:
             if lo_b < hi_a and lo_a < hi_b:

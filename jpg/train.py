@@ -202,7 +202,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     results["seconds"] = time.perf_counter() - t0
     _write_json(wd.results, results)
     evaluate.plot_sweep(results, wd.figure("threshold_sweep"))
-    film = evaluate.filmstrip(workdir, recipe, wd.figure("filmstrip"))
+    film = evaluate.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
     extra = {}
     for name in POLICIES:
         summ = wd.sac(name).summary

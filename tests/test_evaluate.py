@@ -61,19 +61,55 @@ def test_heuristic_pushes_the_tallest_neighbour(env):
     assert a.dtype == np.float32 and np.all(np.abs(a) <= 1)
 
 
-def test_eval_seeds_overlapping_training_are_refused(tmp_path):
+def test_eval_checks_every_sac_runs_real_seed_range(tmp_path):
+    """At evaluation the seeds each SAC run really used must lie in the training block, clear
+    of the others, and a run without its record is an error, not a pass."""
     from dataclasses import replace
 
+    from jpg.config import ConfigError
     from jpg.recipe import check_seeds, load_recipe
 
     r = load_recipe("train/smoke.toml")
-    (tmp_path / "sac" / "ours").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="summary.json is missing"):
+        check_seeds(r, tmp_path, require_sac=True)
+    for name, span in (("ours", (2_000_000, 2_000_040)), ("sac_no_gsp", (2_500_000, 2_500_030))):
+        (tmp_path / "sac" / name).mkdir(parents=True)
+        (tmp_path / "sac" / name / "summary.json").write_text(json.dumps({"first_seed": span[0], "next_seed": span[1]}))
+    check_seeds(r, tmp_path, require_sac=True)
+    # ours ran past its block into the test scenes' seeds
     (tmp_path / "sac" / "ours" / "summary.json").write_text(
-        json.dumps({"first_seed": 2_600_000, "next_seed": 3_000_001})  # clear of sac_no_gsp
+        json.dumps({"first_seed": 2_000_000, "next_seed": 3_000_001})
     )
-    with pytest.raises(ValueError, match="overlap the sac"):
-        check_seeds(r, tmp_path)
-    check_seeds(replace(r, eval=replace(r.eval, first_seed=3_000_001)), tmp_path)
+    with pytest.raises(ConfigError, match="'sac \\(ours\\)' \\[2000000, 3000001\\) leave the train block"):
+        check_seeds(r, tmp_path, require_sac=True)
+    # ours ran into sac_no_gsp's scenes
+    (tmp_path / "sac" / "ours" / "summary.json").write_text(
+        json.dumps({"first_seed": 2_499_990, "next_seed": 2_500_005})
+    )
+    with pytest.raises(ConfigError, match="overlap the sac \\(ours\\) stage's seeds"):
+        check_seeds(r, tmp_path, require_sac=True)
+    check_seeds(replace(r, sac=replace(r.sac, first_seed=2_600_000)))  # before any run: first seeds only
+
+
+def test_tau_rule_and_paired_statistics():
+    sweep = [
+        {"tau": 0.3, "tcr": 0.7, "apc": 0.5},
+        {"tau": 0.6, "tcr": 0.8, "apc": 1.5},
+        {"tau": 0.8, "tcr": 0.8, "apc": 1.2},
+    ]
+    assert evaluate.choose_tau(sweep, "max_tcr", 0.5) == 0.8  # the tie at 0.8 goes to fewer pushes
+    assert evaluate.choose_tau(sweep, "fixed", 0.5) == 0.5
+    # exact McNemar: 10 discordant pairs, all one way: p = 2 / 2^10
+    assert evaluate.mcnemar_exact(10, 0) == pytest.approx(2 / 1024)
+    assert evaluate.mcnemar_exact(3, 3) == 1.0 and evaluate.mcnemar_exact(0, 0) == 1.0
+    ours = [{"seed": i, "grasp_success": i < 8} for i in range(10)]
+    other = [{"seed": i, "grasp_success": i < 5 or i == 9} for i in range(10)]
+    q = evaluate.paired_tcr(ours, other)
+    assert q["diff"] == pytest.approx(0.2) and q["n"] == 10 and (q["ours_only"], q["other_only"]) == (3, 1)
+    assert q["mcnemar_p"] == pytest.approx(2 * (1 + 4) / 16)
+    assert q["ci"][0] <= 0.2 <= q["ci"][1]
+    with pytest.raises(ValueError, match="same scenes"):
+        evaluate.paired_tcr(ours, other[::-1])
 
 
 def test_smoke_results_table(smoke_workdir):
@@ -81,7 +117,12 @@ def test_smoke_results_table(smoke_workdir):
 
     recipe = load_recipe("train/smoke.toml")
     res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
-    assert res["seeds"] == recipe.eval.seeds()
+    assert res["seeds"] == recipe.test_seeds()
+    assert res["seed_blocks"] == {
+        "train": [1000000, 2999999],
+        "validation": [4000000, 4999999],
+        "test": [3000000, 3999999],
+    }
     assert set(res["methods"]) == set(recipe.eval.methods)
     for m in res["methods"].values():
         assert {"gsr", "tcr", "apc", "psr", "episodes", "ci"} <= set(m)
@@ -89,20 +130,31 @@ def test_smoke_results_table(smoke_workdir):
         assert set(m["ci"]) == {"gsr", "tcr", "apc", "psr"}
     assert res["methods"]["direct"]["apc"] == 0.0
     assert res["methods"]["heuristic"]["apc"] <= recipe.eval.max_pushes
-    # every method saw the same scenes: the first P of each seed is the same for all of them
+    # tau: chosen on the validation scenes by the rule, from the sweep recorded beside it
+    t = res["tau"]
+    assert t["rule"] == "max_tcr" and t["validation_scenes"] == recipe.eval.validation_scenes
+    assert [q["tau"] for q in t["sweep"]] == sorted({*recipe.eval.sweep_taus, recipe.eval.tau_threshold})
+    assert t["value"] == evaluate.choose_tau(t["sweep"], "max_tcr", recipe.eval.tau_threshold)
     eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    val = set(recipe.validation_seeds())
+    assert {e["seed"] for e in eps if e["tau"] != t["value"]} <= val  # the sweep ran on validation scenes only
+    assert not val & set(res["seeds"])
+    # every method saw the same scenes: the first P of each seed is the same for all of them
     first = {}
     for e in eps:
         first.setdefault(e["seed"], set()).add(round(e["p"][0], 5))
     assert all(len(v) == 1 for v in first.values())
-    # ours stops pushing once P >= tau
+    # the gated methods stop pushing once P >= tau
     for e in eps:
-        if e["method"] == "ours":
+        if e["method"] in ("ours", "heuristic_gsp", "random_gsp"):
             assert all(p < e["tau"] for p in e["p"][:-1])
             assert e["pushes"] == len(e["p"]) - 1
+    assert set(res["paired"]) == set(recipe.eval.methods) - {"ours"}
+    for q in res["paired"].values():
+        assert q["n"] == recipe.eval.num_scenes and 0 <= q["mcnemar_p"] <= 1
     report = (smoke_workdir / "report.md").read_text()
     assert "paper: ours" in report and "| GSR |" in report and str(res["seeds"][0]) in report
-    assert [q["tau"] for q in res["sweep"]["points"]] == sorted({*recipe.eval.sweep_taus, recipe.eval.tau_threshold})
+    assert "McNemar" in report and "| heuristic_gsp |" in report
 
 
 def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path):
@@ -129,11 +181,12 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
     """Every figure of results.json follows from eval/episodes.jsonl, recomputed here by hand."""
     from jpg.recipe import load_recipe
 
-    cfg = load_recipe("train/smoke.toml").eval
     res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
     eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
     for method, m in res["methods"].items():
-        mine = [e for e in eps if e["method"] == method and e["tau"] == cfg.tau_threshold]
+        mine = [
+            e for e in eps if e["method"] == method and e["tau"] == res["tau"]["value"] and e["seed"] in res["seeds"]
+        ]
         assert sorted(e["seed"] for e in mine) == res["seeds"]
         grasps = [e for e in mine if e["grasped"]]
         n_succ = sum(1 for e in mine if e["grasp_success"])
@@ -147,9 +200,9 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
         assert m["out_of_workspace"] == sum(1 for e in mine if not e["grasped"])
         lo, hi = m["ci"]["tcr"]
         assert lo <= m["tcr"] <= hi
-    for point in res["sweep"]["points"]:
-        mine = [e for e in eps if e["method"] == "ours" and e["tau"] == point["tau"]]
-        mine = [e for e in mine if e["seed"] in res["seeds"][: res["sweep"]["scenes"]]]
-        assert len(mine) == res["sweep"]["scenes"]
+    val = set(load_recipe("train/smoke.toml").validation_seeds())
+    for point in res["tau"]["sweep"]:
+        mine = [e for e in eps if e["method"] == "ours" and e["tau"] == point["tau"] and e["seed"] in val]
+        assert len(mine) == res["tau"]["validation_scenes"]
         assert point["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
         assert point["apc"] == pytest.approx(sum(len(e["points"]) for e in mine) / len(mine))

@@ -1,4 +1,5 @@
 import json
+import re
 import shutil
 
 import jax
@@ -82,7 +83,12 @@ def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monk
         ("[ae]\nchannels = [8, 8, 8, 8, 8, 8, 8]\n", "divisible by 128"),
         ("[sac]\nreward = 'latent'\n", "'sac.reward' must be 'gsp'"),
         ("[sac_no_gsp]\nreward = 'gsp'\n", "'sac_no_gsp.reward' must be 'latent'"),
-        ("[eval]\nfirst_seed = 1000010\n", "overlap"),
+        (
+            "[seeds]\ntest = [1000010, 1000100]\n",
+            "the blocks 'train' .* and 'test' .* overlap",
+        ),
+        ("[collect]\nfirst_seed = 3000000\n", "of 'collect' .* leave the train block"),
+        ("[seeds]\ntest = [3000000, 3000099]\n", "of 'eval .test scenes.' .* leave the test block"),
         ("[eval]\nmethods = ['ours', 'oracle']\n", "eval.methods"),
         ("[sac.agent]\nbatch_size = 512\nbuffer_size = 100\n", "cannot exceed agent.buffer_size"),
         ("[sac]\ntau_threshold = 2.0\n", "sac.tau_threshold"),
@@ -98,7 +104,7 @@ def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
     with pytest.raises(ConfigError, match=words):
         train.load_recipe(recipe)
     assert train.main(["--recipe", str(recipe), "--workdir", str(work)]) == 2
-    assert words.split(",")[0] in capsys.readouterr().err
+    assert re.search(words.split(",")[0], capsys.readouterr().err)
     assert not work.exists()
 
 
