@@ -27,6 +27,7 @@ TRAY_RGBA = (0.55, 0.45, 0.35, 1.0)
 # Shapes are created once per distinct size and reused; past this many PyBullet's shape
 # tables are rebuilt from scratch (only scripted scenes with ever-new sizes get there).
 MAX_CACHED_SHAPES = 2000
+REBUILD_EVERY_CLEARS = 250  # rebuild the world after this many scenes (memory; see clear_blocks)
 # Radius around a descent point inside which blocks decide the safe approach height.
 APPROACH_RADIUS_M = 0.08
 APPROACH_MARGIN_M = 0.015
@@ -84,6 +85,7 @@ class World:
         self._shapes: dict[tuple, tuple[int, int]] = {}
         self._scene_shapes: dict[tuple, int] = {}
         self.blocks: list[int] = []
+        self._clears = 0
         self.robot = Kuka(self.pb, ARM_BASE, self.pb.stepSimulation)
         self.camera = Camera(self.pb, self.cfg.camera)
 
@@ -122,7 +124,6 @@ class World:
             col = self.pb.createCollisionShape(self.pb.GEOM_BOX, halfExtents=key)
             vis = self.pb.createVisualShape(self.pb.GEOM_BOX, halfExtents=key, rgbaColor=[1, 1, 1, 1])
             self._shapes[key] = (col, vis)
-            self._scene_shapes[key] = self.scene_pb.createCollisionShape(self.scene_pb.GEOM_BOX, halfExtents=key)
         return self._shapes[key]
 
     # -------------------------------------------------------------- blocks
@@ -130,7 +131,10 @@ class World:
         for uid in self.blocks:
             self.pb.removeBody(uid)
         self.blocks = []
-        if len(self._shapes) > MAX_CACHED_SHAPES:
+        self._clears += 1
+        # PyBullet keeps memory for every body it made until the simulation is reset: rebuild
+        # now and then (the same seed gives the same bits either way: block ids are reused)
+        if len(self._shapes) > MAX_CACHED_SHAPES or self._clears % REBUILD_EVERY_CLEARS == 0:
             self._build()
 
     def add_block(self, spec: BlockSpec, velocity=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))) -> int:
@@ -187,6 +191,7 @@ class World:
         """
         b, pb = self.cfg.blocks, self.scene_pb
         steps, uids = 0, []
+        self._fresh_scene_client()
         try:
             for i, spec in enumerate(specs):
                 if i:
@@ -210,6 +215,7 @@ class World:
     def place(self, specs: list[BlockSpec]) -> int:
         """Create all blocks at once at their given poses, then settle (in the scene client)."""
         uids = []
+        self._fresh_scene_client()
         try:
             uids = [self._scene_block(spec) for spec in specs]
             steps = self.settle(self.scene_pb, uids)
@@ -219,10 +225,19 @@ class World:
                 self.scene_pb.removeBody(uid)
         return steps
 
+    def _fresh_scene_client(self) -> None:
+        """Empty the scene client (tray only): PyBullet keeps memory for every body it ever
+        made, and a reset of the simulation is what gives it back."""
+        self._setup(self.scene_pb)
+        self._scene_shapes = {}
+
     def _scene_block(self, spec: BlockSpec) -> int:
         self._shape(spec.half_extents)
-        col = self._scene_shapes[tuple(round(float(v), 6) for v in spec.half_extents)]
+        key = tuple(round(float(v), 6) for v in spec.half_extents)
         pb = self.scene_pb
+        if key not in self._scene_shapes:
+            self._scene_shapes[key] = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=key)
+        col = self._scene_shapes[key]
         uid = pb.createMultiBody(self.cfg.blocks.mass_kg, col, -1, spec.position, spec.orientation)
         pb.changeDynamics(uid, -1, lateralFriction=self.cfg.blocks.lateral_friction)
         return uid
