@@ -20,6 +20,7 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import metrics, plots
+from jpg.calibration import METHODS as CALIBRATIONS
 from jpg.config import bounds, choices
 from jpg.losses import LOSSES, make_loss
 from jpg.progress import bar as progress_bar
@@ -43,6 +44,8 @@ class GSPConfig:
     batch_size: int = field(default=256, metadata=bounds(1, 65536))
     patience: int = field(default=20, metadata=bounds(1, 100_000))
     seed: int = field(default=0, metadata=bounds(0, 2**31 - 1))
+    # fitted on the validation split after training (jpg/calibration.py); applied to every P
+    calibration: str = field(default="temperature", metadata=choices(*CALIBRATIONS))
 
 
 class GSP(nn.Module):
@@ -122,13 +125,37 @@ def make_train_epoch(model: GSP, tx: optax.GradientTransformation, loss_fn, batc
 
 
 def make_predict(model: GSP):
-    """A jitted ``(params, z) -> P(success)`` (B,)."""
+    """A jitted ``(params, z) -> P(success)`` (B,), uncalibrated."""
 
     @jax.jit
     def predict(params, z):
         return jax.nn.sigmoid(model.apply({"params": params}, z))
 
     return predict
+
+
+def make_logits(model: GSP):
+    """A jitted ``(params, z) -> logits`` (B,)."""
+    return jax.jit(lambda params, z: model.apply({"params": params}, z))
+
+
+def plot_reliability(labels, before, after, path, title: str) -> None:
+    """Reliability diagram (observed success rate per bin of P) before and after calibration."""
+    fig, ax = plots.subplots(figsize=(5, 5))
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":", label="perfectly calibrated")
+    for probs, name in ((before, "before"), (after, "after")):
+        conf, acc, count = (np.asarray(v) for v in metrics.reliability(labels, probs))
+        keep = count > 0
+        ece = float(metrics.expected_calibration_error(labels, probs))
+        ax.plot(conf[keep], acc[keep], "o-", label=f"{name} calibration (ECE {ece:.3f})")
+    ax.set_xlabel("predicted P (bin mean)")
+    ax.set_ylabel("observed grasp success")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    plots.save(fig, path)
 
 
 def init_state(cfg: GSPConfig, model: GSP, tx, latent_dim: int) -> GSPState:

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpg import autoencoder as ae_lib
+from jpg import calibration as calibration_lib
 from jpg import ckpt
 from jpg import gsp as gsp_lib
 from jpg.config import from_dict
@@ -38,8 +39,11 @@ def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
 class GraspPredictor:
     """P(grasp success) from an observation; see the module docstring."""
 
-    def __init__(self, ae_cfg, ae_params, gsp_cfg, gsp_params, image_shape, eye_height_m, depth_range_m):
+    def __init__(
+        self, ae_cfg, ae_params, gsp_cfg, gsp_params, image_shape, eye_height_m, depth_range_m, calibration=None
+    ):
         self.ae_cfg, self.gsp_cfg = ae_cfg, gsp_cfg
+        self.calibration = calibration or {"method": "none"}  # jpg.calibration.fit's map, applied to every P
         self.image_shape = tuple(image_shape)
         self.eye_height_m = float(eye_height_m)
         self.depth_range_m = tuple(depth_range_m)
@@ -51,12 +55,17 @@ class GraspPredictor:
         def encode(ae_p, rgb, depth, mask):
             return ae_model.apply({"params": ae_p}, inputs(rgb, depth, mask), method=ae_lib.AutoEncoder.encode)
 
+        cal = self.calibration
+
+        def prob(g_p, z):
+            return calibration_lib.apply(cal, gsp_model.apply({"params": g_p}, z))
+
         def predict(ae_p, g_p, rgb, depth, mask):
-            z = encode(ae_p, rgb, depth, mask)
-            return without_target_is_zero(jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z)), mask)
+            return without_target_is_zero(prob(g_p, encode(ae_p, rgb, depth, mask)), mask)
 
         self._pure_encode = encode
-        self._pure_prob = lambda g_p, z: jax.nn.sigmoid(gsp_model.apply({"params": g_p}, z))
+        self._pure_prob = prob
+        self._prob = jax.jit(prob)
         self._encode = jax.jit(encode)
         self._predict = jax.jit(predict)
 
@@ -117,7 +126,7 @@ class GraspPredictor:
     def predict_latent(self, z, mask=None):
         """P(success) from latents (B, latent_dim) (for code that encodes once); with the
         observations' masks (B, H, W), 0 for a view without target pixels."""
-        p = jax.nn.sigmoid(self._gsp_model.apply({"params": self.gsp_params}, jnp.asarray(z)))
+        p = self._prob(self.gsp_params, jnp.asarray(z, jnp.float32))
         return np.asarray(p if mask is None else without_target_is_zero(p, jnp.asarray(mask)))
 
 
@@ -157,6 +166,7 @@ def load_gsp(path: str | Path) -> GraspPredictor:
         image_shape,
         ae_meta["eye_height_m"],
         ae_meta["depth_range_m"],
+        gsp_meta.get("calibration"),
     )
 
 

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from jpg import autoencoder as ae_lib
-from jpg import ckpt, data, evaluate, metrics, rollout
+from jpg import calibration, ckpt, data, evaluate, metrics, rollout
 from jpg import executor as executor_lib
 from jpg import gsp as gsp_lib
 from jpg import workdir as layout
@@ -119,13 +119,27 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
     np.savez_compressed(wd.latents, **lat)
     cfg = recipe.gsp
     params, hist = gsp_lib.train(cfg, lat["z_train"], lat["y_train"], lat["z_val"], lat["y_val"], progress=progress)
-    predict = gsp_lib.make_predict(gsp_lib.make_model(cfg))
+    logits = gsp_lib.make_logits(gsp_lib.make_model(cfg))
+    cal = calibration.fit(cfg.calibration, np.asarray(logits(params, lat["z_val"])), lat["y_val"])  # validation only
     result = {"sizes": {s: int(len(lat[f"y_{s}"])) for s in ("train", "val", "test")}}
-    for split in ("val", "test"):
+    for split in ("val", "test"):  # the metrics of the calibrated P (AUC is the same before and after)
         if len(lat[f"y_{split}"]):
-            result[split] = metrics.summary(lat[f"y_{split}"], predict(params, lat[f"z_{split}"]))
+            result[split] = metrics.summary(
+                lat[f"y_{split}"], calibration.apply(cal, logits(params, lat[f"z_{split}"]))
+            )
     result["best_epoch"] = hist["best_epoch"]
-    meta = {"gsp": to_dict(cfg), "metrics": result}
+    if len(lat["y_test"]):
+        y, raw = lat["y_test"], logits(params, lat["z_test"])
+        before, after = calibration.apply(None, raw), calibration.apply(cal, raw)
+        result["calibration"] = {
+            **cal,
+            "ece_before": float(metrics.expected_calibration_error(y, before)),
+            "ece_after": float(metrics.expected_calibration_error(y, after)),
+            "split": "test (fitted on val)",
+        }
+        title = f"GSP on the test split ({len(y)} attempts): {cfg.calibration} calibration fitted on validation"
+        gsp_lib.plot_reliability(y, before, after, wd.figure("gsp_reliability"), title)
+    meta = {"gsp": to_dict(cfg), "metrics": result, "calibration": cal}
     ckpt.save(wd.gsp, hist["best_epoch"] + 1, {"params": jax.device_get(params)}, meta, keep=1)
     _write_json(wd.gsp_metrics, {**result, "history": hist})
     gsp_lib.plot_curves(hist, wd.figure("gsp_accuracy"))
@@ -199,6 +213,8 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     t0 = time.perf_counter()
     with _executor(recipe, executor) as ex:
         results = evaluate.evaluate(workdir, recipe, progress=progress, executor=ex)
+    gsp_cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
+    results["calibration"] = {k: gsp_cal.get(k) for k in ("method", "ece_before", "ece_after")}
     results["seconds"] = time.perf_counter() - t0
     _write_json(wd.results, results)
     evaluate.plot_sweep(results, wd.figure("threshold_sweep"))

@@ -149,6 +149,13 @@ def test_smoke_results_table(smoke_workdir):
         if e["method"] in ("ours", "heuristic_gsp", "random_gsp"):
             assert all(p < e["tau"] for p in e["p"][:-1])
             assert e["pushes"] == len(e["p"]) - 1
+    cal = res["calibration"]  # fitted on the validation split, judged on the test split
+    assert cal["method"] == recipe.gsp.calibration == "temperature"
+    assert 0 <= cal["ece_before"] <= 1 and 0 <= cal["ece_after"] <= 1
+    gsp_metrics = json.loads((smoke_workdir / "gsp" / "metrics.json").read_text())
+    assert (
+        gsp_metrics["calibration"]["temperature"] > 0 and (smoke_workdir / "figures" / "gsp_reliability.png").exists()
+    )
     assert set(res["paired"]) == set(recipe.eval.methods) - {"ours"}
     for q in res["paired"].values():
         assert q["n"] == recipe.eval.num_scenes and 0 <= q["mcnemar_p"] <= 1
