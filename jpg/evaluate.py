@@ -46,7 +46,7 @@ from jpg import policy as policy_lib
 from jpg.executor import Executor
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import GATED, METHODS, Recipe, check_seeds
+from jpg.recipe import GATED, METHODS, POLICIES, Recipe, base_method, check_seeds
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
 
@@ -195,15 +195,16 @@ class Runner:
         p = float(pred.predict_latent(z[None], obs["mask"][None])[0])
         ps, points, shots = [p], [], []
         in_ws = True
-        stop_at_tau = method in GATED
-        n_push = 0 if method == "direct" else max_pushes
+        base = base_method(method)
+        stop_at_tau = base in GATED
+        n_push = 0 if base == "direct" else max_pushes
         rng = np.random.default_rng([seed, 11])  # random_gsp's points: the same for a scene, whatever runs it
         while len(points) < n_push and not (stop_at_tau and p >= tau):
             if frames:
                 shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push"})
-            if method in ("heuristic", "heuristic_gsp"):
+            if base in ("heuristic", "heuristic_gsp"):
                 a = heuristic_point(obs, info, env.cfg, self.recipe.eval.heuristic_below_top_m)
-            elif method == "random_gsp":
+            elif base == "random_gsp":
                 a = rng.uniform(-1.0, 1.0, 3).astype(np.float32)
             else:
                 a = self.policy(method)(z, p, obs["mask"])
@@ -290,7 +291,7 @@ def run_jobs(
         total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
     )
     if todo:
-        models = executor_lib.pack(wd.root, [p.relative_to(wd.root) for p in (wd.ae, wd.gsp, wd.policies)])
+        models = executor_lib.pack(wd.root, [wd.ae, wd.gsp, wd.policies])
         own = executor is None
         executor = Executor(recipe.run) if own else executor
         try:
@@ -318,32 +319,89 @@ def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
     raise ValueError(f"unknown tau rule {rule!r}; expected one of fixed, max_tcr")
 
 
+def _runs_of(recipe: Recipe, method: str) -> list[str]:
+    """The episode names of a column: one per training seed for a trained policy."""
+    if method in POLICIES:
+        return [r.name for r in recipe.sac_runs(method)]
+    return [method] * len(recipe.training_seeds)  # no training seed: the same episodes for each
+
+
+def across_seeds(values: list[float]) -> dict:
+    """Mean and 95% t-interval of one figure over training seeds (the interval is nan for one)."""
+    x = np.asarray(values, float)
+    if len(x) < 2:
+        return {"mean": float(x.mean()) if len(x) else math.nan, "ci": (math.nan, math.nan), "n": len(x)}
+    half = T_975[min(len(x) - 1, len(T_975)) - 1] * x.std(ddof=1) / math.sqrt(len(x))
+    return {"mean": float(x.mean()), "ci": (float(x.mean() - half), float(x.mean() + half)), "n": len(x)}
+
+
+# Student's t quantile 0.975 for 1..10 degrees of freedom (then about 2.2)
+T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
+
+
 def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
     """Choose tau on the validation scenes, then run every method once on the test scenes;
-    returns results.json's dict (see the module docstring)."""
+    returns results.json's dict (see the module docstring).
+
+    With several training seeds, tau is chosen on the validation TCR averaged over the
+    seeds' policies; each seed's table is in ``per_seed``; ``methods`` and ``paired``
+    are then the means over seeds, each with a 95% t-interval across seeds (``across``),
+    and ``paired[m]["mcnemar_p"]`` is the largest of the seeds' p-values.
+    """
     cfg = recipe.eval
-    check_seeds(recipe, workdir, require_sac="ours" in cfg.methods or "sac_no_gsp" in cfg.methods)
+    check_seeds(recipe, workdir, require_sac=any(m in POLICIES for m in cfg.methods))
     val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
     taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
+    ours_runs = _runs_of(recipe, "ours") if "ours" in cfg.methods else []
     sweep = []
-    if "ours" in cfg.methods and val_seeds:
-        val_jobs = [("ours", s, t, cfg.max_pushes) for t in taus for s in val_seeds]
+    if ours_runs and val_seeds:
+        val_jobs = [(r, s, t, cfg.max_pushes) for r in ours_runs for t in taus for s in val_seeds]
         recs = run_jobs(workdir, recipe, val_jobs, progress, executor)
         for t in taus:
-            m = metrics([recs[_key(("ours", s, t, cfg.max_pushes))] for s in val_seeds])
-            sweep.append({"tau": t, "tcr": m["tcr"], "apc": m["apc"], "gsr": m["gsr"], "ci": m["ci"]})
+            per = [metrics([recs[_key((r, s, t, cfg.max_pushes))] for s in val_seeds]) for r in ours_runs]
+            point = {k: float(np.mean([m[k] for m in per])) for k in ("tcr", "apc", "gsr")}
+            sweep.append(
+                {
+                    "tau": t,
+                    **point,
+                    "ci": per[0]["ci"] if len(per) == 1 else None,
+                    "per_seed_tcr": [m["tcr"] for m in per],
+                }
+            )
     tau = choose_tau(sweep, cfg.tau_rule, cfg.tau_threshold)
-    jobs = [(m, s, tau, cfg.max_pushes) for m in cfg.methods for s in test_seeds]
+    names = {m: _runs_of(recipe, m) for m in cfg.methods}
+    jobs = list(dict.fromkeys((n, s, tau, cfg.max_pushes) for ns in names.values() for n in ns for s in test_seeds))
     recs = run_jobs(workdir, recipe, jobs, progress, executor)
-    episodes = {m: [recs[_key((m, s, tau, cfg.max_pushes))] for s in test_seeds] for m in cfg.methods}
-    methods = {m: metrics(eps) for m, eps in episodes.items()}
-    paired = {}
-    if "ours" in episodes:
-        for m, eps in episodes.items():
-            if m != "ours":
-                paired[m] = paired_tcr(episodes["ours"], eps)
+    per_seed = []
+    for k, seed in enumerate(recipe.training_seeds):
+        episodes = {m: [recs[_key((ns[k], s, tau, cfg.max_pushes))] for s in test_seeds] for m, ns in names.items()}
+        paired = (
+            {m: paired_tcr(episodes["ours"], eps) for m, eps in episodes.items() if m != "ours"}
+            if "ours" in episodes
+            else {}
+        )
+        per_seed.append(
+            {"training_seed": seed, "methods": {m: metrics(e) for m, e in episodes.items()}, "paired": paired}
+        )
+    if len(per_seed) == 1:
+        methods, paired = per_seed[0]["methods"], per_seed[0]["paired"]
+    else:
+        methods = {m: _mean_table([t["methods"][m] for t in per_seed]) for m in cfg.methods}
+        paired = {
+            m: {
+                "diff": float(np.mean([t["paired"][m]["diff"] for t in per_seed])),
+                "ci": across_seeds([t["paired"][m]["diff"] for t in per_seed])["ci"],
+                "mcnemar_p": max(t["paired"][m]["mcnemar_p"] for t in per_seed),
+                "n": sum(t["paired"][m]["n"] for t in per_seed),
+                "ours_only": sum(t["paired"][m]["ours_only"] for t in per_seed),
+                "other_only": sum(t["paired"][m]["other_only"] for t in per_seed),
+            }
+            for m in per_seed[0]["paired"]
+        }
     return {
         "methods": methods,
+        "per_seed": per_seed,
+        "training_seeds": list(recipe.training_seeds),
         "seeds": test_seeds,
         "seed_blocks": recipe.seeds.as_dict(),
         "validation_seeds": [val_seeds[0], val_seeds[-1]] if val_seeds else [],
@@ -352,6 +410,16 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         "max_pushes": cfg.max_pushes,
         "paper": PAPER,
     }
+
+
+def _mean_table(tables: list[dict]) -> dict:
+    """One method's figures averaged over training seeds, each with its interval across them."""
+    out = {k: float(np.mean([t[k] for t in tables])) for k in ("gsr", "tcr", "apc", "psr")}
+    out["across"] = {k: across_seeds([t[k] for t in tables]) for k in ("gsr", "tcr", "apc", "psr")}
+    out["ci"] = {k: out["across"][k]["ci"] for k in ("gsr", "tcr", "apc", "psr")}
+    for k in ("episodes", "grasps", "successes", "pushes", "out_of_workspace"):
+        out[k] = sum(t[k] for t in tables)
+    return out
 
 
 # ------------------------------------------------------------------ report and figures
@@ -399,10 +467,14 @@ def plot_sweep(results: dict, path: Path) -> None:
     t = [q["tau"] for q in pts]
     fig, ax = plots.subplots(figsize=(6, 4))
     tcr = [q["tcr"] for q in pts]
-    lo = [q["ci"]["tcr"][0] for q in pts]
-    hi = [q["ci"]["tcr"][1] for q in pts]
     ax.plot(t, tcr, "o-", color="tab:blue", label="TCR")
-    ax.fill_between(t, lo, hi, color="tab:blue", alpha=0.15)
+    if all(q.get("ci") for q in pts):  # one training seed: the Wilson band; several: each seed's curve
+        ax.fill_between(
+            t, [q["ci"]["tcr"][0] for q in pts], [q["ci"]["tcr"][1] for q in pts], color="tab:blue", alpha=0.15
+        )
+    else:
+        for k in range(len(pts[0]["per_seed_tcr"])):
+            ax.plot(t, [q["per_seed_tcr"][k] for q in pts], color="tab:blue", alpha=0.3, lw=0.8)
     ax.set_xlabel("threshold tau on P")
     ax.set_ylabel("task completion rate", color="tab:blue")
     ax.set_ylim(0, 1)
@@ -465,6 +537,25 @@ def paired_table(results: dict) -> str:
     return "\n".join(rows)
 
 
+def _per_seed_lines(results: dict) -> list[str]:
+    """With several training seeds: each seed's TCR per method, and what the table's means are."""
+    per = results.get("per_seed", [])
+    if len(per) < 2:
+        return []
+    names = [m for m in METHODS if m in results["methods"]]
+    lines = [
+        f"Trained with {len(per)} seeds {results['training_seeds']}: the table gives the means over seeds with "
+        "95% t-intervals across them, the paired rows the mean difference and the largest McNemar p.",
+        "",
+        "| training seed | " + " | ".join(f"TCR {m}" for m in names) + " |",
+        "|---" * (len(names) + 1) + "|",
+    ]
+    for t in per:
+        cells = [f"{100 * t['methods'][m]['tcr']:.0f}%" for m in names]
+        lines.append(f"| {t['training_seed']} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
 def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
     lines = [
         f"# jpg: Table I from run `{recipe.name}`",
@@ -483,6 +574,7 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "",
         paired_table(results),
         "",
+        *_per_seed_lines(results),
         f"Test scenes: seeds {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])}); seed "
         f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked).",
         "",

@@ -201,11 +201,13 @@ class Executor:
 
 # ------------------------------------------------------------------ files that travel
 def pack(root: str | Path, folders: list[str | Path]) -> dict[str, bytes]:
-    """``{path relative to root: bytes}`` of every file under ``folders`` (for workers that
-    do not share the driver's filesystem)."""
+    """``{path relative to root: bytes}`` of every file under ``folders`` (relative to
+    ``root``, or absolute inside it), for workers that do not share the driver's filesystem."""
     root = Path(root)
     out = {}
     for folder in folders:
+        folder = Path(folder)
+        folder = folder.relative_to(root) if folder.is_absolute() else folder
         base = root / folder
         if base.is_file():
             out[str(Path(folder))] = base.read_bytes()

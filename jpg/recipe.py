@@ -18,7 +18,7 @@ workdir, it reads the seeds each finished SAC run really used.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from jpg.autoencoder import AEConfig
@@ -36,6 +36,22 @@ POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push polic
 METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
 GATED = ("ours", "heuristic_gsp", "random_gsp")  # stop pushing once P >= tau
 TAU_RULES = ("fixed", "max_tcr")
+SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
+
+
+@dataclass(frozen=True)
+class SACRunSpec:
+    """One SAC training run: a policy trained with one training seed."""
+
+    name: str  # its folder and its column: the policy's name, with "-seed<s>" after the first training seed
+    policy: str  # a key of POLICIES
+    seed: int  # the training seed (the agent's initial weights and sampling)
+    cfg: SACStageConfig  # its section, with this run's agent seed and scene seeds
+
+
+def base_method(name: str) -> str:
+    """The method of a column or run name (``ours-seed1`` -> ``ours``)."""
+    return name.split("-seed")[0]
 
 
 @dataclass(frozen=True)
@@ -91,6 +107,9 @@ class Recipe:
     """A training recipe (``train/*.toml``): one section per stage."""
 
     name: str = "default"
+    # SAC runs per policy, one per training seed: the first keeps the section's first_seed,
+    # the k-th starts k * SEED_STRIDE scenes later (the autoencoder and GSP are trained once)
+    training_seeds: tuple[int, ...] = field(default=(0,), metadata=bounds(0, 2**31 - 1))
     run: RunConfig = field(default_factory=RunConfig)
     seeds: SeedBlocks = field(default_factory=SeedBlocks)
     collect: CollectConfig = field(default_factory=CollectConfig)
@@ -105,6 +124,18 @@ class Recipe:
     def policy(self, name: str) -> SACStageConfig:
         """The SAC section that trains policy ``name`` (a key of :data:`POLICIES`)."""
         return getattr(self, POLICIES[name])
+
+    def sac_runs(self, policy: str | None = None) -> list[SACRunSpec]:
+        """Every SAC run (or those of one policy): one per policy and training seed."""
+        out = []
+        for p in POLICIES if policy is None else (policy,):
+            section = self.policy(p)
+            for k, seed in enumerate(self.training_seeds):
+                cfg = replace(
+                    section, first_seed=section.first_seed + k * SEED_STRIDE, agent=replace(section.agent, seed=seed)
+                )
+                out.append(SACRunSpec(p if k == 0 else f"{p}-seed{seed}", p, seed, cfg))
+        return out
 
     def test_seeds(self) -> list[int]:
         """The scenes of Table I: the test block's first ``eval.num_scenes``."""
@@ -140,6 +171,8 @@ def check(recipe: Recipe, workdir: str | Path | None = None, source: str | None 
             f"must be divisible by {1 << n}"
         )
     c = recipe.collect
+    if len(set(recipe.training_seeds)) != len(recipe.training_seeds) or not recipe.training_seeds:
+        raise ConfigError(f"{where}'training_seeds' must list distinct seeds, got {list(recipe.training_seeds)}")
     if c.val_percent + c.test_percent >= 100:
         raise ConfigError(f"{where}'collect.val_percent' + 'collect.test_percent' must leave a training split")
     if recipe.sac.reward != "gsp":
@@ -176,17 +209,17 @@ def seed_ranges(recipe: Recipe, workdir: str | Path | None = None, require_sac: 
     }
     if val:
         ranges["eval (validation scenes)"] = ("validation", (val[0], val[-1] + 1))
-    for name in POLICIES:
-        s = recipe.policy(name).first_seed
+    for run in recipe.sac_runs():
+        s = run.cfg.first_seed
         span = (s, s + 1)
         if workdir is not None:
-            summary = Workdir(workdir).sac(name).summary
+            summary = Workdir(workdir).sac(run.name).summary
             if summary.is_file():
                 got = json.loads(summary.read_text())
                 span = (int(got["first_seed"]), int(got["next_seed"]))
             elif require_sac:
-                raise ConfigError(f"{summary} is missing: the seeds the SAC run '{name}' used are unknown")
-        ranges[f"sac ({name})"] = ("train", span)
+                raise ConfigError(f"{summary} is missing: the seeds the SAC run '{run.name}' used are unknown")
+        ranges[f"sac ({run.name})"] = ("train", span)
     return ranges
 
 

@@ -35,18 +35,18 @@ from jpg.config import ConfigError, from_dict, to_dict
 from jpg.executor import Executor, RunConfig
 from jpg.predictor import load_autoencoder, load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import POLICIES, Recipe, load_recipe
+from jpg.recipe import Recipe, load_recipe
 from jpg.sim.config import load_scene
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
 
 STAGES = ("collect", "ae", "gsp", "sac", "eval")
 SECTIONS = {  # the recipe sections each stage's results depend on
-    "collect": ("collect",),
-    "ae": ("collect", "ae"),
-    "gsp": ("collect", "ae", "gsp"),
-    "sac": ("collect", "ae", "gsp", "sac", "sac_no_gsp"),
-    "eval": ("collect", "ae", "gsp", "sac", "sac_no_gsp", "eval"),
+    "collect": ("seeds", "collect"),
+    "ae": ("seeds", "collect", "ae"),
+    "gsp": ("seeds", "collect", "ae", "gsp"),
+    "sac": ("collect", "ae", "gsp", "training_seeds", "sac", "sac_no_gsp"),
+    "eval": ("collect", "ae", "gsp", "training_seeds", "sac", "sac_no_gsp", "seeds", "eval"),
 }
 RESULT_FREE_SECTIONS = {"run"}  # where the work runs changes no result
 __all__ = ["STAGES", "Recipe", "load_recipe", "main", "run", "to_dict"]
@@ -156,48 +156,50 @@ def _latent_norm(wd: Workdir) -> tuple[np.ndarray, np.ndarray]:
 def _train_policy(job: tuple) -> dict:
     """One SAC run, in a worker process: in the workdir itself when the worker shares the
     driver's filesystem, else in a temporary folder whose files go back to the driver."""
-    recipe, workdir, files, method, mean, std, progress, position = job
+    scene, cfg, name, workdir, files, mean, std, progress, position = job
     with tempfile.TemporaryDirectory(prefix="jpg-sac-") as tmp:
         wd = Workdir(workdir if workdir is not None else executor_lib.unpack(files, tmp))
-        run = wd.sac(method)
-        env = PushGraspEnv(recipe.collect.scene)
+        run = wd.sac(name)
+        env = PushGraspEnv(scene)
         try:
-            cfg = recipe.policy(method)
             res = rollout.train(cfg, load_gsp(wd.root), env, run, mean, std, progress=progress, bar_position=position)
         finally:
             env.close()
         out = {"summary": json.loads(run.summary.read_text()) | {"wall_seconds": res.seconds}}
         if workdir is None:
-            out["files"] = executor_lib.pack(wd.root, _sac_folders(wd, method))
+            out["files"] = executor_lib.pack(wd.root, _sac_folders(wd, name))
         return out
 
 
-def _sac_folders(wd: Workdir, method: str) -> list[Path]:
-    run = wd.sac(method)
+def _sac_folders(wd: Workdir, name: str) -> list[Path]:
+    run = wd.sac(name)
     return [p.relative_to(wd.root) for p in (run.root, run.ckpt, run.policy)]
 
 
 def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
-    """Train ours (GSP reward) and the sac_no_gsp baseline, in parallel on the executor's workers."""
+    """Train ours (GSP reward) and the sac_no_gsp baseline, once per training seed, in parallel
+    on the executor's workers."""
     wd = Workdir(workdir)
     t0 = time.perf_counter()
     mean, std = _latent_norm(wd)
+    specs = recipe.sac_runs()
     with _executor(recipe, executor) as ex:
         shared = ex.shares_filesystem
         jobs = []
-        for i, method in enumerate(POLICIES):
-            files = None if shared else executor_lib.pack(wd.root, ["ckpt/ae", "ckpt/gsp", *_sac_folders(wd, method)])
+        for i, run in enumerate(specs):
+            files = None if shared else executor_lib.pack(wd.root, [wd.ae, wd.gsp, *_sac_folders(wd, run.name)])
             local_bar = progress and ex.kind == "local"
-            jobs.append((recipe, str(wd.root) if shared else None, files, method, mean, std, local_bar, i))
+            where = str(wd.root) if shared else None
+            jobs.append((recipe.collect.scene, run.cfg, run.name, where, files, mean, std, local_bar, i))
         out = {}
         bar = progress_bar(total=len(jobs), desc="sac: runs", unit="run", progress=progress and ex.kind != "local")
-        for method, res in zip(POLICIES, ex.map(_train_policy, jobs)):
+        for run, res in zip(specs, ex.map(_train_policy, jobs)):
             if "files" in res:
                 executor_lib.unpack(res["files"], wd.root)
-            out[method] = res["summary"]
+            out[run.name] = res["summary"]
             bar.update(1)
         bar.close()
-    runs = {m: rollout.read_episodes(wd.sac(m).episodes) for m in POLICIES}
+    runs = {r.name: rollout.read_episodes(wd.sac(r.name).episodes) for r in specs}
     rollout.plot_curves(runs, wd.figure("sac_reward"), wd.figure("grasp_success_training"))
     return {**out, "seconds": time.perf_counter() - t0}
 
@@ -220,7 +222,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     evaluate.plot_sweep(results, wd.figure("threshold_sweep"))
     film = evaluate.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
     extra = {}
-    for name in POLICIES:
+    for name in (r.name for r in recipe.sac_runs()):
         summ = wd.sac(name).summary
         if summ.exists():
             s = json.loads(summ.read_text())

@@ -143,3 +143,31 @@ def test_bad_workers_flag(tmp_path, capsys):
     assert not work.exists()
     assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "collect,sack"]) == 2
     assert "unknown stage(s) ['sack']" in capsys.readouterr().err
+
+
+def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
+    """training_seeds = [0, 7]: two SAC runs per policy on their own scenes, one table per
+    seed, and the table's figures the means over the seeds."""
+    from dataclasses import replace
+
+    from jpg.recipe import SEED_STRIDE
+
+    recipe = replace(train.load_recipe("train/smoke.toml"), training_seeds=(0, 7))
+    work = tmp_path / "w"
+    drop = shutil.ignore_patterns("sac", "policy", "eval", "sac.json", "eval.json", "report.md", "recipe.json")
+    shutil.copytree(smoke_workdir, work, ignore=drop)
+    train.run(recipe, work, stages=("sac", "eval"), progress=False)
+    first = {}
+    for name in ("ours", "ours-seed7", "sac_no_gsp", "sac_no_gsp-seed7"):
+        first[name] = json.loads((work / "sac" / name / "summary.json").read_text())["first_seed"]
+        assert (work / "ckpt" / "policy" / name).is_dir()
+    assert first["ours-seed7"] - first["ours"] == SEED_STRIDE == first["sac_no_gsp-seed7"] - first["sac_no_gsp"]
+    res = json.loads((work / "eval" / "results.json").read_text())
+    assert [t["training_seed"] for t in res["per_seed"]] == [0, 7] and res["training_seeds"] == [0, 7]
+    a, b = (t["methods"] for t in res["per_seed"])
+    assert a["heuristic"] == b["heuristic"]  # no training seed: the same episodes for both tables
+    for m in res["methods"]:
+        assert res["methods"][m]["tcr"] == pytest.approx((a[m]["tcr"] + b[m]["tcr"]) / 2)
+        assert res["methods"][m]["episodes"] == a[m]["episodes"] + b[m]["episodes"]
+    assert res["paired"]["heuristic"]["n"] == 2 * recipe.eval.num_scenes
+    assert "training seed" in (work / "report.md").read_text()
