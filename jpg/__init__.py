@@ -13,7 +13,26 @@ ENV_ID = "jpg/PushGrasp-v0"
 if ENV_ID not in gymnasium.registry:
     gymnasium.register(id=ENV_ID, entry_point="jpg.sim.env:PushGraspEnv")
 
-_LAZY_MODULES = {"ckpt", "data", "metrics", "losses", "autoencoder", "gsp", "predictor", "train", "bench"}
+_LAZY_MODULES = {
+    "autoencoder",
+    "bench",
+    "calibration",
+    "ckpt",
+    "data",
+    "evaluate",
+    "executor",
+    "gsp",
+    "losses",
+    "metrics",
+    "policy",
+    "predictor",
+    "recipe",
+    "rollout",
+    "sac",
+    "train",
+    "view",
+    "workdir",
+}
 
 
 def __getattr__(name):
