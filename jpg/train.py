@@ -137,7 +137,7 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
             "ece_after": float(metrics.expected_calibration_error(y, after)),
             "split": "test (fitted on val)",
         }
-        title = f"GSP on the test split ({len(y)} attempts): {cfg.calibration} calibration fitted on validation"
+        title = f"GSP on the test split ({len(y)} attempts)\n{cfg.calibration} calibration, fitted on validation"
         gsp_lib.plot_reliability(y, before, after, wd.figure("gsp_reliability"), title)
     meta = {"gsp": to_dict(cfg), "metrics": result, "calibration": cal}
     ckpt.save(wd.gsp, hist["best_epoch"] + 1, {"params": jax.device_get(params)}, meta, keep=1)
