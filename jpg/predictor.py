@@ -26,6 +26,8 @@ from jpg import gsp as gsp_lib
 from jpg.config import from_dict
 from jpg.workdir import Workdir
 
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights"
+
 
 def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
     """P (B,) with 0 where the view (mask (B, H, W)) shows no pixel of the target.
@@ -136,16 +138,21 @@ def load_autoencoder(ae_dir: str | Path):
     cfg = from_dict(ae_lib.AEConfig, meta["ae"], source=str(ae_dir))
     shape = tuple(meta["image_shape"])
     template = ae_lib.make_model(cfg, shape).init(jax.random.key(0), jnp.zeros((1, *shape, ae_lib.IN_CHANNELS)))
-    params = ckpt.restore(ae_dir, template={"params": template["params"]})["params"]
+    template = template["params"]
+    if meta.get("encoder_only"):  # an inference export (jpg.weights): the decoder and head stay behind
+        template = {"encoder": template["encoder"]}
+    params = ckpt.restore(ae_dir, template={"params": template})["params"]
     return cfg, params, meta
 
 
-def load_gsp(path: str | Path) -> GraspPredictor:
+def load_gsp(path: str | Path | None = None) -> GraspPredictor:
     """The predictor of a ``jpg.train`` workdir (``path/ckpt/ae`` and ``path/ckpt/gsp``).
 
-    ``path`` may also be a folder holding ``ae/`` and ``gsp/`` checkpoint folders.
+    ``path`` may also be a folder holding ``ae/`` and ``gsp/`` checkpoint folders (what
+    ``python -m jpg.weights export`` writes); without it, the weights shipped in the
+    package (``jpg/weights/``, their card in ``jpg/weights/CARD.md``).
     """
-    root = Path(path)
+    root = Path(path) if path is not None else SHIPPED_WEIGHTS
     wd = Workdir(root)
     ae_dir, gsp_dir = (wd.ae, wd.gsp) if wd.ckpt.is_dir() else (root / "ae", root / "gsp")
     for d, stage in ((ae_dir, "ae"), (gsp_dir, "gsp")):

@@ -83,3 +83,36 @@ def test_a_view_without_the_target_has_p_zero():
     z = pred.encode(rgb, depth, mask)
     np.testing.assert_array_equal(pred.predict_latent(z, mask), p)
     assert pred.predict_latent(z)[0] > 0.0  # without the masks: the network's own value
+
+
+def test_exported_weights_predict_as_the_run_did(smoke_workdir, tmp_path, env):
+    """python -m jpg.weights export: the encoder alone, the calibrated GSP and our policy,
+    and the same P as the run's own checkpoints."""
+    import jpg
+    from jpg import ckpt, policy, weights
+
+    assert weights.main(["export", "--workdir", str(smoke_workdir), "--out", str(tmp_path)]) == 0
+    assert set(ckpt.restore(tmp_path / "ae")["params"]) == {"encoder"}  # no decoder, no head
+    run, shipped = jpg.load_gsp(smoke_workdir), jpg.load_gsp(tmp_path)
+    assert shipped.calibration == run.calibration and run.calibration["method"] == "temperature"
+    for seed in (0, 1):
+        obs, _ = env.reset(seed=seed)
+        assert shipped(obs["rgb"], obs["depth"], obs["mask"]) == run(obs["rgb"], obs["depth"], obs["mask"])
+    pol, actor = policy.load(tmp_path / "policy" / "ours")
+    z = shipped.encode(obs["rgb"], obs["depth"], obs["mask"])
+    a = pol.greedy(actor)(z, 0.3, obs["mask"])
+    assert a.shape == (3,) and np.all(np.abs(a) <= 1)
+    assert "Table I" in (tmp_path / "CARD.md").read_text()
+    assert weights.main(["export", "--workdir", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_shipped_weights_load_without_a_path(env):
+    import jpg
+    from jpg import policy, weights
+
+    pred = jpg.load_gsp()
+    obs, _ = env.reset(seed=0)
+    p = pred(obs["rgb"], obs["depth"], obs["mask"])
+    assert 0.0 < p < 1.0 and pred.calibration["method"] == "temperature"
+    pol, actor = policy.load(weights.POLICY)
+    assert pol.uses_p and pol.latent_dim == pred.ae_cfg.latent_dim

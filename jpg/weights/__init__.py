@@ -1,0 +1,99 @@
+"""Trained weights shipped with the package, and the command that makes them.
+
+``jpg.load_gsp()`` with no argument loads ``jpg/weights/{ae,gsp}`` (the encoder only, and
+the calibrated GSP), and ``jpg.policy.load(jpg.weights.POLICY)`` our push policy; the card
+``jpg/weights/CARD.md`` says which recipe and run they come from and what they scored.
+
+    python -m jpg.weights export --workdir runs/default [--out jpg/weights]
+
+copies a finished run's inference parameters (the autoencoder's encoder, the GSP with
+its calibration, the ``ours`` policy's actor) in the project's checkpoint format and
+writes the card from the run's recipe, ``gsp/metrics.json`` and ``eval/results.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+from jpg import ckpt
+from jpg.evaluate import paired_table, table
+from jpg.workdir import Workdir
+
+HERE = Path(__file__).resolve().parent
+POLICY = HERE / "policy" / "ours"
+
+
+def export(workdir: str | Path, out: str | Path = HERE) -> Path:
+    """Write ``out/{ae,gsp,policy/ours}`` and ``out/CARD.md`` from a finished run."""
+    wd, out = Workdir(workdir), Path(out)
+    for d, what in ((wd.ae, "ae"), (wd.gsp, "gsp"), (wd.sac("ours").policy, "sac"), (wd.results, "eval")):
+        if not d.exists():
+            raise FileNotFoundError(f"{d} is missing: the run's '{what}' stage has not finished")
+    ae_meta = ckpt.metadata(wd.ae)
+    params = ckpt.restore(wd.ae)["params"]
+    for name in ("ae", "gsp", "policy/ours"):
+        shutil.rmtree(out / name, ignore_errors=True)
+    ckpt.save(
+        out / "ae",
+        ae_meta["step"],
+        {"params": {"encoder": params["encoder"]}},
+        {**ae_meta["user"], "encoder_only": True},
+        keep=1,
+    )
+    shutil.copytree(wd.gsp, out / "gsp")
+    shutil.copytree(wd.sac("ours").policy, out / "policy" / "ours")
+    (out / "CARD.md").write_text(card(wd))
+    return out
+
+
+def card(wd: Workdir) -> str:
+    """The weights' card: where they come from and what they scored, from the run's own files."""
+    recipe = json.loads(wd.recipe.read_text())
+    gsp = json.loads(wd.gsp_metrics.read_text())
+    results = json.loads(wd.results.read_text())
+    t, cal = gsp["test"], gsp.get("calibration", {})
+    tau = results["tau"]
+    return "\n".join(
+        [
+            "# Shipped weights",
+            "",
+            f"From the run of recipe `{recipe['name']}` (`train/{recipe['name']}.toml`), made with "
+            "`python -m jpg.weights export --workdir <its workdir>`.",
+            "",
+            "- `ae/`: the autoencoder's encoder (RGB-D + target mask, 64 x 64, to a 128-d latent);",
+            "- `gsp/`: the grasp-success predictor with its calibration (`jpg.load_gsp()` loads both);",
+            "- `policy/ours/`: our push policy's actor (`jpg.policy.load(jpg.weights.POLICY)`).",
+            "",
+            f"GSP on the test split ({gsp['sizes']['test']} attempts): accuracy {t['accuracy']:.3f}, "
+            f"F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f} ({cal.get('method', 'no')} calibration "
+            f"fitted on the validation split; ECE before {cal.get('ece_before', float('nan')):.3f}).",
+            "",
+            f"Table I of that run, {len(results['seeds'])} test scenes, tau = {tau['value']:g} chosen by "
+            f"'{tau['rule']}' on {tau['validation_scenes']} validation scenes:",
+            "",
+            table(results),
+            "",
+            paired_table(results),
+            "",
+        ]
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m jpg.weights", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    ex = sub.add_parser("export", help="copy a finished run's inference weights and write their card")
+    ex.add_argument("--workdir", required=True, help="a finished python -m jpg.train workdir")
+    ex.add_argument("--out", default=str(HERE), help="where to write them (default: the package's jpg/weights)")
+    args = parser.parse_args(argv)
+    try:
+        out = export(args.workdir, args.out)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {out}/ae, gsp, policy/ours and CARD.md")
+    return 0

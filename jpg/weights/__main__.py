@@ -1,0 +1,5 @@
+import sys
+
+from jpg.weights import main
+
+sys.exit(main())
