@@ -45,7 +45,7 @@ class SACRunSpec:
 
     name: str  # its folder and its column: the policy's name, with "-seed<s>" after the first training seed
     policy: str  # a key of POLICIES
-    seed: int  # the training seed (the agent's initial weights and sampling)
+    seed: int  # the training seed: the agent's seed is its section's agent.seed plus this
     cfg: SACStageConfig  # its section, with this run's agent seed and scene seeds
 
 
@@ -131,9 +131,8 @@ class Recipe:
         for p in POLICIES if policy is None else (policy,):
             section = self.policy(p)
             for k, seed in enumerate(self.training_seeds):
-                cfg = replace(
-                    section, first_seed=section.first_seed + k * SEED_STRIDE, agent=replace(section.agent, seed=seed)
-                )
+                agent = replace(section.agent, seed=section.agent.seed + seed)  # [0] keeps the section's seed
+                cfg = replace(section, first_seed=section.first_seed + k * SEED_STRIDE, agent=agent)
                 out.append(SACRunSpec(p if k == 0 else f"{p}-seed{seed}", p, seed, cfg))
         return out
 

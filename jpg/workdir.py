@@ -21,7 +21,8 @@
                               filmstrip.png (Fig. 5), grasp_success_training.png (Fig. 6),
                               threshold_sweep.png
 
-``<policy>`` is ``ours`` or ``sac_no_gsp`` (:data:`jpg.recipe.POLICIES`). Checkpoint
+``<policy>`` is ``ours`` or ``sac_no_gsp`` (:data:`jpg.recipe.POLICIES`), followed by
+``-seed<s>`` for every training seed after a recipe's first (``training_seeds``). Checkpoint
 folders hold ``<step>/state.pkl`` + ``metadata.json`` (:mod:`jpg.ckpt`).
 """
 
