@@ -268,15 +268,21 @@ def _check_unchanged(wd: Workdir, now: dict) -> None:
 
 
 def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, force: bool = False) -> dict:
-    """Run ``stages`` in order, skipping finished ones; return each stage's report."""
+    """Run ``stages`` in order, skipping finished ones; return each stage's report.
+
+    With ``[run] executor = "ray"``, Ray is started (or the cluster joined) before anything
+    is written, so an address nobody answers at fails at once (``ConnectionError``).
+    """
     wd = Workdir(workdir)
-    wd.root.mkdir(parents=True, exist_ok=True)
     now = to_dict(recipe)
     if wd.recipe.is_file() and not force:
         _check_unchanged(wd, now)
-    wd.recipe.write_text(json.dumps(now, indent=1))
     reports = {}
-    with Executor(recipe.run) as ex:  # started on first use (Ray once for the whole run)
+    with Executor(recipe.run) as ex:  # Ray once for the whole run
+        if ex.kind == "ray" and stages:
+            ex.ray()
+        wd.root.mkdir(parents=True, exist_ok=True)
+        wd.recipe.write_text(json.dumps(now, indent=1))
         for stage in stages:
             done = wd.stage_done(stage)
             if done.is_file():
@@ -343,7 +349,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     wd = Workdir(args.workdir if args.workdir else Path("runs") / recipe.name)
-    reports = run(recipe, wd.root, stages, progress=not args.no_progress, force=args.force)
+    try:
+        reports = run(recipe, wd.root, stages, progress=not args.no_progress, force=args.force)
+    except ConnectionError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if wd.results.is_file() and "eval" in reports:
         results = json.loads(wd.results.read_text())
         print("\nTable I (this run; 95% intervals) beside the paper's reported figures:\n")

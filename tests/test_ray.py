@@ -89,11 +89,18 @@ def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_
     assert list(got.values()) == local
 
 
-def test_an_unreachable_address_fails_in_seconds_naming_it():
+def test_an_unreachable_address_fails_in_seconds_naming_it(tmp_path, capsys):
     t0 = time.perf_counter()
     with pytest.raises(ConnectionError, match="127.0.0.1:9"):
         Executor(RunConfig(executor="ray", address="127.0.0.1:9")).ray()
     assert time.perf_counter() - t0 < 10
+    # from the command line: a clear error, exit code 2, nothing written
+    from jpg import train
+
+    work = tmp_path / "w"
+    argv = ["--recipe", "train/smoke.toml", "--workdir", str(work), "--executor", "ray", "--address", "127.0.0.1:9"]
+    assert train.main(argv) == 2
+    assert "127.0.0.1:9" in capsys.readouterr().err and not work.exists()
 
 
 @pytest.mark.parametrize(
