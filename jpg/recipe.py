@@ -65,7 +65,7 @@ class SeedBlocks:
 
     train: tuple[int, int] = (1_000_000, 2_999_999)
     validation: tuple[int, int] = (4_000_000, 4_999_999)
-    test: tuple[int, int] = (3_000_000, 3_999_999)
+    test: tuple[int, int] = (3_000_100, 3_999_999)  # 3,000,000-3,000,099 informed earlier choices
 
     def _check(self) -> str | None:
         blocks = {"train": self.train, "validation": self.validation, "test": self.test}

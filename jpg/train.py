@@ -41,11 +41,11 @@ from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
 
 STAGES = ("collect", "ae", "gsp", "sac", "eval")
-SECTIONS = {  # the recipe sections each stage's results depend on
-    "collect": ("seeds", "collect"),
-    "ae": ("seeds", "collect", "ae"),
-    "gsp": ("seeds", "collect", "ae", "gsp"),
-    "sac": ("collect", "ae", "gsp", "training_seeds", "sac", "sac_no_gsp"),
+SECTIONS = {  # the recipe sections (or "section.key") each stage's results depend on
+    "collect": ("seeds.train", "collect"),
+    "ae": ("seeds.train", "collect", "ae"),
+    "gsp": ("seeds.train", "collect", "ae", "gsp"),
+    "sac": ("seeds.train", "collect", "ae", "gsp", "training_seeds", "sac", "sac_no_gsp"),
     "eval": ("collect", "ae", "gsp", "training_seeds", "sac", "sac_no_gsp", "seeds", "eval"),
 }
 RESULT_FREE_SECTIONS = {"run"}  # where the work runs changes no result
@@ -253,14 +253,27 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
 STAGE_FUNCS = {"collect": stage_collect, "ae": stage_ae, "gsp": stage_gsp, "sac": stage_sac, "eval": stage_eval}
 
 
+def _part(recipe: dict, name: str):
+    """A section (``"ae"``) or one key of it (``"seeds.train"``) of a recipe dict; None if absent."""
+    sec, _, key = name.partition(".")
+    value = recipe.get(sec)
+    return value.get(key) if key and isinstance(value, dict) else value
+
+
 def _check_unchanged(wd: Workdir, now: dict) -> None:
-    """Refuse a recipe whose sections differ from those a finished stage used."""
+    """Refuse a recipe whose sections differ from those a finished stage used.
+
+    Only what a stage's results depend on counts (:data:`SECTIONS`): moving the test block
+    after collection, say, leaves the finished collection valid.
+    """
     before = json.loads(wd.recipe.read_text())
     for stage in STAGES:
         if not wd.stage_done(stage).is_file():
             continue
         for sec in SECTIONS[stage]:
-            if sec in before and sec not in RESULT_FREE_SECTIONS and before[sec] != now.get(sec):
+            if sec.partition(".")[0] in RESULT_FREE_SECTIONS or sec.partition(".")[0] not in before:
+                continue
+            if _part(before, sec) != _part(now, sec):
                 raise ConfigError(
                     f"{wd.root}: the finished stage '{stage}' used another [{sec}] section ({wd.recipe}); "
                     "use a new --workdir, or --force to go on anyway"

@@ -134,6 +134,12 @@ def test_sections_of_unfinished_stages_may_change(tmp_path):
         train.run(worse, work, stages=(), progress=False)
     more_workers = replace(changed, run=replace(recipe.run, workers=5, executor="ray"))
     train.run(more_workers, work, stages=(), progress=False)  # where the work runs changes no result
+    new_test = replace(changed, seeds=replace(recipe.seeds, test=(3_500_000, 3_999_999)))
+    train.run(new_test, work, stages=(), progress=False)  # collection does not use the test block
+    assert json.loads((work / "recipe.json").read_text())["seeds"]["test"] == [3_500_000, 3_999_999]
+    new_train = replace(new_test, seeds=replace(recipe.seeds, train=(1_000_000, 2_000_000)))
+    with pytest.raises(ConfigError, match=r"finished stage 'collect' used another \[seeds.train\]"):
+        train.run(new_train, work, stages=(), progress=False)
 
 
 def test_bad_workers_flag(tmp_path, capsys):
