@@ -394,10 +394,17 @@ def restore(directory: str | Path, step: int | None = None, template: Any = None
         raise CheckpointError(f"checkpoint {folder}: {e}") from None
     if template is None:
         return state
+    return fill(template, state, folder)
+
+
+def fill(template: Any, state: Any, source: str | Path) -> Any:
+    """``state`` (a plain restored dict, or part of one) as a tree of ``template``'s type,
+    after checking that every leaf's path, shape and dtype match (:class:`CheckpointError`
+    naming ``source`` otherwise)."""
     from flax import serialization
 
     expected = to_plain(template)
-    _check_same(expected, state, "", folder)
+    _check_same(expected, state, "", Path(source))
     return serialization.from_state_dict(template, _like(expected, state))
 
 

@@ -7,6 +7,9 @@ method runs once on the test scenes with that tau. Methods (each episode starts 
 
 * ``ours``: while P < tau and fewer than ``max_pushes`` pushes, push with the SAC
   policy's mean action; then grasp.
+* ``ours_critic`` (a variant a recipe may add to ``eval.methods``): ours' stop, pushing
+  at the best of ``eval.critic_candidates`` actions sampled from its actor, scored by its
+  critic (:meth:`jpg.policy.Policy.best_of`).
 * ``heuristic_gsp``, ``random_gsp`` (ablations, gated exactly like ours): the height
   heuristic's push point, or a uniform random one, while P < tau; then grasp. Ours
   against them tells the learnt push point from the gate.
@@ -33,20 +36,25 @@ workdir's ``eval/episodes.jsonl`` so an interrupted evaluation resumes.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
+import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from jpg import executor as executor_lib
 from jpg import plots
 from jpg import policy as policy_lib
+from jpg.config import ConfigError, from_dict
 from jpg.executor import Executor
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import GATED, METHODS, POLICIES, Recipe, base_method, check_seeds
+from jpg.recipe import ALL_METHODS, GATED, Recipe, base_method, check_seeds, policy_run, trained_policy
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
 
@@ -182,10 +190,17 @@ class Runner:
         self._policies = {}
 
     def policy(self, method: str):
-        """``(z, p, mask) -> push point`` of the trained policy ``method`` (its mean action)."""
+        """``(z, p, mask, key) -> push point`` of the trained policy ``method``: its mean action,
+        or for ``ours_critic`` the best of ``eval.critic_candidates`` samples under its critic."""
         if method not in self._policies:
-            pol, actor = policy_lib.load(self.workdir.sac(method).policy)
-            self._policies[method] = pol.greedy(actor)
+            run = self.workdir.sac(policy_run(method))
+            pol, actor = policy_lib.load(run.policy)
+            if base_method(method) == "ours_critic":
+                critic = policy_lib.load_critic(run.policy)
+                self._policies[method] = pol.best_of(actor, critic, self.recipe.eval.critic_candidates)
+            else:
+                greedy = pol.greedy(actor)
+                self._policies[method] = lambda z, p, mask, key: greedy(z, p, mask)
         return self._policies[method]
 
     def episode(self, method: str, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
@@ -207,7 +222,8 @@ class Runner:
             elif base == "random_gsp":
                 a = rng.uniform(-1.0, 1.0, 3).astype(np.float32)
             else:
-                a = self.policy(method)(z, p, obs["mask"])
+                key = jax.random.fold_in(jax.random.PRNGKey(seed), len(points))  # ours_critic's samples
+                a = self.policy(method)(z, p, obs["mask"], key)
             obs, _, _, _, info = env.step({"primitive": 0, "point": a})
             if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
                 raise RuntimeError(f"the env refused push {len(points) + 1} of {method} on scene {seed}")
@@ -319,10 +335,20 @@ def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
     raise ValueError(f"unknown tau rule {rule!r}; expected one of fixed, max_tcr")
 
 
+def attach_critics(workdir: Path, names: list[str]) -> None:
+    """ours_critic's runs need their critic in the policy checkpoint the workers get: copy it
+    from the training checkpoint of a run saved with its actor only (:func:`jpg.policy.attach_critic`)."""
+    wd = Workdir(workdir)
+    for run in dict.fromkeys(policy_run(n) for n in names if base_method(n) == "ours_critic"):
+        if policy_lib.attach_critic(wd.sac(run).policy, wd.sac(run).ckpt):
+            print(f"[eval] copied the critic of {run} into {wd.sac(run).policy}")
+
+
 def _runs_of(recipe: Recipe, method: str) -> list[str]:
     """The episode names of a column: one per training seed for a trained policy."""
-    if method in POLICIES:
-        return [r.name for r in recipe.sac_runs(method)]
+    policy = trained_policy(method)
+    if policy is not None:
+        return [method + r.name[len(policy) :] for r in recipe.sac_runs(policy)]
     return [method] * len(recipe.training_seeds)  # no training seed: the same episodes for each
 
 
@@ -349,7 +375,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     and ``paired[m]["mcnemar_p"]`` is the largest of the seeds' p-values.
     """
     cfg = recipe.eval
-    check_seeds(recipe, workdir, require_sac=any(m in POLICIES for m in cfg.methods))
+    check_seeds(recipe, workdir, require_sac=any(trained_policy(m) for m in cfg.methods))
     val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
     taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
     ours_runs = _runs_of(recipe, "ours") if "ours" in cfg.methods else []
@@ -370,6 +396,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
             )
     tau = choose_tau(sweep, cfg.tau_rule, cfg.tau_threshold)
     names = {m: _runs_of(recipe, m) for m in cfg.methods}
+    attach_critics(workdir, [n for ns in names.values() for n in ns])
     jobs = list(dict.fromkeys((n, s, tau, cfg.max_pushes) for ns in names.values() for n in ns for s in test_seeds))
     recs = run_jobs(workdir, recipe, jobs, progress, executor)
     per_seed = []
@@ -507,7 +534,7 @@ def _fmt_apc(m: dict) -> str:
 def table(results: dict) -> str:
     """Markdown: our Table I (with 95% intervals) beside the paper's reported figures."""
     ms = results["methods"]
-    names = [m for m in METHODS if m in ms]
+    names = [m for m in ALL_METHODS if m in ms]
     head = "| Metric | " + " | ".join(names) + " | paper: ours | paper: baseline |"
     sep = "|---" * (len(names) + 3) + "|"
     rows = []
@@ -525,7 +552,7 @@ def table(results: dict) -> str:
 def paired_table(results: dict) -> str:
     """Markdown: ours against every other method on the same test scenes."""
     rows = ["| ours vs | TCR difference [95%] | ours only / other only | McNemar p (exact) |", "|---|---|---|---|"]
-    for m in METHODS:
+    for m in ALL_METHODS:
         q = results.get("paired", {}).get(m)
         if q is None:
             continue
@@ -542,7 +569,7 @@ def _per_seed_lines(results: dict) -> list[str]:
     per = results.get("per_seed", [])
     if len(per) < 2:
         return []
-    names = [m for m in METHODS if m in results["methods"]]
+    names = [m for m in ALL_METHODS if m in results["methods"]]
     lines = [
         f"Trained with {len(per)} seeds {results['training_seeds']}: the table gives the means over seeds with "
         "95% t-intervals across them, the paired rows the mean difference and the largest McNemar p.",
@@ -591,3 +618,122 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
     path = Workdir(workdir).report
     path.write_text("\n".join(lines))
     return path
+
+
+# ------------------------------------------------------------------ comparisons on validation
+def compare(
+    workdir: Path,
+    recipe: Recipe,
+    methods: list[str],
+    tau: float,
+    scenes: int | None = None,
+    progress: bool = True,
+    executor: Executor | None = None,
+) -> dict:
+    """Methods on the validation scenes (never the test block) with one tau: each one's
+    table and the first against every other, paired by scene. This is where a choice
+    between variants (``ours`` or ``ours_critic``, say) is made before Table I."""
+    for m in methods:
+        if base_method(m) not in ALL_METHODS:
+            raise ValueError(f"unknown method {m!r}; expected one of {', '.join(ALL_METHODS)}")
+    seeds = recipe.validation_seeds()[: scenes if scenes is not None else None]
+    if not seeds:
+        raise ValueError("no validation scenes: eval.validation_scenes is 0 (or --scenes 0)")
+    check_seeds(recipe, workdir, require_sac=any(trained_policy(m) for m in methods))
+    names = {m: _runs_of(recipe, m) for m in methods}
+    attach_critics(workdir, [n for ns in names.values() for n in ns])
+    jobs = list(dict.fromkeys((n, s, tau, recipe.eval.max_pushes) for ns in names.values() for n in ns for s in seeds))
+    recs = run_jobs(workdir, recipe, jobs, progress, executor)
+    per_seed = []
+    for k, seed in enumerate(recipe.training_seeds):
+        eps = {m: [recs[_key((ns[k], s, tau, recipe.eval.max_pushes))] for s in seeds] for m, ns in names.items()}
+        first = methods[0]
+        per_seed.append(
+            {
+                "training_seed": seed,
+                "methods": {m: metrics(e) for m, e in eps.items()},
+                "paired": {m: paired_tcr(eps[first], e) for m, e in eps.items() if m != first},
+            }
+        )
+    return {
+        "scenes": [seeds[0], seeds[-1]],
+        "block": "validation",
+        "tau": tau,
+        "reference": methods[0],
+        "critic_candidates": recipe.eval.critic_candidates,
+        "per_seed": per_seed,
+    }
+
+
+def compare_text(result: dict) -> str:
+    """The comparison as one table per training seed (TCR, GSR, APC) and its paired lines."""
+    lines = [
+        f"validation scenes {result['scenes'][0]}-{result['scenes'][1]}, tau {result['tau']:g}, "
+        f"{result['reference']} against each other method"
+    ]
+    for t in result["per_seed"]:
+        lines.append(f"\ntraining seed {t['training_seed']}:")
+        for m, v in t["methods"].items():
+            lo, hi = v["ci"]["tcr"]
+            lines.append(
+                f"  {m:14s} TCR {v['tcr']:.1%} [{lo:.0%}, {hi:.0%}]  GSR {v['gsr']:.1%}  APC {v['apc']:.2f}"
+                f"  ({v['episodes']} episodes)"
+            )
+        for m, d in t["paired"].items():
+            lines.append(
+                f"  {result['reference']} - {m}: {100 * d['diff']:+.1f} points "
+                f"[{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], {d['ours_only']} / {d['other_only']}, "
+                f"McNemar p = {d['mcnemar_p']:.3g}"
+            )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m jpg.evaluate``: compare methods on a finished run's validation scenes."""
+    parser = argparse.ArgumentParser(
+        prog="python -m jpg.evaluate",
+        description="Compare methods of a trained run on its validation scenes (where choices are made; "
+        "Table I's test scenes are never used here). Episodes are cached in the run's eval/episodes.jsonl.",
+    )
+    parser.add_argument("--workdir", required=True, help="a python -m jpg.train workdir whose sac stage finished")
+    parser.add_argument("--methods", default="ours,ours_critic", help="comma-separated; the first is the reference")
+    parser.add_argument("--tau", type=float, help="the stop threshold (default: the run's chosen tau)")
+    parser.add_argument("--scenes", type=int, help="the first N validation scenes (default: eval.validation_scenes)")
+    parser.add_argument("--candidates", type=int, help="ours_critic's sampled actions (default: the recipe's)")
+    parser.add_argument("--workers", type=int, help="worker processes (default: the recipe's [run] workers)")
+    parser.add_argument("--json", help="also write the comparison here")
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    wd = Workdir(args.workdir)
+    try:
+        if not wd.recipe.is_file():
+            raise FileNotFoundError(f"{wd.recipe} is missing: not a python -m jpg.train workdir")
+        recipe = from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe))
+        if args.workers is not None:
+            recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
+        if args.candidates is not None:
+            recipe = replace(recipe, eval=replace(recipe.eval, critic_candidates=args.candidates))
+        tau = args.tau
+        if tau is None:
+            tau = json.loads(wd.results.read_text())["tau"]["value"] if wd.results.is_file() else None
+        if tau is None:
+            raise ValueError("the run has no eval/results.json to take tau from: give --tau")
+        result = compare(
+            wd.root,
+            recipe,
+            [m.strip() for m in args.methods.split(",") if m.strip()],
+            tau,
+            args.scenes,
+            progress=not args.no_progress,
+        )
+    except (ConfigError, ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(compare_text(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

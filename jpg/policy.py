@@ -11,9 +11,15 @@ through a :class:`Policy`:
   the policy's frame is the aligned view's, turned by ``theta`` (:meth:`Policy.frame` of
   the observation's mask), so what the policy sees and where it pushes agree.
 
-:func:`save` writes the inference parameters (the actor only) with the settings above in
-the checkpoint's metadata; :func:`load` rebuilds the policy from them, without the
-training state or the replay buffer.
+:meth:`Policy.best_of` acts on the critic instead: it scores ``n`` actions sampled from
+the actor's distribution (and its mean) by the smaller of the two Q-values and pushes at
+the best (the ``ours_critic`` method of :mod:`jpg.evaluate`).
+
+:func:`save` writes the inference parameters (the actor, and the critic when given) with
+the settings above in the checkpoint's metadata; :func:`load` rebuilds the policy from
+them, without the training state or the replay buffer; :func:`load_critic` reads the
+critic, from the policy checkpoint or, for runs saved before it held one, from the SAC
+training checkpoint.
 """
 
 from __future__ import annotations
@@ -80,6 +86,28 @@ class Policy:
         fn = jax.jit(lambda actor, z, p, mask: self.act(actor, z, p, self.frame(mask))[1])
         return lambda z, p, mask: np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask), np.float32)
 
+    def best_of(self, actor, critic, n: int = 64):
+        """A jitted ``(z, p, mask, key) -> point (3,) float32 numpy``: of ``n`` actions sampled
+        from the actor at this observation, and the mean action, the one with the highest
+        ``min(Q1, Q2)`` (ties to the first: the mean)."""
+        if n < 1:
+            raise ValueError(f"best_of needs n >= 1 candidates, got {n}")
+
+        def choose(actor, critic, z, p, mask, key):
+            obs = self.features(z, p)
+            mean, log_std = self.agent.dist(actor, obs)
+            u = mean + jnp.exp(log_std) * jax.random.normal(key, (n, ACTION_DIM))
+            cand = jnp.concatenate([jnp.tanh(mean)[None], jnp.tanh(u)])
+            q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (n + 1, obs.shape[0])), cand)
+            return self.to_world(cand[jnp.argmax(q.min(axis=0))], self.frame(mask))
+
+        fn = jax.jit(choose)
+
+        def act(z, p, mask, key):
+            return np.asarray(fn(actor, critic, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
+
+        return act
+
     def settings(self) -> dict:
         """What :func:`load` needs to rebuild the policy (JSON)."""
         return {
@@ -97,10 +125,14 @@ def from_settings(s: dict, source: str | None = None) -> Policy:
     return Policy.create(agent_cfg, s["uses_p"], s["action_frame"], s["aligned"], s["latent_mean"], s["latent_std"])
 
 
-def save(directory: str | Path, policy: Policy, actor, step: int, extra: dict | None = None) -> Path:
-    """Write the actor's parameters and the policy's settings as checkpoint ``step``."""
-    meta = {"policy": policy.settings(), **(extra or {})}
-    return ckpt.save(directory, step, {"actor": jax.device_get(actor)}, meta, keep=1)
+def save(directory: str | Path, policy: Policy, actor, step: int, extra: dict | None = None, critic=None) -> Path:
+    """Write the actor's parameters (and the critic's, when given) and the policy's settings
+    as checkpoint ``step``."""
+    meta = {"policy": policy.settings(), "has_critic": critic is not None, **(extra or {})}
+    tree = {"actor": jax.device_get(actor)}
+    if critic is not None:
+        tree["critic"] = jax.device_get(critic)
+    return ckpt.save(directory, step, tree, meta, keep=1)
 
 
 def load(directory: str | Path) -> tuple[Policy, dict]:
@@ -108,5 +140,55 @@ def load(directory: str | Path) -> tuple[Policy, dict]:
     settings = ckpt.metadata(directory)["user"]["policy"]
     policy = from_settings(settings, source=str(directory))
     template = policy.agent.actor_net.init(jax.random.PRNGKey(0), jnp.zeros((1, policy.agent.obs_dim)))["params"]
-    actor = ckpt.restore(directory, template={"actor": template})["actor"]
+    tree = {"actor": template}
+    if ckpt.metadata(directory)["user"].get("has_critic"):
+        tree["critic"] = _critic_template(policy)
+    actor = ckpt.restore(directory, template=tree)["actor"]
     return policy, actor
+
+
+def _critic_template(policy: Policy):
+    a = policy.agent
+    return a.critic_net.init(jax.random.PRNGKey(0), jnp.zeros((1, a.obs_dim)), jnp.zeros((1, ACTION_DIM)))["params"]
+
+
+def load_critic(directory: str | Path):
+    """The critic's parameters of the policy saved in ``directory`` (see :func:`attach_critic`
+    for a policy saved with its actor only)."""
+    meta = ckpt.metadata(directory)["user"]
+    if not meta.get("has_critic"):
+        raise ckpt.CheckpointError(
+            f"the policy in {directory} holds its actor only; jpg.policy.attach_critic(policy_dir, "
+            "sac_training_ckpt) copies the critic into it from the SAC run's training checkpoint"
+        )
+    policy = from_settings(meta["policy"], source=str(directory))
+    actor = policy.agent.actor_net.init(jax.random.PRNGKey(0), jnp.zeros((1, policy.agent.obs_dim)))["params"]
+    return ckpt.restore(directory, template={"actor": actor, "critic": _critic_template(policy)})["critic"]
+
+
+def attach_critic(directory: str | Path, training_ckpt: str | Path) -> bool:
+    """Give a policy saved with its actor only (before critics were kept) the critic of the
+    SAC run's last training checkpoint (``carry.sac.critic``), checked against the policy's
+    network shapes, and the actor that checkpoint holds checked equal to the saved one.
+    Returns False when the policy already holds a critic."""
+    meta = ckpt.metadata(directory)
+    if meta["user"].get("has_critic"):
+        return False
+    policy, actor = load(directory)
+    if ckpt.latest_step(training_ckpt) is None:
+        raise FileNotFoundError(f"no SAC training checkpoint in {training_ckpt} to read the critic of {directory}")
+    try:
+        sac_state = ckpt.restore(training_ckpt)["carry"]["sac"]
+        trained_actor, critic = sac_state["actor"], sac_state["critic"]
+    except (KeyError, TypeError) as e:
+        raise ckpt.CheckpointError(f"checkpoint {training_ckpt}: no carry/sac/critic in it ({e!r})") from None
+    trained_actor = ckpt.fill(actor, trained_actor, training_ckpt)
+    same = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), actor, trained_actor))
+    if not same:
+        raise ckpt.CheckpointError(
+            f"the last training checkpoint {training_ckpt} holds another actor than the policy in {directory}"
+        )
+    critic = ckpt.fill(_critic_template(policy), critic, training_ckpt)
+    extra = {k: v for k, v in meta["user"].items() if k not in ("policy", "has_critic")}
+    save(directory, policy, actor, meta["step"], extra, critic=critic)
+    return True

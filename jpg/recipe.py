@@ -34,7 +34,11 @@ RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
 POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push policies and their recipe sections
 # Table I's columns: ours, the gated ablations (ours' stop with other push points), the paper's baselines
 METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
-GATED = ("ours", "heuristic_gsp", "random_gsp")  # stop pushing once P >= tau
+# Columns a recipe may add: a trained policy acting another way (ours_critic: the best of
+# sampled actions under ours' critic, jpg.policy.Policy.best_of), and the policy it uses
+VARIANTS = {"ours_critic": "ours"}
+ALL_METHODS = ("ours", "ours_critic", *METHODS[1:])  # the order of a table's columns
+GATED = ("ours", "ours_critic", "heuristic_gsp", "random_gsp")  # stop pushing once P >= tau
 TAU_RULES = ("fixed", "max_tcr")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 
@@ -52,6 +56,18 @@ class SACRunSpec:
 def base_method(name: str) -> str:
     """The method of a column or run name (``ours-seed1`` -> ``ours``)."""
     return name.split("-seed")[0]
+
+
+def trained_policy(name: str) -> str | None:
+    """The trained policy (a key of :data:`POLICIES`) a method or run name acts with, if any."""
+    base = base_method(name)
+    return base if base in POLICIES else VARIANTS.get(base)
+
+
+def policy_run(name: str) -> str:
+    """The SAC run a method's episode name acts with (``ours_critic-seed1`` -> ``ours-seed1``)."""
+    base = base_method(name)
+    return trained_policy(name) + name[len(base) :]
 
 
 @dataclass(frozen=True)
@@ -97,7 +113,8 @@ class EvalConfig:
     tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
     tau_rule: str = field(default="max_tcr", metadata=choices(*TAU_RULES))
     max_pushes: int = field(default=5, metadata=bounds(0, 50))  # at most the scene's max_pushes (checked)
-    methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*METHODS))
+    methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*ALL_METHODS))
+    critic_candidates: int = field(default=64, metadata=bounds(1, 100_000))  # ours_critic's sampled actions
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
 

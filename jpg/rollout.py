@@ -458,7 +458,14 @@ def train(
                     break
     bar.close()
     if int(carry.env_steps) >= cfg.total_steps:
-        policy_lib.save(run.policy, policy, carry.sac.actor, chunks_done, {"env_steps": int(carry.env_steps)})
+        policy_lib.save(
+            run.policy,
+            policy,
+            carry.sac.actor,
+            chunks_done,
+            {"env_steps": int(carry.env_steps)},
+            critic=carry.sac.critic,
+        )
     episodes = read_episodes(run.episodes)
     summary = summarise(episodes, host, seconds, cfg)
     run.summary.write_text(json.dumps(summary, indent=1))

@@ -1,0 +1,107 @@
+"""The push policy's checkpoint (actor, critic) and acting on the critic (ours_critic)."""
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jpg import ckpt, evaluate
+from jpg import policy as policy_lib
+from jpg.sac import SACConfig
+
+
+def _policy_and_state(seed=0, uses_p=True):
+    pol = policy_lib.Policy.create(
+        SACConfig(hidden=(32, 32), seed=seed), uses_p, "world", False, np.zeros(8), np.ones(8)
+    )
+    return pol, pol.agent.init(jax.random.PRNGKey(seed))
+
+
+def _q(pol, critic, z, p, a):
+    obs = pol.features(jnp.asarray(z, jnp.float32), jnp.float32(p))
+    return float(pol.agent.critic_net.apply({"params": critic}, obs[None], jnp.asarray(a)[None]).min())
+
+
+def test_best_of_picks_the_candidate_the_critic_scores_highest():
+    pol, state = _policy_and_state()
+    z, mask = np.linspace(-1, 1, 8).astype(np.float32), np.zeros((8, 8), bool)
+    key = jax.random.PRNGKey(3)
+    act = pol.best_of(state.actor, state.critic, n=256)
+    a = act(z, 0.3, mask, key)
+    assert a.shape == (3,) and np.all(np.abs(a) <= 1)
+    np.testing.assert_array_equal(a, act(z, 0.3, mask, key))  # the same key, the same push
+    mean = np.asarray(pol.greedy(state.actor)(z, 0.3, mask))
+    assert not np.allclose(a, mean)  # 256 samples: a random critic prefers one of them to the mean
+    assert _q(pol, state.critic, z, 0.3, a) > _q(pol, state.critic, z, 0.3, mean)
+    # against fresh samples from the actor: the chosen one beats nearly all (it is the best of 256)
+    mu, log_std = pol.agent.dist(state.actor, pol.features(jnp.asarray(z), jnp.float32(0.3)))
+    fresh = jnp.tanh(mu + jnp.exp(log_std) * jax.random.normal(jax.random.PRNGKey(9), (200, 3)))
+    beaten = np.mean([_q(pol, state.critic, z, 0.3, f) <= _q(pol, state.critic, z, 0.3, a) for f in fresh])
+    assert beaten > 0.95
+    # one candidate besides the mean: best_of is then the better of the two
+    one = pol.best_of(state.actor, state.critic, n=1)(z, 0.3, mask, key)
+    assert _q(pol, state.critic, z, 0.3, one) >= _q(pol, state.critic, z, 0.3, mean)
+    with pytest.raises(ValueError, match="n >= 1"):
+        pol.best_of(state.actor, state.critic, n=0)
+
+
+def test_critic_saved_loaded_and_attached_from_a_training_checkpoint(tmp_path):
+    pol, state = _policy_and_state()
+    policy_lib.save(tmp_path / "with", pol, state.actor, 7, critic=state.critic)
+    got = policy_lib.load_critic(tmp_path / "with")
+    jax.tree_util.tree_map(np.testing.assert_array_equal, got, jax.device_get(state.critic))
+    _, actor = policy_lib.load(tmp_path / "with")  # the actor loads as before
+    jax.tree_util.tree_map(np.testing.assert_array_equal, actor, jax.device_get(state.actor))
+
+    # a policy saved with its actor only, and its run's training checkpoint
+    policy_lib.save(tmp_path / "old", pol, state.actor, 7, {"env_steps": 70})
+    with pytest.raises(ckpt.CheckpointError, match="actor only"):
+        policy_lib.load_critic(tmp_path / "old")
+    ckpt.save(tmp_path / "train", 7, {"carry": {"sac": jax.device_get(state)}}, {})
+    assert policy_lib.attach_critic(tmp_path / "old", tmp_path / "train")
+    jax.tree_util.tree_map(np.testing.assert_array_equal, policy_lib.load_critic(tmp_path / "old"), got)
+    assert ckpt.metadata(tmp_path / "old")["user"]["env_steps"] == 70  # the rest of the metadata kept
+    assert not policy_lib.attach_critic(tmp_path / "old", tmp_path / "train")  # already there
+
+    # a training checkpoint of another run (another actor) is refused, and nothing is written
+    _, other = _policy_and_state(seed=1)
+    policy_lib.save(tmp_path / "old2", pol, state.actor, 7)
+    ckpt.save(tmp_path / "train2", 7, {"carry": {"sac": jax.device_get(other)}}, {})
+    with pytest.raises(ckpt.CheckpointError, match="another actor"):
+        policy_lib.attach_critic(tmp_path / "old2", tmp_path / "train2")
+    assert not ckpt.metadata(tmp_path / "old2")["user"]["has_critic"]
+    with pytest.raises(FileNotFoundError, match="no SAC training checkpoint"):
+        policy_lib.attach_critic(tmp_path / "old2", tmp_path / "nothing")
+
+
+def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
+    """python -m jpg.evaluate: ours against ours_critic on validation scenes only, paired."""
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    out = tmp_path / "cmp.json"
+    argv = ["--workdir", str(work), "--methods", "ours,ours_critic,random_gsp", "--scenes", "2", "--no-progress"]
+    assert evaluate.main([*argv, "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "ours - ours_critic" in text and "ours - random_gsp" in text
+    res = json.loads(out.read_text())
+    recipe = json.loads((work / "recipe.json").read_text())
+    first = recipe["seeds"]["validation"][0]
+    assert res["scenes"] == [first, first + 1] and res["block"] == "validation"
+    assert res["tau"] == json.loads((work / "eval" / "results.json").read_text())["tau"]["value"]
+    table = res["per_seed"][0]
+    assert {m: v["episodes"] for m, v in table["methods"].items()} == {"ours": 2, "ours_critic": 2, "random_gsp": 2}
+    assert table["paired"]["ours_critic"]["n"] == 2
+    eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    critic_eps = [e for e in eps if e["method"] == "ours_critic"]
+    assert sorted(e["seed"] for e in critic_eps) == [first, first + 1]
+    test_block = range(recipe["seeds"]["test"][0], recipe["seeds"]["test"][1] + 1)
+    assert not any(e["seed"] in test_block for e in critic_eps)
+    assert policy_lib.load_critic(work / "ckpt" / "policy" / "ours") is not None  # the trained run kept its critic
+
+    assert evaluate.main(["--workdir", str(work), "--methods", "ours,oracle", "--no-progress"]) == 2
+    assert "unknown method 'oracle'" in capsys.readouterr().err
+    assert evaluate.main(["--workdir", str(tmp_path / "none")]) == 2
+    assert "not a python -m jpg.train workdir" in capsys.readouterr().err
