@@ -66,13 +66,15 @@ def card(wd: Workdir) -> str:
             "",
             "- `ae/`: the autoencoder's encoder (RGB-D + target mask, 64 x 64, to a 128-d latent);",
             "- `gsp/`: the grasp-success predictor with its calibration (`jpg.load_gsp()` loads both);",
-            "- `policy/ours/`: our push policy's actor (`jpg.policy.load(jpg.weights.POLICY)`).",
+            "- `policy/ours/`: our push policy's actor (`jpg.policy.load(jpg.weights.POLICY)`), and its critic "
+            "when the run kept it (`jpg.policy.load_critic`, for `ours_critic`).",
             "",
             f"GSP on the test split ({gsp['sizes']['test']} attempts): accuracy {t['accuracy']:.3f}, "
             f"F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f} ({cal.get('method', 'no')} calibration "
             f"fitted on the validation split; ECE before {cal.get('ece_before', float('nan')):.3f}).",
             "",
-            f"Table I of that run, {len(results['seeds'])} test scenes, tau = {tau['value']:g} chosen by "
+            f"Table I of that run, {len(results['seeds'])} test scenes (seeds {results['seeds'][0]}-"
+            f"{results['seeds'][-1]}), tau = {tau['value']:g} chosen by "
             f"'{tau['rule']}' on {tau['validation_scenes']} validation scenes:",
             "",
             table(results),
