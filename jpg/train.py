@@ -19,6 +19,7 @@ import json
 import sys
 import tempfile
 import textwrap
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -260,6 +261,44 @@ def _part(recipe: dict, name: str):
     return value.get(key) if key and isinstance(value, dict) else value
 
 
+class StageClock:
+    """A stage's wall time over every process that worked on it (a resumed stage's own
+    ``seconds`` count its last process only): the total so far is rewritten to ``path``
+    every ``every`` seconds from a daemon thread, so a killed process loses at most that."""
+
+    def __init__(self, path: Path, every: float = 30.0):
+        self.path, self.every = path, every
+        before = json.loads(path.read_text()) if path.is_file() else {}
+        self.before = float(before.get("wall_seconds", 0.0))
+        self.processes = int(before.get("processes", 0)) + 1
+        self._t0 = time.perf_counter()
+        self._end: float | None = None  # set when the stage's work ends
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._tick, daemon=True)
+
+    def total(self) -> float:
+        """Seconds over every process so far (up to the end of this one's work, once ended)."""
+        return self.before + (self._end if self._end is not None else time.perf_counter()) - self._t0
+
+    def _save(self) -> None:
+        _write_json(self.path, {"wall_seconds": self.total(), "processes": self.processes})
+
+    def _tick(self) -> None:
+        while not self._stop.wait(self.every):
+            self._save()
+
+    def __enter__(self) -> StageClock:
+        self._save()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._end = time.perf_counter()
+        self._stop.set()
+        self._thread.join()
+        self._save()
+
+
 def _check_unchanged(wd: Workdir, now: dict) -> None:
     """Refuse a recipe whose sections differ from those a finished stage used.
 
@@ -303,7 +342,9 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
                 print(f"[{stage}] finished earlier, skipped ({done})")
                 continue
             print(f"[{stage}] running")
-            report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress, executor=ex)
+            with StageClock(wd.stage_clock(stage)) as clock:
+                report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress, executor=ex)
+            report["wall_seconds"], report["processes"] = clock.total(), clock.processes
             _write_json(done, report)
             reports[stage] = report
             print(f"[{stage}] done: {json.dumps(report)[:300]}")

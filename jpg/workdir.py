@@ -4,6 +4,7 @@
 
     recipe.json               the recipe the run was started with (checked on every rerun)
     stages/<stage>.json       what each finished stage reported; its presence marks it done
+    stages/<stage>.clock.json its wall time so far, over every process that worked on it
     data/                     shards + manifest.json (collect; the layout is jpg.data's)
     ckpt/ae_train/            autoencoder training state, every epoch (for resuming)
     ckpt/ae/                  the trained autoencoder's parameters
@@ -71,6 +72,9 @@ class Workdir:
 
     def stage_done(self, stage: str) -> Path:
         return self.root / "stages" / f"{stage}.json"
+
+    def stage_clock(self, stage: str) -> Path:
+        return self.root / "stages" / f"{stage}.clock.json"
 
     # ---------------------------------------------------------------- stages
     @property

@@ -1,6 +1,7 @@
 import json
 import re
 import shutil
+import time
 
 import jax
 import numpy as np
@@ -177,3 +178,18 @@ def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
         assert res["methods"][m]["episodes"] == a[m]["episodes"] + b[m]["episodes"]
     assert res["paired"]["heuristic"]["n"] == 2 * recipe.eval.num_scenes
     assert "training seed" in (work / "report.md").read_text()
+
+
+def test_stage_clock_adds_up_the_processes_of_a_resumed_stage(tmp_path, smoke_workdir):
+    path = tmp_path / "stages" / "ae.clock.json"
+    with train.StageClock(path, every=0.05) as first:
+        time.sleep(0.2)
+        mid = json.loads(path.read_text())  # the thread wrote while the stage ran
+    assert first.processes == 1 and 0.1 <= mid["wall_seconds"] <= first.total()
+    with train.StageClock(path):  # the stage resumed in a new process
+        time.sleep(0.1)
+    saved = json.loads(path.read_text())
+    assert saved["processes"] == 2 and saved["wall_seconds"] >= first.total() + 0.1
+    for stage in train.STAGES:  # every finished stage of a run reports its clock
+        report = json.loads((smoke_workdir / "stages" / f"{stage}.json").read_text())
+        assert report["processes"] == 1 and report["wall_seconds"] >= report.get("seconds", 0) > 0
