@@ -277,12 +277,20 @@ def _job(job: tuple) -> dict:
     method, seed, tau, max_pushes = job
     rec = _RUNNER.episode(method, seed, tau, max_pushes)
     rec["max_pushes"] = max_pushes
+    if base_method(method) == "ours_critic":
+        rec["critic_candidates"] = _RUNNER.recipe.eval.critic_candidates
     return rec
 
 
 def _key(job: tuple) -> str:
     method, seed, tau, max_pushes = job
     return f"{method}|{seed}|{tau:.4f}|{max_pushes}"
+
+
+def _cache_key(job: tuple, candidates: int | None) -> str:
+    """An episode's key in the cache: ``ours_critic``'s also names its number of candidates,
+    so a run with another ``eval.critic_candidates`` does not reuse its episodes."""
+    return _key(job) + (f"|{candidates}" if base_method(job[0]) == "ours_critic" else "")
 
 
 def run_jobs(
@@ -301,8 +309,10 @@ def run_jobs(
                 rec = json.loads(line)
             except json.JSONDecodeError:  # a line cut by a crash: that episode runs again
                 continue
-            done[_key((rec["method"], rec["seed"], rec["tau"], rec["max_pushes"]))] = rec
-    todo = [j for j in jobs if _key(j) not in done]
+            job = (rec["method"], rec["seed"], rec["tau"], rec["max_pushes"])
+            done[_cache_key(job, rec.get("critic_candidates"))] = rec
+    n_cand = recipe.eval.critic_candidates
+    todo = [j for j in jobs if _cache_key(j, n_cand) not in done]
     bar = progress_bar(
         total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
     )
@@ -315,13 +325,13 @@ def run_jobs(
                 for job, rec in zip(todo, executor.map(_job, todo, _init_worker, (models, recipe))):
                     f.write(json.dumps(rec) + "\n")
                     f.flush()
-                    done[_key(job)] = rec
+                    done[_cache_key(job, n_cand)] = rec
                     bar.update(1)
         finally:
             if own:
                 executor.close()
     bar.close()
-    return {_key(j): done[_key(j)] for j in jobs}
+    return {_key(j): done[_cache_key(j, n_cand)] for j in jobs}
 
 
 def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
@@ -636,9 +646,12 @@ def compare(
     for m in methods:
         if base_method(m) not in ALL_METHODS:
             raise ValueError(f"unknown method {m!r}; expected one of {', '.join(ALL_METHODS)}")
-    seeds = recipe.validation_seeds()[: scenes if scenes is not None else None]
+    if scenes is not None and scenes < 1:
+        raise ValueError(f"--scenes must be at least 1, got {scenes}")
+    first, last = recipe.seeds.validation
+    seeds = recipe.validation_seeds() if scenes is None else list(range(first, min(first + scenes, last + 1)))
     if not seeds:
-        raise ValueError("no validation scenes: eval.validation_scenes is 0 (or --scenes 0)")
+        raise ValueError("no validation scenes: eval.validation_scenes is 0; give --scenes N")
     check_seeds(recipe, workdir, require_sac=any(trained_policy(m) for m in methods))
     names = {m: _runs_of(recipe, m) for m in methods}
     attach_critics(workdir, [n for ns in names.values() for n in ns])
@@ -698,7 +711,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workdir", required=True, help="a python -m jpg.train workdir whose sac stage finished")
     parser.add_argument("--methods", default="ours,ours_critic", help="comma-separated; the first is the reference")
     parser.add_argument("--tau", type=float, help="the stop threshold (default: the run's chosen tau)")
-    parser.add_argument("--scenes", type=int, help="the first N validation scenes (default: eval.validation_scenes)")
+    parser.add_argument(
+        "--scenes", type=int, help="the validation block's first N scenes (default: eval.validation_scenes)"
+    )
     parser.add_argument("--candidates", type=int, help="ours_critic's sampled actions (default: the recipe's)")
     parser.add_argument("--workers", type=int, help="worker processes (default: the recipe's [run] workers)")
     parser.add_argument("--json", help="also write the comparison here")

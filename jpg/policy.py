@@ -190,5 +190,6 @@ def attach_critic(directory: str | Path, training_ckpt: str | Path) -> bool:
         )
     critic = ckpt.fill(_critic_template(policy), critic, training_ckpt)
     extra = {k: v for k, v in meta["user"].items() if k not in ("policy", "has_critic")}
-    save(directory, policy, actor, meta["step"], extra, critic=critic)
+    # the next step, so the actor-only checkpoint stays whole until the new one is in place
+    save(directory, policy, actor, meta["step"] + 1, extra, critic=critic)
     return True

@@ -346,6 +346,7 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
                 report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress, executor=ex)
             report["wall_seconds"], report["processes"] = clock.total(), clock.processes
             _write_json(done, report)
+            wd.stage_clock(stage).unlink()  # the report holds it now; a rerun of the stage starts at 0
             reports[stage] = report
             print(f"[{stage}] done: {json.dumps(report)[:300]}")
     return reports

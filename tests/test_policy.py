@@ -64,6 +64,7 @@ def test_critic_saved_loaded_and_attached_from_a_training_checkpoint(tmp_path):
     assert policy_lib.attach_critic(tmp_path / "old", tmp_path / "train")
     jax.tree_util.tree_map(np.testing.assert_array_equal, policy_lib.load_critic(tmp_path / "old"), got)
     assert ckpt.metadata(tmp_path / "old")["user"]["env_steps"] == 70  # the rest of the metadata kept
+    assert ckpt.steps(tmp_path / "old") == [8]  # written as the next step, the old one removed after
     assert not policy_lib.attach_critic(tmp_path / "old", tmp_path / "train")  # already there
 
     # a training checkpoint of another run (another actor) is refused, and nothing is written
@@ -77,15 +78,39 @@ def test_critic_saved_loaded_and_attached_from_a_training_checkpoint(tmp_path):
         policy_lib.attach_critic(tmp_path / "old2", tmp_path / "nothing")
 
 
+def test_method_names_map_to_their_sac_runs():
+    from dataclasses import replace
+
+    from jpg.recipe import Recipe, policy_run, trained_policy
+
+    recipe = replace(Recipe(), training_seeds=(0, 7))
+    assert evaluate._runs_of(recipe, "ours_critic") == ["ours_critic", "ours_critic-seed7"]
+    assert evaluate._runs_of(recipe, "ours") == ["ours", "ours-seed7"]
+    assert evaluate._runs_of(recipe, "heuristic") == ["heuristic", "heuristic"]
+    assert [policy_run(n) for n in ("ours_critic", "ours_critic-seed7", "sac_no_gsp-seed7")] == [
+        "ours",
+        "ours-seed7",
+        "sac_no_gsp-seed7",
+    ]
+    assert trained_policy("random_gsp") is None and trained_policy("ours_critic-seed7") == "ours"
+
+
 def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     """python -m jpg.evaluate: ours against ours_critic on validation scenes only, paired."""
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    pol_dir = work / "ckpt" / "policy" / "ours"
+    pol, actor = policy_lib.load(pol_dir)
+    critic = policy_lib.load_critic(pol_dir)  # the trained run kept its critic
+    shutil.rmtree(pol_dir)
+    policy_lib.save(pol_dir, pol, actor, 5)  # as a run saved before critics were kept
     out = tmp_path / "cmp.json"
     argv = ["--workdir", str(work), "--methods", "ours,ours_critic,random_gsp", "--scenes", "2", "--no-progress"]
     assert evaluate.main([*argv, "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "ours - ours_critic" in text and "ours - random_gsp" in text
+    assert "copied the critic of ours" in text  # from the SAC run's training checkpoint
+    jax.tree_util.tree_map(np.testing.assert_array_equal, policy_lib.load_critic(pol_dir), critic)
     res = json.loads(out.read_text())
     recipe = json.loads((work / "recipe.json").read_text())
     first = recipe["seeds"]["validation"][0]
@@ -99,9 +124,33 @@ def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     assert sorted(e["seed"] for e in critic_eps) == [first, first + 1]
     test_block = range(recipe["seeds"]["test"][0], recipe["seeds"]["test"][1] + 1)
     assert not any(e["seed"] in test_block for e in critic_eps)
-    assert policy_lib.load_critic(work / "ckpt" / "policy" / "ours") is not None  # the trained run kept its critic
+    assert all(e["critic_candidates"] == 64 for e in critic_eps)
+    # another number of candidates runs its own episodes; ours' are reused from the cache
+    assert evaluate.main([*argv, "--candidates", "4", "--methods", "ours,ours_critic"]) == 0
+    eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(e.get("critic_candidates") for e in eps if e["method"] == "ours_critic") == [4, 4, 64, 64]
+    ours_here = [e for e in eps if e["method"] == "ours" and e["tau"] == res["tau"] and first <= e["seed"] <= first + 1]
+    assert len(ours_here) == 2
+
+    # the worker's ours_critic acts by Policy.best_of on the run's critic, ours by the mean action
+    from jpg.config import from_dict
+    from jpg.recipe import Recipe
+
+    recipe_obj = from_dict(Recipe, recipe)
+    runner = evaluate.Runner(work, recipe_obj)
+    obs, _ = runner.env.reset(seed=first)
+    z = runner.predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
+    key = jax.random.PRNGKey(5)
+    want = pol.best_of(actor, critic, recipe_obj.eval.critic_candidates)(z, 0.2, obs["mask"], key)
+    np.testing.assert_array_equal(runner.policy("ours_critic")(z, 0.2, obs["mask"], key), want)
+    np.testing.assert_array_equal(
+        runner.policy("ours")(z, 0.2, obs["mask"], key), pol.greedy(actor)(z, 0.2, obs["mask"])
+    )
+    runner.close()
 
     assert evaluate.main(["--workdir", str(work), "--methods", "ours,oracle", "--no-progress"]) == 2
     assert "unknown method 'oracle'" in capsys.readouterr().err
+    assert evaluate.main([*argv, "--scenes", "0"]) == 2
+    assert "--scenes must be at least 1" in capsys.readouterr().err
     assert evaluate.main(["--workdir", str(tmp_path / "none")]) == 2
     assert "not a python -m jpg.train workdir" in capsys.readouterr().err

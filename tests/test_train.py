@@ -183,8 +183,11 @@ def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
 def test_stage_clock_adds_up_the_processes_of_a_resumed_stage(tmp_path, smoke_workdir):
     path = tmp_path / "stages" / "ae.clock.json"
     with train.StageClock(path, every=0.05) as first:
-        time.sleep(0.2)
-        mid = json.loads(path.read_text())  # the thread wrote while the stage ran
+        for _ in range(200):  # the thread rewrites the file while the stage runs
+            time.sleep(0.05)
+            mid = json.loads(path.read_text())
+            if mid["wall_seconds"] >= 0.1:
+                break
     assert first.processes == 1 and 0.1 <= mid["wall_seconds"] <= first.total()
     with train.StageClock(path):  # the stage resumed in a new process
         time.sleep(0.1)
@@ -193,3 +196,4 @@ def test_stage_clock_adds_up_the_processes_of_a_resumed_stage(tmp_path, smoke_wo
     for stage in train.STAGES:  # every finished stage of a run reports its clock
         report = json.loads((smoke_workdir / "stages" / f"{stage}.json").read_text())
         assert report["processes"] == 1 and report["wall_seconds"] >= report.get("seconds", 0) > 0
+        assert not (smoke_workdir / "stages" / f"{stage}.clock.json").exists()  # the report holds it

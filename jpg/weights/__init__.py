@@ -7,7 +7,7 @@ the calibrated GSP), and ``jpg.policy.load(jpg.weights.POLICY)`` our push policy
     python -m jpg.weights export --workdir runs/default [--out jpg/weights]
 
 copies a finished run's inference parameters (the autoencoder's encoder, the GSP with
-its calibration, the ``ours`` policy's actor) in the project's checkpoint format and
+its calibration, the ``ours`` policy's actor and critic) in the project's checkpoint format and
 writes the card from the run's recipe, ``gsp/metrics.json`` and ``eval/results.json``.
 """
 
