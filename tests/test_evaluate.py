@@ -121,7 +121,7 @@ def test_smoke_results_table(smoke_workdir):
     assert res["seed_blocks"] == {
         "train": [1000000, 2999999],
         "validation": [4000000, 4999999],
-        "test": [3000000, 3999999],
+        "test": [3000100, 3999999],
     }
     assert set(res["methods"]) == set(recipe.eval.methods)
     for m in res["methods"].values():
