@@ -423,7 +423,12 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     if len(per_seed) == 1:
         methods, paired = per_seed[0]["methods"], per_seed[0]["paired"]
     else:
-        methods = {m: _mean_table([t["methods"][m] for t in per_seed]) for m in cfg.methods}
+        # a trained policy: the mean over its seeds with a t-interval across them; a method
+        # without a training seed ran the same episodes for every seed: its one table
+        methods = {
+            m: _mean_table([t["methods"][m] for t in per_seed]) if trained_policy(m) else per_seed[0]["methods"][m]
+            for m in cfg.methods
+        }
         paired = {
             m: {
                 "diff": float(np.mean([t["paired"][m]["diff"] for t in per_seed])),
@@ -552,10 +557,16 @@ def table(results: dict) -> str:
         cells = [(_fmt_apc(ms[m]) if k == "apc" else _fmt_rate(ms[m], k)) for m in names]
         paper = [f"{PAPER[w][k]:.1f}" if k == "apc" else f"{100 * PAPER[w][k]:.0f}%" for w in ("ours", "baseline")]
         rows.append(f"| {label} | " + " | ".join(cells + paper) + " |")
-    n = ms[names[0]]["episodes"] if names else 0
+    n = len(results.get("seeds", [])) or (ms[names[0]]["episodes"] if names else 0)
+    k = len(results.get("training_seeds", [0]))
+    spread = (
+        f"; a trained policy's figures are the means over {k} training seeds, with 95% t-intervals across them, "
+        "the other methods' Wilson (bootstrap for APC) intervals over the scenes"
+        if k > 1
+        else " (brackets: 95% intervals)"
+    )
     return "\n".join([head, sep, *rows]) + (
-        f"\n\nMeasured in this run on {n} test scenes per method (brackets: 95% intervals); "
-        "the 'paper:' columns are the paper's reported figures."
+        f"\n\nMeasured in this run on {n} test scenes{spread}; the 'paper:' columns are the paper's reported figures."
     )
 
 

@@ -175,7 +175,10 @@ def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
     assert a["heuristic"] == b["heuristic"]  # no training seed: the same episodes for both tables
     for m in res["methods"]:
         assert res["methods"][m]["tcr"] == pytest.approx((a[m]["tcr"] + b[m]["tcr"]) / 2)
-        assert res["methods"][m]["episodes"] == a[m]["episodes"] + b[m]["episodes"]
+        if m in ("ours", "sac_no_gsp"):  # trained per seed: the mean, its interval across the seeds
+            assert res["methods"][m]["episodes"] == a[m]["episodes"] + b[m]["episodes"]
+        else:  # the same episodes for each seed: that one table, with its intervals over the scenes
+            assert a[m] == b[m] and res["methods"][m] == a[m]
     assert res["paired"]["heuristic"]["n"] == 2 * recipe.eval.num_scenes
     assert "training seed" in (work / "report.md").read_text()
 
