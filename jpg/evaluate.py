@@ -409,17 +409,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     attach_critics(workdir, [n for ns in names.values() for n in ns])
     jobs = list(dict.fromkeys((n, s, tau, cfg.max_pushes) for ns in names.values() for n in ns for s in test_seeds))
     recs = run_jobs(workdir, recipe, jobs, progress, executor)
-    per_seed = []
-    for k, seed in enumerate(recipe.training_seeds):
-        episodes = {m: [recs[_key((ns[k], s, tau, cfg.max_pushes))] for s in test_seeds] for m, ns in names.items()}
-        paired = (
-            {m: paired_tcr(episodes["ours"], eps) for m, eps in episodes.items() if m != "ours"}
-            if "ours" in episodes
-            else {}
-        )
-        per_seed.append(
-            {"training_seed": seed, "methods": {m: metrics(e) for m, e in episodes.items()}, "paired": paired}
-        )
+    per_seed = seed_tables(recipe, recs, names, test_seeds, tau, "ours")
     if len(per_seed) == 1:
         methods, paired = per_seed[0]["methods"], per_seed[0]["paired"]
     else:
@@ -452,6 +442,21 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         "max_pushes": cfg.max_pushes,
         "paper": PAPER,
     }
+
+
+def seed_tables(
+    recipe: Recipe, recs: dict, names: dict[str, list[str]], seeds: list[int], tau: float, reference: str
+) -> list[dict]:
+    """One table per training seed: each method's metrics over ``seeds`` (its k-th run's
+    episodes, from ``run_jobs``' ``recs``) and ``reference`` against every other method,
+    paired by scene (none when ``reference`` is not among them)."""
+    out = []
+    for k, seed in enumerate(recipe.training_seeds):
+        eps = {m: [recs[_key((ns[k], s, tau, recipe.eval.max_pushes))] for s in seeds] for m, ns in names.items()}
+        ref = eps.get(reference)
+        paired = {m: paired_tcr(ref, e) for m, e in eps.items() if m != reference} if ref is not None else {}
+        out.append({"training_seed": seed, "methods": {m: metrics(e) for m, e in eps.items()}, "paired": paired})
+    return out
 
 
 def _mean_table(tables: list[dict]) -> dict:
@@ -668,17 +673,7 @@ def compare(
     attach_critics(workdir, [n for ns in names.values() for n in ns])
     jobs = list(dict.fromkeys((n, s, tau, recipe.eval.max_pushes) for ns in names.values() for n in ns for s in seeds))
     recs = run_jobs(workdir, recipe, jobs, progress, executor)
-    per_seed = []
-    for k, seed in enumerate(recipe.training_seeds):
-        eps = {m: [recs[_key((ns[k], s, tau, recipe.eval.max_pushes))] for s in seeds] for m, ns in names.items()}
-        first = methods[0]
-        per_seed.append(
-            {
-                "training_seed": seed,
-                "methods": {m: metrics(e) for m, e in eps.items()},
-                "paired": {m: paired_tcr(eps[first], e) for m, e in eps.items() if m != first},
-            }
-        )
+    per_seed = seed_tables(recipe, recs, names, seeds, tau, methods[0])
     return {
         "scenes": [seeds[0], seeds[-1]],
         "block": "validation",

@@ -135,16 +135,22 @@ def save(directory: str | Path, policy: Policy, actor, step: int, extra: dict | 
     return ckpt.save(directory, step, tree, meta, keep=1)
 
 
+def _restore(directory: str | Path) -> tuple[Policy, dict]:
+    """``(policy, {"actor": ..., ["critic": ...]})`` of the latest checkpoint in ``directory``."""
+    meta = ckpt.metadata(directory)["user"]
+    policy = from_settings(meta["policy"], source=str(directory))
+    agent = policy.agent
+    obs = jnp.zeros((1, agent.obs_dim))
+    template = {"actor": agent.actor_net.init(jax.random.PRNGKey(0), obs)["params"]}
+    if meta.get("has_critic"):
+        template["critic"] = _critic_template(policy)
+    return policy, ckpt.restore(directory, template=template)
+
+
 def load(directory: str | Path) -> tuple[Policy, dict]:
     """``(policy, actor_params)`` of the latest checkpoint in ``directory`` (:func:`save`)."""
-    settings = ckpt.metadata(directory)["user"]["policy"]
-    policy = from_settings(settings, source=str(directory))
-    template = policy.agent.actor_net.init(jax.random.PRNGKey(0), jnp.zeros((1, policy.agent.obs_dim)))["params"]
-    tree = {"actor": template}
-    if ckpt.metadata(directory)["user"].get("has_critic"):
-        tree["critic"] = _critic_template(policy)
-    actor = ckpt.restore(directory, template=tree)["actor"]
-    return policy, actor
+    policy, params = _restore(directory)
+    return policy, params["actor"]
 
 
 def _critic_template(policy: Policy):
@@ -155,15 +161,13 @@ def _critic_template(policy: Policy):
 def load_critic(directory: str | Path):
     """The critic's parameters of the policy saved in ``directory`` (see :func:`attach_critic`
     for a policy saved with its actor only)."""
-    meta = ckpt.metadata(directory)["user"]
-    if not meta.get("has_critic"):
+    _, params = _restore(directory)
+    if "critic" not in params:
         raise ckpt.CheckpointError(
             f"the policy in {directory} holds its actor only; jpg.policy.attach_critic(policy_dir, "
             "sac_training_ckpt) copies the critic into it from the SAC run's training checkpoint"
         )
-    policy = from_settings(meta["policy"], source=str(directory))
-    actor = policy.agent.actor_net.init(jax.random.PRNGKey(0), jnp.zeros((1, policy.agent.obs_dim)))["params"]
-    return ckpt.restore(directory, template={"actor": actor, "critic": _critic_template(policy)})["critic"]
+    return params["critic"]
 
 
 def attach_critic(directory: str | Path, training_ckpt: str | Path) -> bool:

@@ -310,7 +310,8 @@ def _check_unchanged(wd: Workdir, now: dict) -> None:
         if not wd.stage_done(stage).is_file():
             continue
         for sec in SECTIONS[stage]:
-            if sec.partition(".")[0] in RESULT_FREE_SECTIONS or sec.partition(".")[0] not in before:
+            top = sec.partition(".")[0]
+            if top in RESULT_FREE_SECTIONS or top not in before:
                 continue
             if _part(before, sec) != _part(now, sec):
                 raise ConfigError(
