@@ -36,13 +36,14 @@ import optax
 from flax import linen as nn
 from flax import struct
 
-from jpg import ckpt, plots
+from jpg import ckpt, plots, view
 from jpg.config import bounds
 from jpg.losses import focal_loss
 from jpg.progress import bar as progress_bar
 from jpg.view import align_on_mask, centre_on_mask
 
 IN_CHANNELS = 5
+FEW_IMAGES = 16  # batches up to this size align with precomputed corners (jpg.view.bilinear)
 
 
 @dataclass(frozen=True)
@@ -126,9 +127,11 @@ class Encoder(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        """x: (B, H, W, 5) -> latent (B, latent_dim)."""
+        """x: (B, H, W, 5), or (B, H * W, 5) in patch order (:func:`jpg.view.patch_order`:
+        then each space-to-depth is a reshape), -> latent (B, latent_dim)."""
         for c in self.channels:
-            x = nn.relu(nn.Dense(c)(space_to_depth(x)))
+            x = x.reshape(x.shape[0], x.shape[1] // 4, 4 * x.shape[2]) if x.ndim == 3 else space_to_depth(x)
+            x = nn.relu(nn.Dense(c)(x))
         x = x.reshape(x.shape[0], -1)
         return nn.Dense(self.latent_dim)(x)
 
@@ -217,16 +220,26 @@ def init_state(cfg: AEConfig, model: AutoEncoder, tx: optax.GradientTransformati
     )
 
 
-def make_inputs(cfg: AEConfig, eye_height_m: float):
+def make_inputs(cfg: AEConfig, eye_height_m: float, patch_order: bool = False):
     """``(rgb, depth, mask) -> x`` for the network: preprocessing, then the optional
-    shift onto the target. Traceable; batched inputs (B, H, W, ...)."""
+    shift onto the target. Traceable; batched inputs (B, H, W, ...).
+
+    ``x`` is (B, H, W, 5); with ``patch_order``, the same pixels as (B, H * W, 5) in
+    :func:`jpg.view.patch_order` (for inference: the encoder then needs no transposes,
+    and alignment samples straight into that order). The encoder gives the same latent.
+    """
 
     def inputs(rgb, depth, mask):
         x = preprocess(rgb, depth, mask, eye_height_m, cfg.height_scale_m)
+        h, w = x.shape[-3:-1]
+        pixels = view.patch_order(h, w, len(cfg.channels)) if patch_order else None
         if cfg.align_to_target:
-            x = jax.vmap(lambda a: align_on_mask(a, cfg.align_zoom))(x)
-        elif cfg.centre_on_target:
+            few = x.shape[0] <= FEW_IMAGES  # see jpg.view.bilinear
+            return jax.vmap(lambda a: align_on_mask(a, cfg.align_zoom, pixels, few))(x)
+        if cfg.centre_on_target:
             x = jax.vmap(centre_on_mask)(x)
+        if patch_order:
+            x = x.reshape(x.shape[0], h * w, x.shape[-1])[:, pixels[0] * w + pixels[1]]
         return x
 
     return inputs

@@ -14,6 +14,7 @@ import importlib.util
 import json
 import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -39,12 +40,20 @@ from jpg.sim.env import PushGraspEnv
 TARGETS = {
     "env": {"reset_floors": 0.8, "push_floors": 1.0, "grasp_floors": 1.0, "memory_growth_mb": 20.0},
     "collect": {"grasps_per_s_2_workers": 12.0, "ray_over_local_pct": 90.0, "ray_start_s": 10.0},
-    "ae": {"train_samples_per_s": 200.0},
-    "gsp": {"one_observation_ms": 1.0, "batch256_observations_per_s": 2000.0},
+    "ae": {"train_samples_per_s": 200.0, "train_x_torch": 1.3},
+    "gsp": {
+        "one_observation_ms": 1.0,
+        "batch256_observations_per_s": 2000.0,
+        "one_observation_x_torch": 2.5,
+        "batch256_x_torch": 1.5,
+    },
     "sac": {"updates_per_s": 150.0, "loop_overhead_pct": 10.0},
 }
 
-HIGHER_IS_BETTER = {"ray_over_local_pct"}  # besides every "_per_s" figure
+HIGHER_IS_BETTER = {"ray_over_local_pct"}  # besides every "_per_s" and "_x_torch" figure
+# the PyTorch reference (README: "Speed"), run by --torch PYTHON in the same sitting
+TORCH_SCRIPT = Path(__file__).resolve().parents[2] / "shared" / "ref" / "torch_gsp.py"
+SYNC_ENV = {"JAX_CPU_ENABLE_ASYNC_DISPATCH": "false"}  # JAX's CPU client without async dispatch
 
 
 def _rss_mb() -> float:
@@ -183,30 +192,71 @@ def _fake_batch(n: int, seed: int = 0):
     return rgb, depth, mask, rng.integers(0, 2, n).astype(np.float32)
 
 
-def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
-    """``jpg.load_gsp``'s predictor (input checks, encoder and MLP in one jit): latency of
-    one observation and throughput at batch 256. Random weights: the cost is the same."""
+def _gsp_one_observation_ms(repeats: int = 30) -> float:
+    """Median ms of ``jpg.load_gsp``'s predictor on one observation (random weights)."""
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     for i in range(20):
         pred(rgb[i], depth[i], mask[i])
-    pred(rgb, depth, mask)
     one = []
     for i in range(max(repeats * 10, 100)):
         j = i % 256
         t0 = time.perf_counter()
         pred(rgb[j], depth[j], mask[j])
         one.append(time.perf_counter() - t0)
+    return _median_ms(one)
+
+
+def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
+    """``jpg.load_gsp``'s predictor (input checks, alignment, encoder and MLP): latency of
+    one observation and throughput at batch 256. Random weights: the cost is the same.
+
+    ``one_observation_sync_ms`` is the same latency in a child process whose JAX CPU client
+    runs without async dispatch (``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``: the README's
+    low-latency setting), measured right after.
+    """
+    pred = random_predictor()
+    rgb, depth, mask, _ = _fake_batch(256)
+    pred(rgb, depth, mask)
+    out = {"one_observation_ms": _gsp_one_observation_ms(repeats)}
     batch = []
     for _ in range(max(repeats // 3, 5)):
         t0 = time.perf_counter()
         pred(rgb, depth, mask)
         batch.append(time.perf_counter() - t0)
-    return {
-        "one_observation_ms": _median_ms(one),
-        "batch256_ms": _median_ms(batch),
-        "batch256_observations_per_s": 256 / float(np.median(batch)),
-    }
+    out["batch256_ms"] = _median_ms(batch)
+    out["batch256_observations_per_s"] = 256 / float(np.median(batch))
+    code = f"from jpg.bench import _gsp_one_observation_ms as f; print(f({int(repeats)}))"
+    child = subprocess.run(
+        [sys.executable, "-c", code], env={**os.environ, **SYNC_ENV}, capture_output=True, text=True, check=True
+    )
+    out["one_observation_sync_ms"] = float(child.stdout.strip().splitlines()[-1])
+    return out
+
+
+def run_torch_reference(python: str, script: Path = TORCH_SCRIPT) -> dict:
+    """The PyTorch reference's JSON (``script`` run by ``python``, a venv with torch)."""
+    if not Path(script).is_file():
+        raise FileNotFoundError(f"no PyTorch reference at {script}: pass --torch-script PATH")
+    proc = subprocess.run([python, str(script), "--no-compile"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the PyTorch reference failed (exit {proc.returncode}):\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def torch_ratios(results: dict[str, dict[str, float]], ref: dict) -> None:
+    """Add the PyTorch reference's figures and our speed-up over them (``*_x_torch``, > 1:
+    we are faster) to ``results``, in place, for the benches that ran."""
+    if "gsp" in results:
+        g = results["gsp"]
+        t1, t256 = ref["gsp_latency_b1"]["ms"], ref["gsp_throughput_b256"]["images_per_s"]
+        g |= {"torch_one_observation_ms": t1, "torch_batch256_observations_per_s": t256}
+        g["one_observation_x_torch"] = t1 / g["one_observation_ms"]
+        g["one_observation_sync_x_torch"] = t1 / g["one_observation_sync_ms"]
+        g["batch256_x_torch"] = g["batch256_observations_per_s"] / t256
+    if "ae" in results:
+        a, t = results["ae"], ref["train_b128"]["samples_per_s"]
+        a |= {"torch_train_samples_per_s": t, "train_x_torch": a["train_samples_per_s"] / t}
 
 
 def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
@@ -300,7 +350,7 @@ def _table(results: dict[str, dict[str, float]]) -> str:
             if target is None:
                 t, ok = "", ""
             else:
-                higher = "_per_s" in name or name in HIGHER_IS_BETTER
+                higher = "_per_s" in name or name.endswith("_x_torch") or name in HIGHER_IS_BETTER
                 t = f"{'>=' if higher else '<='}{target:g}"
                 ok = "yes" if (value >= target if higher else value <= target) else "NO"
             lines.append(f"{bench:<8} {name:<30} {value:>12.2f} {t:>10}  {ok}")
@@ -322,12 +372,24 @@ def main(argv: list[str] | None = None) -> int:
         help="env: resets over which memory growth is measured (default 10,000, the target's count)",
     )
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    parser.add_argument(
+        "--torch",
+        metavar="PYTHON",
+        help="the python of a venv with torch: run the PyTorch reference first, in the same sitting, "
+        "and report gsp and ae as ratios to it (*_x_torch)",
+    )
+    parser.add_argument(
+        "--torch-script", type=Path, default=TORCH_SCRIPT, help=f"the reference script (default {TORCH_SCRIPT})"
+    )
     args = parser.parse_args(argv)
     names = list(BENCHES) if args.which == "all" else [args.which]
+    ref = run_torch_reference(args.torch, args.torch_script) if args.torch else None
     results = {}
     for name in names:
         kwargs = {"memory_resets": args.memory_resets} if name == "env" else {}
         results[name] = BENCHES[name](repeats=args.repeats, progress=not args.no_progress, **kwargs)
+    if ref is not None:
+        torch_ratios(results, ref)
     print(f"# jpg.bench on {platform.node()} ({os.cpu_count()} CPUs, Python {platform.python_version()})")
     print(_table(results))
     if args.json:

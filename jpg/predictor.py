@@ -27,6 +27,10 @@ from jpg.config import from_dict
 from jpg.workdir import Workdir
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights"
+SMALL_BATCH = 8  # batches up to this size use SMALL_BATCH_OPTIONS
+# XLA:CPU options for the small-batch predictor: Eigen's single-threaded kernels in place of
+# the thread-pooled fusions
+SMALL_BATCH_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
 
 
 def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
@@ -49,10 +53,12 @@ class GraspPredictor:
         self.image_shape = tuple(image_shape)
         self.eye_height_m = float(eye_height_m)
         self.depth_range_m = tuple(depth_range_m)
-        self.ae_params, self.gsp_params = ae_params, gsp_params
+        self._ae_params, self._gsp_params = ae_params, gsp_params
         ae_model = ae_lib.make_model(ae_cfg, self.image_shape)
         gsp_model = self._gsp_model = gsp_lib.make_model(gsp_cfg)
-        inputs = ae_lib.make_inputs(ae_cfg, self.eye_height_m)
+        # patch order: alignment samples straight into the order in which the encoder needs
+        # no transposes (the same latent; tests/test_predictor.py checks it against the stage's)
+        inputs = ae_lib.make_inputs(ae_cfg, self.eye_height_m, patch_order=True)
 
         def encode(ae_p, rgb, depth, mask):
             return ae_model.apply({"params": ae_p}, inputs(rgb, depth, mask), method=ae_lib.AutoEncoder.encode)
@@ -62,14 +68,29 @@ class GraspPredictor:
         def prob(g_p, z):
             return calibration_lib.apply(cal, gsp_model.apply({"params": g_p}, z))
 
-        def predict(ae_p, g_p, rgb, depth, mask):
-            return without_target_is_zero(prob(g_p, encode(ae_p, rgb, depth, mask)), mask)
+        def predict(rgb, depth, mask):
+            return without_target_is_zero(prob(gsp_params, encode(ae_params, rgb, depth, mask)), mask)
 
         self._pure_encode = encode
         self._pure_prob = prob
-        self._prob = jax.jit(prob)
-        self._encode = jax.jit(encode)
+        # The parameters are constants of the compiled predictor, not arguments: no pytree
+        # to flatten and copy per call (a fifth of the latency of one observation). Small
+        # batches run on one thread: on few cores, handing a 0.5 ms job to a thread pool
+        # costs more than it saves (python -m jpg.bench gsp).
+        self._prob = jax.jit(lambda z: prob(gsp_params, z))
+        self._encode = jax.jit(lambda rgb, depth, mask: encode(ae_params, rgb, depth, mask))
         self._predict = jax.jit(predict)
+        self._predict_small = jax.jit(predict, compiler_options=SMALL_BATCH_OPTIONS)
+
+    @property
+    def ae_params(self):
+        """The encoder's parameters (fixed: the compiled predictor holds them as constants)."""
+        return self._ae_params
+
+    @property
+    def gsp_params(self):
+        """The GSP's parameters (fixed, as ``ae_params``)."""
+        return self._gsp_params
 
     def pure_functions(self):
         """``(encode(ae_params, rgb, depth, mask) -> (B, latent), prob(gsp_params, z) -> (B,))``.
@@ -114,7 +135,8 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]
-        p = np.asarray(self._predict(self.ae_params, self.gsp_params, rgb, depth, mask))
+        fn = self._predict_small if (1 if single else rgb.shape[0]) <= SMALL_BATCH else self._predict
+        p = np.asarray(fn(rgb, depth, mask))
         return float(p[0]) if single else p
 
     def encode(self, rgb, depth, mask):
@@ -122,13 +144,13 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]
-        z = np.asarray(self._encode(self.ae_params, rgb, depth, mask))
+        z = np.asarray(self._encode(rgb, depth, mask))
         return z[0] if single else z
 
     def predict_latent(self, z, mask=None):
         """P(success) from latents (B, latent_dim) (for code that encodes once); with the
         observations' masks (B, H, W), 0 for a view without target pixels."""
-        p = self._prob(self.gsp_params, jnp.asarray(z, jnp.float32))
+        p = self._prob(jnp.asarray(z, jnp.float32))
         return np.asarray(p if mask is None else without_target_is_zero(p, jnp.asarray(mask)))
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 
 def centre_on_mask(x: jax.Array) -> jax.Array:
@@ -63,7 +64,7 @@ def aligned_to_world(a: jax.Array, theta: jax.Array) -> jax.Array:
     return jnp.clip(jnp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
 
 
-def align_on_mask(x: jax.Array, zoom: float = 1.0) -> jax.Array:
+def align_on_mask(x: jax.Array, zoom: float = 1.0, pixels: tuple | None = None, precompute: bool = False) -> jax.Array:
     """Resample one image (H, W, C) so that the mask's centroid is at the centre and its
     principal (long) axis runs along the image rows; bilinear, zeros outside.
 
@@ -71,38 +72,66 @@ def align_on_mask(x: jax.Array, zoom: float = 1.0) -> jax.Array:
     where the fingers come down lie at fixed pixels above and below the centre. An
     empty mask leaves the image centred as it is, unturned. ``zoom`` > 1 magnifies the
     neighbourhood of the target (the grasp cares about the nearest few centimetres).
+
+    ``pixels``: ``(rows, cols)`` of the output pixels to compute, 1-D (e.g.
+    :func:`patch_order`'s); the result is then (N, C) in that order, not (H, W, C).
+    ``precompute``: see :func:`bilinear`.
     """
     h, w, c = x.shape
-    rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    if pixels is None:
+        rr, cc = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    else:
+        rr, cc = (jnp.asarray(p, jnp.float32) for p in pixels)
     cy, cx, theta = mask_frame(x[..., 4])
     cos, sin = jnp.cos(theta), jnp.sin(theta)
     # output (r, c) around the centre -> input: turn by theta so the output rows follow the long axis
     dr, dc = (rr - (h - 1) / 2) / zoom, (cc - (w - 1) / 2) / zoom
     src_c = cx + dc * cos - dr * sin
     src_r = cy + dc * sin + dr * cos
-    return bilinear(x, src_r, src_c)
+    return bilinear(x, src_r, src_c, precompute)
 
 
-def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
+def patch_order(h: int, w: int, levels: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(rows, cols)`` of an h x w image's pixels in *patch order*: at every one of
+    ``levels`` scales, the four pixels (or blocks) of each 2 x 2 patch are consecutive, in
+    :func:`jpg.autoencoder.space_to_depth`'s order ((0, 0), (0, 1), (1, 0), (1, 1)), and
+    the blocks of 2^levels x 2^levels pixels run in row-major order.
+
+    An image flattened in this order turns each space-to-depth into a plain reshape
+    ``(N, C) -> (N / 4, 4C)``, so the encoder runs without a transpose, and after
+    ``levels`` of them the remaining pixels are in row-major order, as the image's.
+    """
+    n = 1 << levels
+    if h % n or w % n:
+        raise ValueError(f"image {h} x {w} must be divisible by 2^{levels} for {levels} patch levels")
+    i = np.arange(h * w)
+    within, block = i % (n * n), i // (n * n)
+    rows, cols = (block // (w // n)) * n, (block % (w // n)) * n
+    for level in range(levels):
+        k = (within >> (2 * level)) & 3  # this level's child: 2 * row bit + column bit
+        rows, cols = rows + ((k >> 1) << level), cols + ((k & 1) << level)
+    return rows, cols
+
+
+def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array, precompute: bool = False) -> jax.Array:
     """Sample the image x (H, W, C) at fractional (rows, cols) (any shape S) -> (*S, C).
 
     Bilinear, zero outside the image. All channels share the four corner gathers, which
     makes it several times faster on XLA:CPU than ``map_coordinates`` per channel.
+    ``precompute`` computes the corners' indices and weights once per sample before the
+    gathers, instead of XLA fusing that arithmetic into every channel's gather: faster for a
+    few images (1.7x for one), slower for large batches; the values are the same.
     """
     h, w, c = x.shape
     flat = x.reshape(h * w, c)
     r0, c0 = jnp.floor(rows), jnp.floor(cols)
-    fr, fc = (rows - r0)[..., None], (cols - c0)[..., None]
+    fr, fc = rows - r0, cols - c0
     r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
-
-    def corner(r, cc):
+    corners = []
+    for dr, dc, weight in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
+        r, cc = r0 + dr, c0 + dc
         inside = (r >= 0) & (r < h) & (cc >= 0) & (cc < w)
-        v = flat[jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1)]
-        return jnp.where(inside[..., None], v, 0.0)
-
-    return (
-        corner(r0, c0) * (1 - fr) * (1 - fc)
-        + corner(r0, c0 + 1) * (1 - fr) * fc
-        + corner(r0 + 1, c0) * fr * (1 - fc)
-        + corner(r0 + 1, c0 + 1) * fr * fc
-    )
+        corners.append((jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1), jnp.where(inside, weight, 0.0)))
+    if precompute:
+        corners = jax.lax.optimization_barrier(corners)
+    return sum(flat[i] * wt[..., None] for i, wt in corners)

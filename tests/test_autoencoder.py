@@ -171,3 +171,47 @@ def test_aligned_frame_maps_back_to_the_world(env, yaw):
     axis = np.asarray(aligned_to_world(jnp.array([0.5, 0.0, 0.0]), theta))[:2]
     long_axis = np.array([np.cos(yaw), np.sin(yaw)])
     assert abs(axis @ long_axis) / np.linalg.norm(axis) > 0.98
+
+
+def test_patch_order_makes_space_to_depth_a_reshape():
+    rows, cols = view.patch_order(16, 8, 3)
+    assert sorted(zip(rows.tolist(), cols.tolist())) == [
+        (r, c) for r in range(16) for c in range(8)
+    ]  # every pixel once
+    x = np.random.default_rng(0).normal(size=(16, 8, 3)).astype(np.float32)
+    flat = x[rows, cols]  # (128, 3) in patch order
+    img = jnp.asarray(x)
+    for level in range(1, 4):  # space_to_depth of the image == a reshape of its patch-ordered pixels
+        img = ae.space_to_depth(img)
+        flat = flat.reshape(flat.shape[0] // 4, 4 * flat.shape[1])
+        r, c = view.patch_order(16 >> level, 8 >> level, 3 - level)  # still in patch order; row-major at the end
+        np.testing.assert_array_equal(np.asarray(img)[r, c], flat)
+    np.testing.assert_array_equal(np.asarray(img).reshape(flat.shape), flat)
+    with pytest.raises(ValueError, match="divisible by 2\\^3"):
+        view.patch_order(12, 8, 3)
+
+
+@pytest.mark.parametrize("mode", ["align", "centre", "plain"])
+def test_patch_ordered_input_gives_the_same_latent(mode):
+    cfg = ae.AEConfig(align_to_target=mode == "align", centre_on_target=mode == "centre")
+    rng = np.random.default_rng(1)
+    n = 20  # above FEW_IMAGES, then one image: both ways of sampling the aligned view
+    rgb = rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
+    depth = rng.uniform(0.5, 0.6, (n, 64, 64)).astype(np.float32)
+    mask = np.zeros((n, 64, 64), np.uint8)
+    for i in range(n - 1):  # a turned bar, anywhere (some near the border); the last view has no target
+        r, c = rng.integers(3, 61, 2)
+        for t in range(-6, 7):
+            mask[i, np.clip(r + t // 2, 0, 63), np.clip(c + t, 0, 63)] = 1
+    model = ae.make_model(cfg, (64, 64))
+    params = model.init(jax.random.key(0), jnp.zeros((1, 64, 64, ae.IN_CHANNELS)))["params"]
+    image, patches = ae.make_inputs(cfg, 0.6), ae.make_inputs(cfg, 0.6, patch_order=True)
+    assert patches(rgb, depth, mask).shape == (n, 64 * 64, ae.IN_CHANNELS)
+
+    def encode(inputs, *obs):
+        return np.asarray(model.apply({"params": params}, inputs(*obs), method=ae.AutoEncoder.encode))
+
+    z = encode(image, rgb, depth, mask)
+    assert np.ptp(z, axis=0).max() > 1e-3  # the views differ, so a wrong pixel order would show
+    np.testing.assert_allclose(encode(patches, rgb, depth, mask), z, atol=1e-5)
+    np.testing.assert_allclose(encode(patches, rgb[:1], depth[:1], mask[:1]), z[:1], atol=1e-5)

@@ -5,6 +5,9 @@ Timings themselves are the benchmarks' business (python -m jpg.bench), not the t
 
 import json
 import math
+import sys
+
+import pytest
 
 from jpg import bench
 from jpg.recipe import load_recipe
@@ -29,9 +32,34 @@ def test_gsp_bench_reports_consistent_figures(tmp_path):
     out = tmp_path / "b.json"
     assert bench.main(["gsp", "--repeats", "3", "--no-progress", "--json", str(out)]) == 0
     f = json.loads(out.read_text())["gsp"]
-    assert set(f) == {"one_observation_ms", "batch256_ms", "batch256_observations_per_s"}
+    assert set(f) == {"one_observation_ms", "batch256_ms", "batch256_observations_per_s", "one_observation_sync_ms"}
     # a batch of 256 takes longer than one observation, and less than 256 single calls
     assert f["one_observation_ms"] < f["batch256_ms"] < 256 * f["one_observation_ms"]
+    assert 0 < f["one_observation_sync_ms"] < f["batch256_ms"]
+
+
+def test_torch_reference_ratios_and_a_failing_reference(tmp_path):
+    ref = {"gsp_latency_b1": {"ms": 2.0}, "gsp_throughput_b256": {"images_per_s": 1000.0}}
+    ref["train_b128"] = {"samples_per_s": 300.0}
+    script = tmp_path / "ref.py"
+    script.write_text(f"import json\nprint('warming up')\nprint(json.dumps({ref!r}))\n")
+    got = bench.run_torch_reference(sys.executable, script)
+    assert got == ref
+    results = {
+        "gsp": {"one_observation_ms": 0.5, "one_observation_sync_ms": 0.4, "batch256_observations_per_s": 3000.0},
+        "ae": {"train_samples_per_s": 450.0},
+    }
+    bench.torch_ratios(results, got)
+    assert results["gsp"]["one_observation_x_torch"] == pytest.approx(4.0)  # 2.0 ms / 0.5 ms
+    assert results["gsp"]["one_observation_sync_x_torch"] == pytest.approx(5.0)
+    assert results["gsp"]["batch256_x_torch"] == pytest.approx(3.0)
+    assert results["ae"]["train_x_torch"] == pytest.approx(1.5)
+    assert "x_torch" in bench._table(results) and "NO" not in bench._table(results)  # 4.0 >= 2.5 etc.
+    script.write_text("import sys\nsys.exit('no torch here')\n")
+    with pytest.raises(RuntimeError, match="no torch here"):
+        bench.run_torch_reference(sys.executable, script)
+    with pytest.raises(FileNotFoundError, match="--torch-script"):
+        bench.run_torch_reference(sys.executable, tmp_path / "missing.py")
 
 
 def test_sac_bench_reports_every_figure(tmp_path):
