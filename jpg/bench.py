@@ -262,10 +262,14 @@ def torch_ratios(results: dict[str, dict[str, float]], ref: dict) -> None:
 def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     """SAC updates/s ([256, 256], batch 256, observation 129, action 3): one update per jitted
     call, and 10 per call in a ``lax.scan`` (``updates_per_s``). Then the whole training loop
-    (jitted chunks of ticks, env through ``io_callback``, encoder + GSP + one update per push)
-    against the time spent inside the env: ``loop_overhead_pct`` is what the loop adds to it,
-    and ``bare_push_ms`` the env's push alone, measured in the same run. Untrained encoder and
-    GSP weights (the cost is the same); tau > 1 so every episode makes 5 pushes."""
+    as the default recipe runs it (jitted chunks of ticks, env through ``io_callback``,
+    encoder + GSP + its updates per push, overlapped with the env's work or not as its
+    ``overlap_env`` says) against the time spent inside the env: ``loop_overhead_pct`` is
+    what the loop adds to it, ``loop_ms_per_push`` its wall time per push (resets and grasps
+    included). ``other_loop_*`` are the same for the loop run the other way (``overlap_env``
+    flipped), its chunks alternating with the first's, and ``bare_push_ms`` the env's push
+    alone. Untrained encoder and GSP weights (the cost is the same); tau > 1 so every
+    episode makes 5 pushes."""
     agent = SAC(SACConfig(), 129, 3)
     state = agent.init(jax.random.PRNGKey(0))
     buf = replay.init(10_000, transition_example(129, 3))
@@ -303,33 +307,42 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         env.step({"primitive": 0, "point": np.array([0.5, 0.0, 0.0], np.float32)})
         pushes.append(time.perf_counter() - t0)
     out["bare_push_ms"] = _median_ms(pushes)
-
-    recipe_agent = load_recipe("train/default.toml").sac.agent  # the loop as the default recipe runs it
-    cfg = rollout.SACStageConfig(
-        tau_threshold=1.01, chunk_ticks=12, agent=replace(recipe_agent, buffer_size=2000, learning_starts=0)
-    )
-    pred = random_predictor()
-    host = rollout.PushHost(env, 900_000, cfg.max_pushes)
-    enc, prob = pred.pure_functions()
-    policy = rollout.make_policy(cfg, 128)
-    chunk = rollout.make_chunk(cfg, policy, host, enc, prob)
-    carry = rollout.init_carry(cfg, policy.agent, 128, jax.random.PRNGKey(0))
-    carry = chunk(carry, pred.ae_params, pred.gsp_params)  # compile + first scene
-    int(carry.env_steps)
-    ratios, per_push = [], []
-    for _ in range(max(repeats // 6, 3)):
-        e0, n0 = host.env_seconds, int(carry.env_steps)
-        t0 = time.perf_counter()
-        carry = chunk(carry, pred.ae_params, pred.gsp_params)
-        n1 = int(carry.env_steps)
-        wall = time.perf_counter() - t0
-        env_s = host.env_seconds - e0
-        ratios.append(wall / env_s)
-        per_push.append(wall / max(n1 - n0, 1))
     env.close()
-    out["loop_updates_per_push"] = float(cfg.agent.updates_per_step)
-    out["loop_ms_per_push"] = 1000 * float(np.median(per_push))
-    out["loop_overhead_pct"] = 100 * (float(np.median(ratios)) - 1)
+    recipe_sac = load_recipe("train/default.toml").sac  # the loop as the default recipe runs it
+    pred = random_predictor()
+    enc, prob = pred.pure_functions()
+    loops = {}  # the recipe's loop, and the other way (overlapped or not), chunks alternating
+    for overlap in (recipe_sac.overlap_env, not recipe_sac.overlap_env):
+        cfg = rollout.SACStageConfig(
+            tau_threshold=1.01,
+            chunk_ticks=12,
+            overlap_env=overlap,
+            agent=replace(recipe_sac.agent, buffer_size=2000, learning_starts=0),
+        )
+        host = rollout.PushHost(PushGraspEnv(), 900_000, cfg.max_pushes)
+        policy = rollout.make_policy(cfg, 128)
+        chunk = rollout.make_chunk(cfg, policy, host, enc, prob)
+        carry = rollout.init_carry(cfg, policy.agent, 128, jax.random.PRNGKey(0))
+        carry = chunk(carry, pred.ae_params, pred.gsp_params)  # compile + first scene
+        int(carry.env_steps)
+        loops[overlap] = {"chunk": chunk, "carry": carry, "host": host, "ratios": [], "per_push": []}
+    for _ in range(max(repeats // 6, 3)):
+        for lp in loops.values():
+            host = lp["host"]
+            e0, n0 = host.env_seconds, int(lp["carry"].env_steps)
+            t0 = time.perf_counter()
+            lp["carry"] = lp["chunk"](lp["carry"], pred.ae_params, pred.gsp_params)
+            n1 = int(lp["carry"].env_steps)
+            wall = time.perf_counter() - t0
+            lp["ratios"].append(wall / (host.env_seconds - e0))
+            lp["per_push"].append(wall / max(n1 - n0, 1))
+    for lp in loops.values():
+        lp["host"].env.close()
+    out["loop_updates_per_push"] = float(recipe_sac.agent.updates_per_step)
+    out["loop_overlaps_env"] = float(recipe_sac.overlap_env)
+    for overlap, prefix in ((recipe_sac.overlap_env, "loop"), (not recipe_sac.overlap_env, "other_loop")):
+        out[f"{prefix}_ms_per_push"] = 1000 * float(np.median(loops[overlap]["per_push"]))
+        out[f"{prefix}_overhead_pct"] = 100 * (float(np.median(loops[overlap]["ratios"])) - 1)
     return out
 
 

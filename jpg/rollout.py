@@ -50,6 +50,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
@@ -70,6 +71,7 @@ from jpg.sac import SAC, SACConfig, SACState, transition_example
 from jpg.workdir import SACRun
 
 PUSH, END, SKIP, START = 0, 1, 2, 3
+_READY = jax.ShapeDtypeStruct((), jnp.int32)  # what PushHost.start returns
 METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q")
 
 
@@ -90,6 +92,10 @@ class SACStageConfig:
     # (turned with the target's long axis), so what it sees and where it acts agree;
     # "world": the env's box axes as they are.
     action_frame: str = field(default="target", metadata=choices("target", "world"))
+    # true: a push's SAC updates run while the env pushes (the env in a host thread, the
+    # updates on the jitted side), on the buffer before that push's transition, which they
+    # would otherwise include; false: one after the other, as runs made before it was added
+    overlap_env: bool = False
     agent: SACConfig = field(default_factory=SACConfig)
 
     def _check(self) -> str | None:
@@ -143,6 +149,8 @@ class PushHost:
         self.env_seconds = 0.0
         self._in_ws = True
         self._grasp: bool | None = None  # the outcome of a grasp made right after the last push
+        self._thread: ThreadPoolExecutor | None = None  # runs the env for start/finish
+        self._pending = None
         cam = env.cfg.camera
         self.shapes = HostReply(
             jax.ShapeDtypeStruct((cam.height, cam.width, 3), jnp.uint8),
@@ -152,7 +160,27 @@ class PushHost:
             jax.ShapeDtypeStruct((), jnp.bool_),
         )
 
-    # --- the callback
+    # --- the callbacks
+    def start(self, mode, action, grasp_after, stats: EpisodeStats) -> np.ndarray:
+        """Begin this tick's env work (:meth:`__call__`) in the host's env thread and return
+        at once, so that the jitted side computes meanwhile; :meth:`finish` collects it."""
+        if self._pending is not None:
+            raise RuntimeError("PushHost.start called twice without finish")
+        if self._thread is None:
+            self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jpg-env")
+        args = [np.array(a, copy=True) for a in (mode, action, grasp_after)]  # the callback's buffers are XLA's
+        stats = EpisodeStats(*(np.array(v, copy=True) for v in stats))
+        self._pending = self._thread.submit(self.__call__, *args, stats)
+        return np.int32(0)
+
+    def finish(self, ready, _after) -> HostReply:
+        """Wait for the env work begun by :meth:`start` and return its reply. ``ready`` is
+        start's result and ``_after`` anything computed meanwhile: they order the calls."""
+        pending, self._pending = self._pending, None
+        if pending is None:
+            raise RuntimeError("PushHost.finish called without start")
+        return pending.result()
+
     def __call__(self, mode, action, grasp_after, stats: EpisodeStats) -> HostReply:
         """PUSH: push at ``action`` (then grasp at once if ``grasp_after`` and the target
         is still in the workspace); END: finish the episode (grasp unless done) and reset;
@@ -308,7 +336,20 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         # the transition is stored with it before any update can sample it
         grasp_after = is_push & trunc & (not use_p)
         stats = EpisodeStats(c.ep_return, c.p_start, c.p, c.pushes, c.env_steps, c.metrics["alpha"])
-        reply = io_callback(host, host.shapes, c.mode, policy.to_world(a, c.theta), grasp_after, stats, ordered=True)
+        env_steps = c.env_steps + is_push.astype(jnp.int32)
+        world_a = policy.to_world(a, c.theta)
+        if cfg.overlap_env:  # the updates run while the host's thread works the env
+            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, ordered=True)
+            learn = is_push & (env_steps >= sac_cfg.learning_starts) & (c.buf.size >= 1)
+            sac_state, metrics = jax.lax.cond(
+                learn,
+                lambda s: agent.update_many(s, c.buf, jax.random.fold_in(k_upd, ready), sac_cfg.updates_per_step),
+                lambda s: (s, c.metrics),
+                c.sac,
+            )
+            reply = io_callback(host.finish, host.shapes, ready, metrics["alpha"], ordered=True)
+        else:
+            reply = io_callback(host, host.shapes, c.mode, world_a, grasp_after, stats, ordered=True)
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
         out = reply.left_workspace
@@ -328,14 +369,14 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
             "done": term.astype(jnp.float32),
         }
         buf = replay.add(c.buf, trans, valid=is_push)
-        env_steps = c.env_steps + is_push.astype(jnp.int32)
-        learn = is_push & (env_steps >= sac_cfg.learning_starts) & (buf.size >= 1)
-        sac_state, metrics = jax.lax.cond(
-            learn,
-            lambda s: agent.update_many(s, buf, k_upd, sac_cfg.updates_per_step),
-            lambda s: (s, c.metrics),
-            c.sac,
-        )
+        if not cfg.overlap_env:
+            learn = is_push & (env_steps >= sac_cfg.learning_starts) & (buf.size >= 1)
+            sac_state, metrics = jax.lax.cond(
+                learn,
+                lambda s: agent.update_many(s, buf, k_upd, sac_cfg.updates_per_step),
+                lambda s: (s, c.metrics),
+                c.sac,
+            )
         fresh_next = jnp.where(use_p & (p2 >= cfg.tau_threshold), SKIP, PUSH)
         next_mode = jnp.where(is_push, jnp.where(term | trunc, END, PUSH), fresh_next).astype(jnp.int32)
         new = Carry(

@@ -305,7 +305,9 @@ def _check_unchanged(wd: Workdir, now: dict) -> None:
     Only what a stage's results depend on counts (:data:`SECTIONS`): moving the test block
     after collection, say, leaves the finished collection valid.
     """
-    before = json.loads(wd.recipe.read_text())
+    # through the dataclasses: a key added to the code since (with the default that keeps
+    # what the run did) is filled in, not taken for a change
+    before = to_dict(from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe)))
     for stage in STAGES:
         if not wd.stage_done(stage).is_file():
             continue

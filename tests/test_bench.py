@@ -71,11 +71,15 @@ def test_sac_bench_reports_every_figure(tmp_path):
         "updates_per_s",
         "bare_push_ms",
         "loop_updates_per_push",
+        "loop_overlaps_env",
         "loop_ms_per_push",
         "loop_overhead_pct",
+        "other_loop_ms_per_push",
+        "other_loop_overhead_pct",
     }
+    assert f["loop_overlaps_env"] == float(load_recipe("train/default.toml").sac.overlap_env)
     assert f["loop_updates_per_push"] == load_recipe("train/default.toml").sac.agent.updates_per_step
     # the env's time is part of the loop's wall time, so the loop adds a non-negative share
-    assert f["loop_overhead_pct"] >= 0
-    assert f["loop_ms_per_push"] > 0.5 * f["bare_push_ms"] > 0
+    assert f["loop_overhead_pct"] >= 0 and f["other_loop_overhead_pct"] >= 0
+    assert f["loop_ms_per_push"] > 0.5 * f["bare_push_ms"] > 0 and f["other_loop_ms_per_push"] > 0.5 * f["bare_push_ms"]
     assert f["updates_per_s"] > 0 and f["updates_per_s_1_per_call"] > 0

@@ -32,8 +32,9 @@ def _run(cfg, predictor, out, **kw):
         env.close()
 
 
-def test_resume_equals_uninterrupted(tmp_path, predictor):
-    cfg = _cfg()
+@pytest.mark.parametrize("overlap", [False, True])
+def test_resume_equals_uninterrupted(tmp_path, predictor, overlap):
+    cfg = _cfg(overlap_env=overlap)
     full = _run(cfg, predictor, tmp_path / "full")
     part = _run(cfg, predictor, tmp_path / "part", stop_after_chunks=2)
     assert int(part.carry.env_steps) < cfg.total_steps  # it really stopped early
@@ -203,3 +204,58 @@ def test_latent_grasp_bonus_is_stored_before_any_update_samples_it(grasp_ok):
     ep = host.episodes[0]
     assert ep["grasp_success"] is grasp_ok and ep["return"] == pytest.approx(3.0 + (7.0 if grasp_ok else 0.0))
     np.testing.assert_array_equal(np.asarray(carry.buf.data["reward"])[2], rewards[2])  # no second bonus
+
+
+def test_overlapped_loop_is_the_sequential_one_without_updates(tmp_path, predictor):
+    """overlap_env only moves when the updates run: with none (learning never starts) the
+    env sees the same calls in the same order, and the runs are the same to the bit."""
+    import jax
+
+    agent = SACConfig(hidden=(16, 16), batch_size=8, buffer_size=64, learning_starts=10_000)
+    runs = [_run(_cfg(agent=agent, overlap_env=o), predictor, tmp_path / str(o)) for o in (False, True)]
+    assert runs[0].episodes == runs[1].episodes and len(runs[0].episodes) >= 3
+    for a, b in zip(jax.tree_util.tree_leaves(runs[0].carry), jax.tree_util.tree_leaves(runs[1].carry)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+@pytest.mark.parametrize("overlap", [False, True])
+def test_overlapped_updates_learn_from_the_buffer_before_the_push(overlap):
+    """Sequential: a push's updates already sample its own transition. Overlapped: they run
+    while the env pushes, on the buffer as it was, so the first push (empty buffer) makes none."""
+    import jax
+    import jax.numpy as jnp
+
+    seed0 = 2_000_000
+    agent = SACConfig(hidden=(16, 16), batch_size=2, buffer_size=64, learning_starts=0, updates_per_step=2)
+    cfg = _cfg(agent=agent, overlap_env=overlap, chunk_ticks=2, first_seed=seed0)
+    policy = rollout.make_policy(cfg, 4, aligned=False)
+    host = rollout.PushHost(_ScriptedEnv({seed0: [0.2, 0.3, 0.4, 0.5]}), seed0, cfg.max_pushes)
+    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
+        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], 4)
+    )
+    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
+    carry = chunk(rollout.init_carry(cfg, policy.agent, 4, jax.random.PRNGKey(0)), None, None)  # START, push 1
+    assert int(carry.env_steps) == 1 and int(carry.buf.size) == 1
+    assert int(carry.sac.step) == (0 if overlap else 2)
+    carry = chunk(carry, None, None)  # pushes 2 and 3
+    assert int(carry.env_steps) == 3 and int(carry.sac.step) == (4 if overlap else 6)
+
+
+def test_host_start_and_finish_pair_up_and_pass_env_errors_on():
+    seed0 = 2_000_000
+    host = rollout.PushHost(_ScriptedEnv({seed0: [0.2, 0.3], seed0 + 1: [0.5]}), seed0, 3)
+    stats = rollout.EpisodeStats(*(np.float32(0),) * 6)
+    with pytest.raises(RuntimeError, match="without start"):
+        host.finish(0, 0.0)
+    host.start(np.int32(rollout.START), np.zeros(3, np.float32), np.bool_(False), stats)
+    with pytest.raises(RuntimeError, match="twice"):
+        host.start(np.int32(rollout.START), np.zeros(3, np.float32), np.bool_(False), stats)
+    reply = host.finish(0, 0.0)
+    assert reply.rgb.shape == (8, 8, 3) and host.seed == seed0
+    host.start(np.int32(rollout.PUSH), np.zeros(3, np.float32), np.bool_(False), stats)
+    host.finish(0, 0.0)
+    host.start(np.int32(rollout.PUSH), np.zeros(3, np.float32), np.bool_(False), stats)  # past the script's end
+    with pytest.raises(IndexError):
+        host.finish(0, 0.0)
+    host.start(np.int32(rollout.START), np.zeros(3, np.float32), np.bool_(False), stats)  # usable again
+    assert host.finish(0, 0.0).mask.sum() == 4

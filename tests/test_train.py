@@ -200,3 +200,21 @@ def test_stage_clock_adds_up_the_processes_of_a_resumed_stage(tmp_path, smoke_wo
         report = json.loads((smoke_workdir / "stages" / f"{stage}.json").read_text())
         assert report["processes"] == 1 and report["wall_seconds"] >= report.get("seconds", 0) > 0
         assert not (smoke_workdir / "stages" / f"{stage}.clock.json").exists()  # the report holds it
+
+
+def test_a_key_added_since_a_stage_finished_counts_as_its_default(tmp_path):
+    """A workdir written before [sac] had overlap_env: its finished sac stage ran with the
+    key's default (sequential updates), so that default is accepted and the other is not."""
+    from dataclasses import replace
+
+    recipe = train.load_recipe("train/smoke.toml")
+    old = replace(recipe, sac=replace(recipe.sac, overlap_env=False))
+    stored = train.to_dict(old)
+    del stored["sac"]["overlap_env"]  # as an older version of the code wrote it
+    work = tmp_path / "w"
+    (work / "stages").mkdir(parents=True)
+    (work / "recipe.json").write_text(json.dumps(stored))
+    (work / "stages" / "sac.json").write_text("{}")
+    train.run(old, work, stages=(), progress=False)  # the same run: accepted
+    with pytest.raises(ConfigError, match=r"finished stage 'sac' used another \[sac\]"):
+        train.run(replace(old, sac=replace(old.sac, overlap_env=True)), work, stages=(), progress=False)
