@@ -43,7 +43,6 @@ from jpg.progress import bar as progress_bar
 from jpg.view import align_on_mask, centre_on_mask
 
 IN_CHANNELS = 5
-FEW_IMAGES = 16  # batches up to this size align with precomputed corners (jpg.view.bilinear)
 
 
 @dataclass(frozen=True)
@@ -234,8 +233,7 @@ def make_inputs(cfg: AEConfig, eye_height_m: float, patch_order: bool = False):
         h, w = x.shape[-3:-1]
         pixels = view.patch_order(h, w, len(cfg.channels)) if patch_order else None
         if cfg.align_to_target:
-            few = x.shape[0] <= FEW_IMAGES  # see jpg.view.bilinear
-            return jax.vmap(lambda a: align_on_mask(a, cfg.align_zoom, pixels, few))(x)
+            return jax.vmap(lambda a: align_on_mask(a, cfg.align_zoom, pixels))(x)
         if cfg.centre_on_target:
             x = jax.vmap(centre_on_mask)(x)
         if patch_order:

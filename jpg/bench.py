@@ -47,7 +47,7 @@ TARGETS = {
         "one_observation_x_torch": 2.5,
         "batch256_x_torch": 1.5,
     },
-    "sac": {"updates_per_s": 150.0, "loop_overhead_pct": 10.0},
+    "sac": {"updates_per_s": 150.0, "sequential_loop_overhead_pct": 10.0, "overlapped_loop_overhead_pct": 10.0},
 }
 
 HIGHER_IS_BETTER = {"ray_over_local_pct"}  # besides every "_per_s" and "_x_torch" figure
@@ -192,33 +192,46 @@ def _fake_batch(n: int, seed: int = 0):
     return rgb, depth, mask, rng.integers(0, 2, n).astype(np.float32)
 
 
-def _gsp_one_observation_ms(repeats: int = 30) -> float:
-    """Median ms of ``jpg.load_gsp``'s predictor on one observation (random weights)."""
+SPACED_MS = 5.0  # the gap between calls of the "spaced" latency, as in a control loop
+
+
+def _gsp_one_observation_ms(repeats: int = 30) -> dict[str, float]:
+    """Median ms of ``jpg.load_gsp``'s predictor on one observation (random weights): calls
+    back to back (``one_observation_ms``), and ``SPACED_MS`` apart (``..._spaced_ms``)."""
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     for i in range(20):
         pred(rgb[i], depth[i], mask[i])
-    one = []
-    for i in range(max(repeats * 10, 100)):
-        j = i % 256
-        t0 = time.perf_counter()
-        pred(rgb[j], depth[j], mask[j])
-        one.append(time.perf_counter() - t0)
-    return _median_ms(one)
+    out = {}
+    for name, gap, n in (
+        ("one_observation_ms", 0.0, max(repeats * 10, 100)),
+        ("one_observation_spaced_ms", SPACED_MS, max(repeats * 3, 30)),
+    ):
+        one = []
+        for i in range(n):
+            if gap:
+                time.sleep(gap / 1000)
+            j = i % 256
+            t0 = time.perf_counter()
+            pred(rgb[j], depth[j], mask[j])
+            one.append(time.perf_counter() - t0)
+        out[name] = _median_ms(one)
+    return out
 
 
 def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     """``jpg.load_gsp``'s predictor (input checks, alignment, encoder and MLP): latency of
     one observation and throughput at batch 256. Random weights: the cost is the same.
 
-    ``one_observation_sync_ms`` is the same latency in a child process whose JAX CPU client
-    runs without async dispatch (``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``: the README's
-    low-latency setting), measured right after.
+    The latency is measured with calls back to back and ``SPACED_MS`` apart (``_spaced``: a
+    control loop's pattern, in which an idle worker thread must be woken), and the same in
+    a child process whose JAX CPU client runs without async dispatch (``_sync``:
+    ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``, the README's low-latency setting).
     """
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     pred(rgb, depth, mask)
-    out = {"one_observation_ms": _gsp_one_observation_ms(repeats)}
+    out = _gsp_one_observation_ms(repeats)
     batch = []
     for _ in range(max(repeats // 3, 5)):
         t0 = time.perf_counter()
@@ -226,12 +239,39 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         batch.append(time.perf_counter() - t0)
     out["batch256_ms"] = _median_ms(batch)
     out["batch256_observations_per_s"] = 256 / float(np.median(batch))
-    code = f"from jpg.bench import _gsp_one_observation_ms as f; print(f({int(repeats)}))"
+    code = f"import json; from jpg.bench import _gsp_one_observation_ms as f; print(json.dumps(f({int(repeats)})))"
     child = subprocess.run(
         [sys.executable, "-c", code], env={**os.environ, **SYNC_ENV}, capture_output=True, text=True, check=True
     )
-    out["one_observation_sync_ms"] = float(child.stdout.strip().splitlines()[-1])
+    sync = json.loads(child.stdout.strip().splitlines()[-1])
+    out["one_observation_sync_ms"] = sync["one_observation_ms"]
+    out["one_observation_spaced_sync_ms"] = sync["one_observation_spaced_ms"]
     return out
+
+
+def profile_gsp(calls: int = 300, top: int = 25) -> list[tuple[str, float]]:
+    """Where one observation's time goes: ``(event, microseconds per call)`` from JAX's
+    profiler over ``calls`` back-to-back calls of the predictor, the ``top`` largest (XLA's
+    kernels by their fusion names, and the runtime's own events). Under the profiler every
+    event takes longer than without it; read the shares, not the sums."""
+    import collections
+    import gzip
+
+    pred = random_predictor()
+    rgb, depth, mask, _ = _fake_batch(1)
+    for _ in range(100):
+        pred(rgb[0], depth[0], mask[0])
+    with tempfile.TemporaryDirectory() as tmp:
+        with jax.profiler.trace(tmp, create_perfetto_trace=True):
+            for _ in range(calls):
+                pred(rgb[0], depth[0], mask[0])
+        (trace,) = Path(tmp).rglob("*.trace.json.gz")
+        events = json.loads(gzip.open(trace).read())["traceEvents"]
+    total: dict[str, float] = collections.defaultdict(float)
+    for e in events:
+        if e.get("ph") == "X" and "dur" in e and not e["name"].startswith(("$profiler", "$contextlib")):
+            total[e["name"]] += e["dur"] / calls
+    return sorted(total.items(), key=lambda kv: -kv[1])[:top]
 
 
 def run_torch_reference(python: str, script: Path = TORCH_SCRIPT) -> dict:
@@ -262,14 +302,13 @@ def torch_ratios(results: dict[str, dict[str, float]], ref: dict) -> None:
 def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     """SAC updates/s ([256, 256], batch 256, observation 129, action 3): one update per jitted
     call, and 10 per call in a ``lax.scan`` (``updates_per_s``). Then the whole training loop
-    as the default recipe runs it (jitted chunks of ticks, env through ``io_callback``,
-    encoder + GSP + its updates per push, overlapped with the env's work or not as its
-    ``overlap_env`` says) against the time spent inside the env: ``loop_overhead_pct`` is
-    what the loop adds to it, ``loop_ms_per_push`` its wall time per push (resets and grasps
-    included). ``other_loop_*`` are the same for the loop run the other way (``overlap_env``
-    flipped), its chunks alternating with the first's, and ``bare_push_ms`` the env's push
-    alone. Untrained encoder and GSP weights (the cost is the same); tau > 1 so every
-    episode makes 5 pushes."""
+    at the default recipe's updates per push (jitted chunks of ticks, env through
+    ``io_callback``, encoder + GSP + the updates), run both ways, their chunks alternating:
+    ``sequential`` (each push's updates after it) and ``overlapped`` (``overlap_env``: while
+    it). ``*_loop_overhead_pct`` is what the loop adds to the time spent inside the env,
+    ``*_loop_ms_per_push`` its wall time per push (resets and grasps included), and
+    ``bare_push_ms`` the env's push alone. Untrained encoder and GSP weights (the cost is
+    the same); tau > 1 so every episode makes 5 pushes."""
     agent = SAC(SACConfig(), 129, 3)
     state = agent.init(jax.random.PRNGKey(0))
     buf = replay.init(10_000, transition_example(129, 3))
@@ -311,12 +350,12 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     recipe_sac = load_recipe("train/default.toml").sac  # the loop as the default recipe runs it
     pred = random_predictor()
     enc, prob = pred.pure_functions()
-    loops = {}  # the recipe's loop, and the other way (overlapped or not), chunks alternating
-    for overlap in (recipe_sac.overlap_env, not recipe_sac.overlap_env):
+    loops = {}  # the sequential and the overlapped loop, their chunks alternating
+    for name in ("sequential", "overlapped"):
         cfg = rollout.SACStageConfig(
             tau_threshold=1.01,
             chunk_ticks=12,
-            overlap_env=overlap,
+            overlap_env=name == "overlapped",
             agent=replace(recipe_sac.agent, buffer_size=2000, learning_starts=0),
         )
         host = rollout.PushHost(PushGraspEnv(), 900_000, cfg.max_pushes)
@@ -325,7 +364,7 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         carry = rollout.init_carry(cfg, policy.agent, 128, jax.random.PRNGKey(0))
         carry = chunk(carry, pred.ae_params, pred.gsp_params)  # compile + first scene
         int(carry.env_steps)
-        loops[overlap] = {"chunk": chunk, "carry": carry, "host": host, "ratios": [], "per_push": []}
+        loops[name] = {"chunk": chunk, "carry": carry, "host": host, "ratios": [], "per_push": []}
     for _ in range(max(repeats // 6, 3)):
         for lp in loops.values():
             host = lp["host"]
@@ -336,13 +375,11 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
             wall = time.perf_counter() - t0
             lp["ratios"].append(wall / (host.env_seconds - e0))
             lp["per_push"].append(wall / max(n1 - n0, 1))
-    for lp in loops.values():
-        lp["host"].env.close()
     out["loop_updates_per_push"] = float(recipe_sac.agent.updates_per_step)
-    out["loop_overlaps_env"] = float(recipe_sac.overlap_env)
-    for overlap, prefix in ((recipe_sac.overlap_env, "loop"), (not recipe_sac.overlap_env, "other_loop")):
-        out[f"{prefix}_ms_per_push"] = 1000 * float(np.median(loops[overlap]["per_push"]))
-        out[f"{prefix}_overhead_pct"] = 100 * (float(np.median(loops[overlap]["ratios"])) - 1)
+    for name, lp in loops.items():
+        lp["host"].env.close()
+        out[f"{name}_loop_ms_per_push"] = 1000 * float(np.median(lp["per_push"]))
+        out[f"{name}_loop_overhead_pct"] = 100 * (float(np.median(lp["ratios"])) - 1)
     return out
 
 
@@ -394,6 +431,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--torch-script", type=Path, default=TORCH_SCRIPT, help=f"the reference script (default {TORCH_SCRIPT})"
     )
+    parser.add_argument(
+        "--profile", action="store_true", help="gsp: also print where one observation's time goes (JAX's profiler)"
+    )
     args = parser.parse_args(argv)
     names = list(BENCHES) if args.which == "all" else [args.which]
     ref = run_torch_reference(args.torch, args.torch_script) if args.torch else None
@@ -405,6 +445,10 @@ def main(argv: list[str] | None = None) -> int:
         torch_ratios(results, ref)
     print(f"# jpg.bench on {platform.node()} ({os.cpu_count()} CPUs, Python {platform.python_version()})")
     print(_table(results))
+    if args.profile:
+        print("\n# one observation under JAX's profiler (microseconds per call, largest events)")
+        for name, us in profile_gsp():
+            print(f"{us:10.1f}  {name[:80]}")
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

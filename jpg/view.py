@@ -64,7 +64,7 @@ def aligned_to_world(a: jax.Array, theta: jax.Array) -> jax.Array:
     return jnp.clip(jnp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
 
 
-def align_on_mask(x: jax.Array, zoom: float = 1.0, pixels: tuple | None = None, precompute: bool = False) -> jax.Array:
+def align_on_mask(x: jax.Array, zoom: float = 1.0, pixels: tuple | None = None) -> jax.Array:
     """Resample one image (H, W, C) so that the mask's centroid is at the centre and its
     principal (long) axis runs along the image rows; bilinear, zeros outside.
 
@@ -75,7 +75,6 @@ def align_on_mask(x: jax.Array, zoom: float = 1.0, pixels: tuple | None = None, 
 
     ``pixels``: ``(rows, cols)`` of the output pixels to compute, 1-D (e.g.
     :func:`patch_order`'s); the result is then (N, C) in that order, not (H, W, C).
-    ``precompute``: see :func:`bilinear`.
     """
     h, w, c = x.shape
     if pixels is None:
@@ -88,7 +87,7 @@ def align_on_mask(x: jax.Array, zoom: float = 1.0, pixels: tuple | None = None, 
     dr, dc = (rr - (h - 1) / 2) / zoom, (cc - (w - 1) / 2) / zoom
     src_c = cx + dc * cos - dr * sin
     src_r = cy + dc * sin + dr * cos
-    return bilinear(x, src_r, src_c, precompute)
+    return bilinear(x, src_r, src_c)
 
 
 def patch_order(h: int, w: int, levels: int) -> tuple[np.ndarray, np.ndarray]:
@@ -113,25 +112,26 @@ def patch_order(h: int, w: int, levels: int) -> tuple[np.ndarray, np.ndarray]:
     return rows, cols
 
 
-def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array, precompute: bool = False) -> jax.Array:
+def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
     """Sample the image x (H, W, C) at fractional (rows, cols) (any shape S) -> (*S, C).
 
     Bilinear, zero outside the image. All channels share the four corner gathers, which
     makes it several times faster on XLA:CPU than ``map_coordinates`` per channel.
-    ``precompute`` computes the corners' indices and weights once per sample before the
-    gathers, instead of XLA fusing that arithmetic into every channel's gather: faster for a
-    few images (1.7x for one), slower for large batches; the values are the same.
     """
     h, w, c = x.shape
     flat = x.reshape(h * w, c)
     r0, c0 = jnp.floor(rows), jnp.floor(cols)
-    fr, fc = rows - r0, cols - c0
+    fr, fc = (rows - r0)[..., None], (cols - c0)[..., None]
     r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
-    corners = []
-    for dr, dc, weight in ((0, 0, (1 - fr) * (1 - fc)), (0, 1, (1 - fr) * fc), (1, 0, fr * (1 - fc)), (1, 1, fr * fc)):
-        r, cc = r0 + dr, c0 + dc
+
+    def corner(r, cc):
         inside = (r >= 0) & (r < h) & (cc >= 0) & (cc < w)
-        corners.append((jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1), jnp.where(inside, weight, 0.0)))
-    if precompute:
-        corners = jax.lax.optimization_barrier(corners)
-    return sum(flat[i] * wt[..., None] for i, wt in corners)
+        v = flat[jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1)]
+        return jnp.where(inside[..., None], v, 0.0)
+
+    return (
+        corner(r0, c0) * (1 - fr) * (1 - fc)
+        + corner(r0, c0 + 1) * (1 - fr) * fc
+        + corner(r0 + 1, c0) * fr * (1 - fc)
+        + corner(r0 + 1, c0 + 1) * fr * fc
+    )

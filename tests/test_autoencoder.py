@@ -195,7 +195,7 @@ def test_patch_order_makes_space_to_depth_a_reshape():
 def test_patch_ordered_input_gives_the_same_latent(mode):
     cfg = ae.AEConfig(align_to_target=mode == "align", centre_on_target=mode == "centre")
     rng = np.random.default_rng(1)
-    n = 20  # above FEW_IMAGES, then one image: both ways of sampling the aligned view
+    n = 20
     rgb = rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
     depth = rng.uniform(0.5, 0.6, (n, 64, 64)).astype(np.float32)
     mask = np.zeros((n, 64, 64), np.uint8)

@@ -32,10 +32,11 @@ def test_gsp_bench_reports_consistent_figures(tmp_path):
     out = tmp_path / "b.json"
     assert bench.main(["gsp", "--repeats", "3", "--no-progress", "--json", str(out)]) == 0
     f = json.loads(out.read_text())["gsp"]
-    assert set(f) == {"one_observation_ms", "batch256_ms", "batch256_observations_per_s", "one_observation_sync_ms"}
+    ones = {f"one_observation{s}_ms" for s in ("", "_sync", "_spaced", "_spaced_sync")}
+    assert set(f) == {"batch256_ms", "batch256_observations_per_s", *ones}
     # a batch of 256 takes longer than one observation, and less than 256 single calls
     assert f["one_observation_ms"] < f["batch256_ms"] < 256 * f["one_observation_ms"]
-    assert 0 < f["one_observation_sync_ms"] < f["batch256_ms"]
+    assert all(0 < f[k] < f["batch256_ms"] for k in ones)
 
 
 def test_torch_reference_ratios_and_a_failing_reference(tmp_path):
@@ -71,15 +72,21 @@ def test_sac_bench_reports_every_figure(tmp_path):
         "updates_per_s",
         "bare_push_ms",
         "loop_updates_per_push",
-        "loop_overlaps_env",
-        "loop_ms_per_push",
-        "loop_overhead_pct",
-        "other_loop_ms_per_push",
-        "other_loop_overhead_pct",
+        "sequential_loop_ms_per_push",
+        "sequential_loop_overhead_pct",
+        "overlapped_loop_ms_per_push",
+        "overlapped_loop_overhead_pct",
     }
-    assert f["loop_overlaps_env"] == float(load_recipe("train/default.toml").sac.overlap_env)
     assert f["loop_updates_per_push"] == load_recipe("train/default.toml").sac.agent.updates_per_step
-    # the env's time is part of the loop's wall time, so the loop adds a non-negative share
-    assert f["loop_overhead_pct"] >= 0 and f["other_loop_overhead_pct"] >= 0
-    assert f["loop_ms_per_push"] > 0.5 * f["bare_push_ms"] > 0 and f["other_loop_ms_per_push"] > 0.5 * f["bare_push_ms"]
+    for loop in ("sequential", "overlapped"):
+        # the env's time is part of the loop's wall time, so the loop adds a non-negative share
+        assert f[f"{loop}_loop_overhead_pct"] >= 0
+        assert f[f"{loop}_loop_ms_per_push"] > 0.5 * f["bare_push_ms"] > 0
     assert f["updates_per_s"] > 0 and f["updates_per_s_1_per_call"] > 0
+
+
+def test_gsp_profile_names_the_predictors_kernels():
+    events = dict(bench.profile_gsp(calls=20, top=100))
+    assert events and all(us > 0 for us in events.values())
+    assert any(name.startswith("dot") for name in events)  # XLA's matrix products are in it
+    assert not any(name.startswith("$profiler") for name in events)

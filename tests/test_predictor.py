@@ -3,7 +3,6 @@ import pytest
 
 import jpg
 from jpg import data
-from jpg.autoencoder import FEW_IMAGES
 from jpg.predictor import SMALL_BATCH
 
 
@@ -25,10 +24,9 @@ def test_one_and_batch_agree(predictor, obs):
     assert pb[0] == pytest.approx(p1, abs=1e-6)
     singles = [predictor(obs["rgb"][i], obs["depth"][i], obs["mask"][i]) for i in range(6)]
     np.testing.assert_allclose(pb, singles, atol=1e-6)
-    # a batch above SMALL_BATCH runs the other compiled predictor (and above FEW_IMAGES the
-    # other alignment): the same P
+    # a batch above SMALL_BATCH runs the other compiled predictor: the same P
     n = len(obs["rgb"])
-    assert n > max(SMALL_BATCH, FEW_IMAGES)
+    assert n > SMALL_BATCH
     big = predictor(obs["rgb"][:n], obs["depth"][:n], obs["mask"][:n])
     np.testing.assert_allclose(big[:6], singles, atol=1e-5)
     z = predictor.encode(obs["rgb"][0], obs["depth"][0], obs["mask"][0])
