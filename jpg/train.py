@@ -261,16 +261,42 @@ def _part(recipe: dict, name: str):
     return value.get(key) if key and isinstance(value, dict) else value
 
 
+def code_version() -> str:
+    """The first 16 hex digits of a sha256 over the package's Python sources (``jpg/``, by
+    relative path and content): which code a stage ran, whether or not it is a git checkout."""
+    import hashlib
+
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
 class StageClock:
     """A stage's wall time over every process that worked on it (a resumed stage's own
     ``seconds`` count its last process only): the total so far is rewritten to ``path``
-    every ``every`` seconds from a daemon thread, so a killed process loses at most that."""
+    every ``every`` seconds from a daemon thread, so a killed process loses at most that.
 
-    def __init__(self, path: Path, every: float = 30.0):
+    It also keeps the :func:`code_version` of every process (``codes``, in order, each once):
+    a stage resumed with other code says so on stderr, since its results then mix both.
+    """
+
+    def __init__(self, path: Path, every: float = 30.0, code: str | None = None):
         self.path, self.every = path, every
         before = json.loads(path.read_text()) if path.is_file() else {}
         self.before = float(before.get("wall_seconds", 0.0))
         self.processes = int(before.get("processes", 0)) + 1
+        code = code or code_version()
+        self.codes = list(before.get("codes", []))
+        if self.codes and self.codes[-1] != code:
+            print(
+                f"warning: {path.name.split('.')[0]} resumes with other code (jpg sources {code}, "
+                f"before {', '.join(self.codes)}): its results will mix both",
+                file=sys.stderr,
+            )
+        if code not in self.codes:
+            self.codes.append(code)
         self._t0 = time.perf_counter()
         self._end: float | None = None  # set when the stage's work ends
         self._stop = threading.Event()
@@ -281,7 +307,7 @@ class StageClock:
         return self.before + (self._end if self._end is not None else time.perf_counter()) - self._t0
 
     def _save(self) -> None:
-        _write_json(self.path, {"wall_seconds": self.total(), "processes": self.processes})
+        _write_json(self.path, {"wall_seconds": self.total(), "processes": self.processes, "codes": self.codes})
 
     def _tick(self) -> None:
         while not self._stop.wait(self.every):
@@ -348,6 +374,7 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
             with StageClock(wd.stage_clock(stage)) as clock:
                 report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress, executor=ex)
             report["wall_seconds"], report["processes"] = clock.total(), clock.processes
+            report["code"] = clock.codes  # jpg's sources (code_version) of every process that ran it
             _write_json(done, report)
             wd.stage_clock(stage).unlink()  # the report holds it now; a rerun of the stage starts at 0
             reports[stage] = report

@@ -200,6 +200,22 @@ def test_stage_clock_adds_up_the_processes_of_a_resumed_stage(tmp_path, smoke_wo
         report = json.loads((smoke_workdir / "stages" / f"{stage}.json").read_text())
         assert report["processes"] == 1 and report["wall_seconds"] >= report.get("seconds", 0) > 0
         assert not (smoke_workdir / "stages" / f"{stage}.clock.json").exists()  # the report holds it
+        assert report["code"] == [train.code_version()]  # the sources that ran it
+
+
+def test_a_stage_resumed_with_other_code_says_so(tmp_path, capsys):
+    path = tmp_path / "stages" / "sac.clock.json"
+    with train.StageClock(path, code="aaaa"):
+        pass
+    with train.StageClock(path, code="aaaa"):  # the same code: quiet
+        pass
+    assert "warning" not in capsys.readouterr().err
+    with train.StageClock(path, code="bbbb") as clock:
+        pass
+    err = capsys.readouterr().err
+    assert "sac resumes with other code (jpg sources bbbb, before aaaa)" in err
+    assert clock.codes == ["aaaa", "bbbb"] and json.loads(path.read_text())["codes"] == ["aaaa", "bbbb"]
+    assert len(train.code_version()) == 16 and train.code_version() == train.code_version()
 
 
 def test_a_key_added_since_a_stage_finished_counts_as_its_default(tmp_path):
