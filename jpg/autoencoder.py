@@ -40,7 +40,6 @@ from jpg import ckpt, plots, view
 from jpg.config import bounds
 from jpg.losses import focal_loss
 from jpg.progress import bar as progress_bar
-from jpg.view import align_on_mask, centre_on_mask
 
 IN_CHANNELS = 5
 
@@ -233,9 +232,9 @@ def make_inputs(cfg: AEConfig, eye_height_m: float, patch_order: bool = False):
         h, w = x.shape[-3:-1]
         pixels = view.patch_order(h, w, len(cfg.channels)) if patch_order else None
         if cfg.align_to_target:
-            return jax.vmap(lambda a: align_on_mask(a, cfg.align_zoom, pixels))(x)
+            return jax.vmap(lambda a: view.align_on_mask(a, cfg.align_zoom, pixels))(x)
         if cfg.centre_on_target:
-            x = jax.vmap(centre_on_mask)(x)
+            x = jax.vmap(view.centre_on_mask)(x)
         if patch_order:
             x = x.reshape(x.shape[0], h * w, x.shape[-1])[:, pixels[0] * w + pixels[1]]
         return x

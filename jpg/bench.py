@@ -195,10 +195,10 @@ def _fake_batch(n: int, seed: int = 0):
 SPACED_MS = 5.0  # the gap between calls of the "spaced" latency, as in a control loop
 
 
-def _gsp_one_observation_ms(repeats: int = 30) -> dict[str, float]:
-    """Median ms of ``jpg.load_gsp``'s predictor on one observation (random weights): calls
-    back to back (``one_observation_ms``), and ``SPACED_MS`` apart (``..._spaced_ms``)."""
-    pred = random_predictor()
+def _gsp_one_observation_ms(repeats: int = 30, pred=None) -> dict[str, float]:
+    """Median ms of ``jpg.load_gsp``'s predictor (default: random weights) on one observation:
+    calls back to back (``one_observation_ms``), and ``SPACED_MS`` apart (``..._spaced_ms``)."""
+    pred = pred or random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     for i in range(20):
         pred(rgb[i], depth[i], mask[i])
@@ -231,7 +231,7 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     pred(rgb, depth, mask)
-    out = _gsp_one_observation_ms(repeats)
+    out = _gsp_one_observation_ms(repeats, pred)
     batch = []
     for _ in range(max(repeats // 3, 5)):
         t0 = time.perf_counter()

@@ -406,10 +406,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
             )
     tau = choose_tau(sweep, cfg.tau_rule, cfg.tau_threshold)
     names = {m: _runs_of(recipe, m) for m in cfg.methods}
-    attach_critics(workdir, [n for ns in names.values() for n in ns])
-    jobs = list(dict.fromkeys((n, s, tau, cfg.max_pushes) for ns in names.values() for n in ns for s in test_seeds))
-    recs = run_jobs(workdir, recipe, jobs, progress, executor)
-    per_seed = seed_tables(recipe, recs, names, test_seeds, tau, "ours")
+    per_seed = seed_tables(workdir, recipe, names, test_seeds, tau, "ours", progress, executor)
     if len(per_seed) == 1:
         methods, paired = per_seed[0]["methods"], per_seed[0]["paired"]
     else:
@@ -445,11 +442,22 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
 
 
 def seed_tables(
-    recipe: Recipe, recs: dict, names: dict[str, list[str]], seeds: list[int], tau: float, reference: str
+    workdir: Path,
+    recipe: Recipe,
+    names: dict[str, list[str]],
+    seeds: list[int],
+    tau: float,
+    reference: str,
+    progress: bool = True,
+    executor: Executor | None = None,
 ) -> list[dict]:
-    """One table per training seed: each method's metrics over ``seeds`` (its k-th run's
-    episodes, from ``run_jobs``' ``recs``) and ``reference`` against every other method,
-    paired by scene (none when ``reference`` is not among them)."""
+    """Run every method's episodes on ``seeds`` at ``tau`` (``names``: each method's runs,
+    one per training seed; cached, :func:`run_jobs`) and make one table per training seed:
+    each method's metrics (its k-th run's episodes) and ``reference`` against every other
+    method, paired by scene (none when ``reference`` is not among them)."""
+    attach_critics(workdir, [n for ns in names.values() for n in ns])
+    jobs = ((n, s, tau, recipe.eval.max_pushes) for ns in names.values() for n in ns for s in seeds)
+    recs = run_jobs(workdir, recipe, list(dict.fromkeys(jobs)), progress, executor)
     out = []
     for k, seed in enumerate(recipe.training_seeds):
         eps = {m: [recs[_key((ns[k], s, tau, recipe.eval.max_pushes))] for s in seeds] for m, ns in names.items()}
@@ -670,10 +678,7 @@ def compare(
         raise ValueError("no validation scenes: eval.validation_scenes is 0; give --scenes N")
     check_seeds(recipe, workdir, require_sac=any(trained_policy(m) for m in methods))
     names = {m: _runs_of(recipe, m) for m in methods}
-    attach_critics(workdir, [n for ns in names.values() for n in ns])
-    jobs = list(dict.fromkeys((n, s, tau, recipe.eval.max_pushes) for ns in names.values() for n in ns for s in seeds))
-    recs = run_jobs(workdir, recipe, jobs, progress, executor)
-    per_seed = seed_tables(recipe, recs, names, seeds, tau, methods[0])
+    per_seed = seed_tables(workdir, recipe, names, seeds, tau, methods[0], progress, executor)
     return {
         "scenes": [seeds[0], seeds[-1]],
         "block": "validation",

@@ -135,7 +135,7 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]
-        fn = self._predict_small if (1 if single else rgb.shape[0]) <= SMALL_BATCH else self._predict
+        fn = self._predict_small if rgb.shape[0] <= SMALL_BATCH else self._predict
         p = np.asarray(fn(rgb, depth, mask))
         return float(p[0]) if single else p
 

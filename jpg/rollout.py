@@ -338,15 +338,19 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         stats = EpisodeStats(c.ep_return, c.p_start, c.p, c.pushes, c.env_steps, c.metrics["alpha"])
         env_steps = c.env_steps + is_push.astype(jnp.int32)
         world_a = policy.to_world(a, c.theta)
-        if cfg.overlap_env:  # the updates run while the host's thread works the env
-            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, ordered=True)
-            learn = is_push & (env_steps >= sac_cfg.learning_starts) & (c.buf.size >= 1)
-            sac_state, metrics = jax.lax.cond(
+
+        def learn_from(buf, key):  # this push's updates (none before learning starts)
+            learn = is_push & (env_steps >= sac_cfg.learning_starts) & (buf.size >= 1)
+            return jax.lax.cond(
                 learn,
-                lambda s: agent.update_many(s, c.buf, jax.random.fold_in(k_upd, ready), sac_cfg.updates_per_step),
+                lambda s: agent.update_many(s, buf, key, sac_cfg.updates_per_step),
                 lambda s: (s, c.metrics),
                 c.sac,
             )
+
+        if cfg.overlap_env:  # the updates run while the host's thread works the env
+            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, ordered=True)
+            sac_state, metrics = learn_from(c.buf, jax.random.fold_in(k_upd, ready))
             reply = io_callback(host.finish, host.shapes, ready, metrics["alpha"], ordered=True)
         else:
             reply = io_callback(host, host.shapes, c.mode, world_a, grasp_after, stats, ordered=True)
@@ -370,13 +374,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         }
         buf = replay.add(c.buf, trans, valid=is_push)
         if not cfg.overlap_env:
-            learn = is_push & (env_steps >= sac_cfg.learning_starts) & (buf.size >= 1)
-            sac_state, metrics = jax.lax.cond(
-                learn,
-                lambda s: agent.update_many(s, buf, k_upd, sac_cfg.updates_per_step),
-                lambda s: (s, c.metrics),
-                c.sac,
-            )
+            sac_state, metrics = learn_from(buf, k_upd)
         fresh_next = jnp.where(use_p & (p2 >= cfg.tau_threshold), SKIP, PUSH)
         next_mode = jnp.where(is_push, jnp.where(term | trunc, END, PUSH), fresh_next).astype(jnp.int32)
         new = Carry(
