@@ -6,12 +6,19 @@ scenes are in the data); the observation just before the grasp is recorded, the 
 is executed, and its outcome is the label. All randomness of attempt ``i`` comes from
 its scene seed, so the data do not depend on how attempts are spread over workers.
 
+A second round of data (``policy_run``, ``policy_share``): a share of the pushed
+attempts push where a finished run's trained ``ours`` policy points (its mean action,
+seeing that run's own autoencoder and GSP), so that the GSP also learns from the states
+the pusher visits, not only from random pushes. The other attempts are exactly those of
+a recipe without it (same seeds, same bits). The manifest records the policy's run and
+the sha256 of its files, and a collection is never continued with another policy.
+
 On disk (``DIR``)::
 
     manifest.json          counts, label balance, the scene config's hash, seeds, shards
     shard_00000.npz        compressed: rgb (n,H,W,3) uint8, depth (n,H,W) float32,
     shard_00001.npz        mask (n,H,W) uint8, label (n,) uint8, seed (n,) int64,
-    ...                    pushes (n,) uint8
+    ...                    pushes (n,) uint8, policy (n,) uint8 (1: pushed by the policy)
 
 A shard is written to a temporary file and renamed, then entered in the manifest
 with its sha256; a stopped collection continues with the shards not in the manifest.
@@ -29,6 +36,7 @@ import hashlib
 import io
 import json
 import os
+import tempfile
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,14 +45,15 @@ import numpy as np
 
 import jpg
 from jpg.config import bounds, config_hash, to_dict
-from jpg.executor import Executor
+from jpg.executor import Executor, pack, unpack
 from jpg.progress import bar as progress_bar
 from jpg.sim.config import load_scene, resolve_scene
 
 MANIFEST = "manifest.json"
 FORMAT_VERSION = 1
 SPLITS = ("train", "val", "test")
-ARRAYS = ("rgb", "depth", "mask", "label", "seed", "pushes")
+ARRAYS = ("rgb", "depth", "mask", "label", "seed", "pushes", "policy")
+OPTIONAL = {"policy": np.uint8}  # absent from shards written before it existed: read as zeros
 
 
 class DataError(RuntimeError):
@@ -64,6 +73,11 @@ class CollectConfig:
     val_percent: int = field(default=10, metadata=bounds(0, 50))
     test_percent: int = field(default=10, metadata=bounds(0, 50))
     scene: str = "envs/clutter11.toml"
+    # A second round: this share of the pushed attempts push with the `ours` policy of
+    # policy_run, a finished `python -m jpg.train` workdir (a path, relative to where the
+    # command runs), instead of at random points.
+    policy_run: str = ""
+    policy_share: float = field(default=0.0, metadata=bounds(0.0, 1.0))
 
 
 def split_of(seed: int, val_percent: int = 10, test_percent: int = 10) -> str:
@@ -77,21 +91,27 @@ def split_of(seed: int, val_percent: int = 10, test_percent: int = 10) -> str:
 
 
 # --------------------------------------------------------------------- one attempt
-def attempt(env, seed: int, cfg: CollectConfig) -> dict:
+def attempt(env, seed: int, cfg: CollectConfig, pusher=None) -> dict:
     """One labelled grasp attempt on the scene of ``seed``.
 
-    The pushes are random points in the push box. If a push sends the target out of
-    the workspace (the episode ends without a grasp), the scene is replayed from its
-    seed with only the pushes before that one, so that every seed yields one attempt.
+    The pushes are random points in the push box, or, for a share ``cfg.policy_share`` of
+    the pushed attempts, ``pusher(obs)``'s (a trained policy, :func:`jpg.policy.pusher`;
+    required then). If a push sends the target out of the workspace (the episode ends
+    without a grasp), the scene is replayed from its seed with only the pushes before
+    that one, so that every seed yields one attempt.
     """
     rng = np.random.default_rng([int(seed), 7])
     n_push = int(rng.integers(1, cfg.max_pushes + 1)) if rng.random() < cfg.push_share else 0
     points = rng.uniform(-1.0, 1.0, size=(n_push, 3)).astype(np.float32)
+    by_policy = n_push > 0 and rng.random() < cfg.policy_share  # drawn last: the rest is as without it
+    if by_policy and pusher is None:
+        raise ValueError(f"attempt {seed} pushes with the policy (collect.policy_share > 0), but no pusher was given")
     while True:
         obs, _ = env.reset(seed=int(seed))
         done_at = None
         for k in range(n_push):
-            obs, _, terminated, truncated, _ = env.step({"primitive": 0, "point": points[k]})
+            point = np.asarray(pusher(obs), np.float32) if by_policy else points[k]
+            obs, _, terminated, truncated, _ = env.step({"primitive": 0, "point": point})
             if terminated or truncated:
                 done_at = k
                 break
@@ -106,6 +126,7 @@ def attempt(env, seed: int, cfg: CollectConfig) -> dict:
         "label": np.uint8(info["grasp_success"]),
         "seed": np.int64(seed),
         "pushes": np.uint8(n_push),
+        "policy": np.uint8(by_policy),
     }
 
 
@@ -168,7 +189,8 @@ def read_shard(directory: Path, entry: dict) -> dict[str, np.ndarray]:
         raise DataError(f"shard {path} is corrupt: its sha256 does not match the manifest")
     try:
         with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in ARRAYS}
+            n = len(z["label"])
+            arrays = {k: z[k] if k in z.files or k not in OPTIONAL else np.zeros(n, OPTIONAL[k]) for k in ARRAYS}
     except Exception as e:  # a shard that hashes right but will not parse: written wrong
         raise DataError(f"shard {path} cannot be read: {e}") from None
     if any(len(a) != entry["count"] for a in arrays.values()):
@@ -201,19 +223,50 @@ def _shard_name(index: int) -> str:
 
 # ------------------------------------------------------------------- collection
 _worker_env = None
+_worker_pusher = None
+_worker_tmp = None
 
 
-def _worker_init(scene_path: str) -> None:
-    global _worker_env
+def _worker_init(scene_path: str, policy_files: dict[str, bytes] | None = None) -> None:
+    global _worker_env, _worker_pusher, _worker_tmp
     import gymnasium as gym
 
     _worker_env = gym.make(jpg.ENV_ID, scene=scene_path).unwrapped
+    if policy_files:  # the policy's run, as the driver packed it (workers may not share its disk)
+        from jpg import policy as policy_lib
+
+        _worker_tmp = tempfile.TemporaryDirectory(prefix="jpg-collect-")
+        _worker_pusher = policy_lib.pusher(unpack(policy_files, _worker_tmp.name))
 
 
 def _collect_shard(args) -> tuple[int, bytes]:
     """One shard's attempts, as shard bytes (the driver writes them)."""
     index, seeds, cfg = args
-    return index, shard_bytes([attempt(_worker_env, s, cfg) for s in seeds])
+    return index, shard_bytes([attempt(_worker_env, s, cfg, _worker_pusher) for s in seeds])
+
+
+def policy_files(cfg: CollectConfig) -> tuple[dict[str, bytes] | None, dict | None]:
+    """``(files, record)``: what the workers need of ``cfg.policy_run`` (its autoencoder,
+    GSP and ``ours`` policy, :func:`jpg.executor.pack`) and the manifest's record of it
+    (path and sha256 of those files); ``(None, None)`` without a policy share."""
+    if cfg.policy_share == 0:
+        return None, None
+    if not cfg.policy_run:
+        raise DataError("collect.policy_share > 0 needs collect.policy_run: a finished python -m jpg.train workdir")
+    from jpg.workdir import Workdir
+
+    wd = Workdir(Path(cfg.policy_run).resolve())
+    for what, path in (("autoencoder", wd.ae), ("GSP", wd.gsp), ("ours policy", wd.sac("ours").policy)):
+        if not path.is_dir():
+            raise DataError(
+                f"collect.policy_run = {cfg.policy_run!r}: {path} is missing, so it has no trained {what}; "
+                "expected the workdir of a python -m jpg.train run whose sac stage finished"
+            )
+    files = pack(wd.root, [wd.ae, wd.gsp, wd.sac("ours").policy])
+    h = hashlib.sha256()
+    for rel in sorted(files):
+        h.update(rel.encode() + b"\0" + hashlib.sha256(files[rel]).digest())
+    return files, {"run": str(wd.root), "sha256": h.hexdigest()}
 
 
 def collect(
@@ -231,11 +284,13 @@ def collect(
         stale.unlink()
     scene_path = str(resolve_scene(cfg.scene))
     scene_cfg = scene_cfg or load_scene(scene_path)
+    files, policy = policy_files(cfg)
     plan = {
         "format": FORMAT_VERSION,
         "scene": cfg.scene,
         "scene_hash": config_hash(scene_cfg),
         "collect": to_dict(cfg),
+        "policy": policy,
     }
     if (directory / MANIFEST).is_file():
         manifest = read_manifest(directory)
@@ -246,12 +301,19 @@ def collect(
                     f"({manifest.get(key)!r}, now {plan[key]!r}); use a new directory"
                 )
         old = manifest.get("collect", {})
-        for key in ("shard_size", "push_share", "max_pushes", "first_seed", "val_percent", "test_percent"):
-            if old.get(key) != getattr(cfg, key):
+        keys = ("shard_size", "push_share", "max_pushes", "first_seed", "val_percent", "test_percent", "policy_share")
+        for key in keys:
+            if old.get(key, getattr(CollectConfig, key)) != getattr(cfg, key):
                 raise DataError(
                     f"{directory} was collected with collect.{key} = {old.get(key)!r}, now {getattr(cfg, key)!r}; "
                     "use a new directory"
                 )
+        old_sha = (manifest.get("policy") or {}).get("sha256")
+        if old_sha != (policy or {}).get("sha256"):
+            raise DataError(
+                f"{directory} was collected with pushes of another policy (files' sha256 {old_sha}, now "
+                f"{(policy or {}).get('sha256')}, collect.policy_run = {cfg.policy_run!r}); use a new directory"
+            )
     else:
         manifest = {**plan, "shards": []}
     manifest["collect"] = to_dict(cfg)
@@ -284,7 +346,7 @@ def collect(
     executor = Executor() if own else executor
     try:
         # shards come back as bytes, in any order; each is written, then listed, at once
-        for index, data in executor.map(_collect_shard, todo, _worker_init, (scene_path,), ordered=False):
+        for index, data in executor.map(_collect_shard, todo, _worker_init, (scene_path, files), ordered=False):
             done[index] = write_shard(directory / _shard_name(index), data)
             manifest["shards"] = [done[k] for k in sorted(done)]
             _write_manifest(directory, manifest)
@@ -324,7 +386,11 @@ def load(directory: str | Path, split: str | None = None, progress: bool = False
 def summary(directory: str | Path) -> str:
     m = read_manifest(directory)
     c = m["counts"]
-    return (
+    text = (
         f"{c['attempts']} attempts in {len(m['shards'])} shards, {c['successes']} successes "
         f"({100 * (m['label_balance'] or 0):.1f}%), scene {m['scene']} ({m['scene_hash']})"
     )
+    if m.get("policy"):
+        share = m["collect"]["policy_share"]
+        text += f"; a share {share} of the pushed attempts pushed by the policy of {m['policy']['run']}"
+    return text

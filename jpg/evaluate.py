@@ -375,6 +375,39 @@ def across_seeds(values: list[float]) -> dict:
 T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
 
+def validation_sweep(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> list:
+    """``ours`` on the validation scenes at every tau of ``eval.sweep_taus`` (and
+    ``eval.tau_threshold``): ``[{"tau", "tcr", "apc", "gsr", "ci", "per_seed_tcr"}]``, the
+    figures averaged over the training seeds' policies. Tau is chosen on it; the test
+    scenes are not touched."""
+    cfg = recipe.eval
+    val_seeds = recipe.validation_seeds()
+    taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
+    ours_runs = _runs_of(recipe, "ours")
+    if not val_seeds:
+        return []
+    val_jobs = [(r, s, t, cfg.max_pushes) for r in ours_runs for t in taus for s in val_seeds]
+    recs = run_jobs(workdir, recipe, val_jobs, progress, executor)
+    sweep = []
+    for t in taus:
+        per = [metrics([recs[_key((r, s, t, cfg.max_pushes))] for s in val_seeds]) for r in ours_runs]
+        point = {k: float(np.mean([m[k] for m in per])) for k in ("tcr", "apc", "gsr")}
+        sweep.append(
+            {"tau": t, **point, "ci": per[0]["ci"] if len(per) == 1 else None, "per_seed_tcr": [m["tcr"] for m in per]}
+        )
+    return sweep
+
+
+def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
+    """The validation sweep as lines (TCR per tau, per training seed) and the tau ``rule`` picks."""
+    lines = ["validation sweep of ours (TCR averaged over the training seeds; per seed in brackets)"]
+    for q in sweep:
+        seeds = ", ".join(f"{t:.0%}" for t in q["per_seed_tcr"])
+        lines.append(f"  tau {q['tau']:.2f}: TCR {q['tcr']:.1%} [{seeds}]  GSR {q['gsr']:.1%}  APC {q['apc']:.2f}")
+    lines.append(f"tau_rule {rule} picks tau = {choose_tau(sweep, rule, fixed):g}")
+    return "\n".join(lines)
+
+
 def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
     """Choose tau on the validation scenes, then run every method once on the test scenes;
     returns results.json's dict (see the module docstring).
@@ -387,23 +420,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     cfg = recipe.eval
     check_seeds(recipe, workdir, require_sac=any(trained_policy(m) for m in cfg.methods))
     val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
-    taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
-    ours_runs = _runs_of(recipe, "ours") if "ours" in cfg.methods else []
-    sweep = []
-    if ours_runs and val_seeds:
-        val_jobs = [(r, s, t, cfg.max_pushes) for r in ours_runs for t in taus for s in val_seeds]
-        recs = run_jobs(workdir, recipe, val_jobs, progress, executor)
-        for t in taus:
-            per = [metrics([recs[_key((r, s, t, cfg.max_pushes))] for s in val_seeds]) for r in ours_runs]
-            point = {k: float(np.mean([m[k] for m in per])) for k in ("tcr", "apc", "gsr")}
-            sweep.append(
-                {
-                    "tau": t,
-                    **point,
-                    "ci": per[0]["ci"] if len(per) == 1 else None,
-                    "per_seed_tcr": [m["tcr"] for m in per],
-                }
-            )
+    sweep = validation_sweep(workdir, recipe, progress, executor) if "ours" in cfg.methods else []
     tau = choose_tau(sweep, cfg.tau_rule, cfg.tau_threshold)
     names = {m: _runs_of(recipe, m) for m in cfg.methods}
     per_seed = seed_tables(workdir, recipe, names, test_seeds, tau, "ours", progress, executor)
@@ -723,6 +740,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", default="ours,ours_critic", help="comma-separated; the first is the reference")
     parser.add_argument("--tau", type=float, help="the stop threshold (default: the run's chosen tau)")
     parser.add_argument(
+        "--sweep",
+        action="store_true",
+        help="instead: ours on the validation scenes at every tau of eval.sweep_taus, and the tau the recipe's "
+        "rule picks (what the eval stage does before Table I, without the test scenes)",
+    )
+    parser.add_argument(
         "--scenes", type=int, help="the validation block's first N scenes (default: eval.validation_scenes)"
     )
     parser.add_argument("--candidates", type=int, help="ours_critic's sampled actions (default: the recipe's)")
@@ -739,6 +762,13 @@ def main(argv: list[str] | None = None) -> int:
             recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
         if args.candidates is not None:
             recipe = replace(recipe, eval=replace(recipe.eval, critic_candidates=args.candidates))
+        if args.sweep:
+            check_seeds(recipe, wd.root, require_sac=True)
+            sweep = validation_sweep(wd.root, recipe, progress=not args.no_progress)
+            print(sweep_text(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold))
+            if args.json:
+                Path(args.json).write_text(json.dumps({"block": "validation", "sweep": sweep}, indent=1))
+            return 0
         tau = args.tau
         if tau is None:
             tau = json.loads(wd.results.read_text())["tau"]["value"] if wd.results.is_file() else None

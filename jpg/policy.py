@@ -17,7 +17,8 @@ the best (the ``ours_critic`` method of :mod:`jpg.evaluate`).
 
 :func:`save` writes the inference parameters (the actor, and the critic when given) with
 the settings above in the checkpoint's metadata; :func:`load` rebuilds the policy from
-them, without the training state or the replay buffer; :func:`load_critic` reads the
+them, without the training state or the replay buffer (:func:`pusher`: a trained run's
+policy as ``obs -> point``); :func:`load_critic` reads the
 critic, from the policy checkpoint or, for runs saved before it held one, from the SAC
 training checkpoint.
 """
@@ -33,7 +34,9 @@ import numpy as np
 
 from jpg import ckpt, view
 from jpg.config import from_dict, to_dict
+from jpg.predictor import load_gsp
 from jpg.sac import SAC, SACConfig
+from jpg.workdir import Workdir
 
 ACTION_DIM = 3  # a point in the push box, in [-1, 1]^3
 
@@ -118,6 +121,24 @@ class Policy:
             "latent_mean": self.z_mean.tolist(),
             "latent_std": self.z_std.tolist(),
         }
+
+
+def pusher(workdir: str | Path, run: str = "ours"):
+    """``obs -> push point`` (3,) float32 in the env's box coordinates: the mean action of the
+    trained policy ``run`` of a ``python -m jpg.train`` workdir, seeing that run's own
+    autoencoder and GSP (P of a view without target pixels is 0), as :mod:`jpg.evaluate`'s
+    ``ours`` pushes. The collect stage's second round (``collect.policy_run``) uses it."""
+    wd = Workdir(workdir)
+    predictor = load_gsp(wd.root)
+    policy, actor = load(wd.sac(run).policy)
+    greedy = policy.greedy(actor)
+
+    def push(obs: dict) -> np.ndarray:
+        z = predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
+        p = float(predictor.predict_latent(z[None], obs["mask"][None])[0])
+        return greedy(z, p, obs["mask"])
+
+    return push
 
 
 def from_settings(s: dict, source: str | None = None) -> Policy:

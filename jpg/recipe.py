@@ -189,6 +189,13 @@ def check(recipe: Recipe, workdir: str | Path | None = None, source: str | None 
     c = recipe.collect
     if len(set(recipe.training_seeds)) != len(recipe.training_seeds) or not recipe.training_seeds:
         raise ConfigError(f"{where}'training_seeds' must list distinct seeds, got {list(recipe.training_seeds)}")
+    if c.policy_share > 0 and not c.policy_run:
+        raise ConfigError(
+            f"{where}'collect.policy_share' is {c.policy_share}, but 'collect.policy_run' is empty; expected the "
+            "workdir of a finished python -m jpg.train run whose policy pushes (or policy_share = 0)"
+        )
+    if c.policy_share > 0 and workdir is not None and Path(c.policy_run).resolve() == Path(workdir).resolve():
+        raise ConfigError(f"{where}'collect.policy_run' is this run's own workdir ({workdir}); expected an earlier run")
     if c.val_percent + c.test_percent >= 100:
         raise ConfigError(f"{where}'collect.val_percent' + 'collect.test_percent' must leave a training split")
     if recipe.sac.reward != "gsp":

@@ -37,6 +37,7 @@ from jpg.executor import Executor, RunConfig
 from jpg.predictor import load_autoencoder, load_gsp
 from jpg.progress import bar as progress_bar
 from jpg.recipe import Recipe, load_recipe
+from jpg.recipe import check as check_recipe
 from jpg.sim.config import load_scene
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
@@ -108,6 +109,7 @@ def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dic
         out[f"z_{split}"] = np.concatenate(zs) if zs else np.zeros((0, cfg.latent_dim), np.float32)
         out[f"y_{split}"] = d["label"].astype(np.float32)
         out[f"seed_{split}"] = d["seed"]
+        out[f"policy_{split}"] = d["policy"]
     return out
 
 
@@ -127,6 +129,12 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
         if len(lat[f"y_{split}"]):
             result[split] = metrics.summary(
                 lat[f"y_{split}"], calibration.apply(cal, logits(params, lat[f"z_{split}"]))
+            )
+        by_policy = lat[f"policy_{split}"].astype(bool) if f"policy_{split}" in lat else np.zeros(0, bool)
+        if by_policy.any():  # a second round's attempts pushed by the earlier policy, on their own
+            y = lat[f"y_{split}"][by_policy]
+            result[f"{split}_by_policy"] = metrics.summary(
+                y, calibration.apply(cal, logits(params, lat[f"z_{split}"][by_policy]))
             )
     result["best_epoch"] = hist["best_epoch"]
     if len(lat["y_test"]):
@@ -355,6 +363,7 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
     is written, so an address nobody answers at fails at once (``ConnectionError``).
     """
     wd = Workdir(workdir)
+    check_recipe(recipe, wd.root)  # the rules that need the workdir (its SAC runs' seeds, policy_run)
     now = to_dict(recipe)
     if wd.recipe.is_file() and not force:
         _check_unchanged(wd, now)

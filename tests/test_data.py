@@ -1,3 +1,4 @@
+import hashlib
 import json
 import os
 import signal
@@ -138,3 +139,114 @@ def test_ctrl_c_then_resume_equals_one_run(collected, tmp_path):
 def test_missing_data_set():
     with pytest.raises(DataError, match="manifest.json is missing"):
         data.load("/nonexistent/jpg-data")
+
+
+# ------------------------------------------------------------ a second round: pushes of a policy
+class _Recorder:
+    """An env that records the push points it is given."""
+
+    def __init__(self, env):
+        self.env, self.points = env, []
+
+    def reset(self, **kw):
+        return self.env.reset(**kw)
+
+    def step(self, action):
+        if action["primitive"] == 0:
+            self.points.append(np.asarray(action["point"]).copy())
+        return self.env.step(action)
+
+
+def test_policy_share_pushes_where_the_pusher_points(env):
+    cfg = CollectConfig(push_share=1.0, max_pushes=2, policy_share=1.0, policy_run="unused")
+    seen = []
+
+    def pusher(obs):
+        seen.append(obs["mask"].sum())
+        return np.array([0.5, -0.5, 0.0], np.float32)
+
+    rec_env = _Recorder(env)
+    rec = data.attempt(rec_env, 1000003, cfg, pusher)
+    assert rec["policy"] == 1 and rec["pushes"] >= 1
+    assert len(seen) == len(rec_env.points) >= rec["pushes"]  # more when a push ended the episode (replayed)
+    for p in rec_env.points:
+        np.testing.assert_array_equal(p, [0.5, -0.5, 0.0])
+    with pytest.raises(ValueError, match="no pusher was given"):
+        data.attempt(env, 1000003, cfg)
+    # without a policy share, the same seed pushes at its random points, and says so
+    plain = _Recorder(env)
+    rec0 = data.attempt(plain, 1000003, replace(cfg, policy_share=0.0))
+    assert rec0["policy"] == 0 and len(plain.points) >= rec0["pushes"] >= 1
+    assert not np.allclose(plain.points[0], [0.5, -0.5, 0.0])
+
+
+def test_second_round_collects_with_a_trained_run_policy(smoke_workdir, tmp_path, env):
+    from jpg import policy as policy_lib
+
+    cfg = CollectConfig(
+        num_attempts=6, shard_size=3, push_share=1.0, max_pushes=2, policy_run=str(smoke_workdir), policy_share=0.5
+    )
+    with Executor(RunConfig(workers=1)) as one:
+        data.collect(cfg, tmp_path / "round2", progress=False, executor=one)
+    got = data.load(tmp_path / "round2")
+    by_policy = got["policy"].astype(bool)
+    assert by_policy.any() and not by_policy.all()
+    m = data.read_manifest(tmp_path / "round2")
+    assert m["policy"]["run"] == str(smoke_workdir.resolve()) and len(m["policy"]["sha256"]) == 64
+    assert "pushed by the policy of" in data.summary(tmp_path / "round2")
+    # the attempts without the policy are those of a run without it, bit for bit
+    plain = replace(cfg, policy_share=0.0)
+    for i in np.flatnonzero(~by_policy):
+        rec = data.attempt(env, int(got["seed"][i]), plain)
+        for k in ("rgb", "depth", "mask", "label", "pushes"):
+            np.testing.assert_array_equal(got[k][i], rec[k])
+    # the others are what the trained policy does on that scene (here, in this process)
+    push = policy_lib.pusher(smoke_workdir)
+    i = int(np.flatnonzero(by_policy)[0])
+    rec = data.attempt(env, int(got["seed"][i]), cfg, push)
+    np.testing.assert_array_equal(got["rgb"][i], rec["rgb"])
+    assert rec["pushes"] == got["pushes"][i]
+    random_pushed = data.attempt(env, int(got["seed"][i]), plain)
+    assert not np.array_equal(random_pushed["rgb"], rec["rgb"])
+    # continuing it without the policy, or with another one, is refused
+    with pytest.raises(DataError, match="collect.policy_share = 0.5, now 0.0"):
+        data.collect(replace(plain, num_attempts=9), tmp_path / "round2", progress=False)
+    manifest = json.loads((tmp_path / "round2" / "manifest.json").read_text())
+    manifest["policy"]["sha256"] = "0" * 64  # as if the run's policy had been trained again since
+    (tmp_path / "round2" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="pushes of another policy"):
+        data.collect(replace(cfg, num_attempts=9), tmp_path / "round2", progress=False)
+
+
+def test_second_round_needs_a_trained_run(tmp_path):
+    from jpg.config import ConfigError
+    from jpg.recipe import Recipe, check
+
+    with pytest.raises(DataError, match="has no trained autoencoder"):
+        data.collect(replace(CFG, policy_share=0.5, policy_run=str(tmp_path)), tmp_path / "d", progress=False)
+    with pytest.raises(DataError, match="needs collect.policy_run"):
+        data.policy_files(replace(CFG, policy_share=0.5))
+    with pytest.raises(ConfigError, match="'collect.policy_run' is empty"):
+        check(Recipe(collect=replace(CFG, policy_share=0.5)))
+    with pytest.raises(ConfigError, match="this run's own workdir"):
+        check(Recipe(collect=replace(CFG, policy_share=0.5, policy_run=str(tmp_path))), workdir=tmp_path)
+
+
+def test_shards_written_before_the_policy_column_read_as_random_pushes(collected, tmp_path):
+    import shutil
+
+    d = tmp_path / "old"
+    shutil.copytree(collected, d)
+    manifest = data.read_manifest(d)
+    for entry in manifest["shards"]:  # rewrite each shard without the "policy" array, as older code did
+        path = d / entry["file"]
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files if k != "policy"}
+        np.savez_compressed(path, **arrays)
+        raw = path.read_bytes()
+        entry["bytes"] = len(raw)
+        entry["sha256"] = hashlib.sha256(raw).hexdigest()
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    old, new = data.load(d), data.load(collected)
+    assert old["policy"].dtype == np.uint8 and not old["policy"].any()
+    np.testing.assert_array_equal(old["rgb"], new["rgb"])
