@@ -763,6 +763,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.candidates is not None:
             recipe = replace(recipe, eval=replace(recipe.eval, critic_candidates=args.candidates))
         if args.sweep:
+            if args.scenes is not None:
+                if args.scenes < 1:
+                    raise ValueError(f"--scenes must be at least 1, got {args.scenes}")
+                recipe = replace(recipe, eval=replace(recipe.eval, validation_scenes=args.scenes))
             check_seeds(recipe, wd.root, require_sac=True)
             sweep = validation_sweep(wd.root, recipe, progress=not args.no_progress)
             print(sweep_text(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold))

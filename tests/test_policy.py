@@ -95,6 +95,31 @@ def test_method_names_map_to_their_sac_runs():
     assert trained_policy("random_gsp") is None and trained_policy("ours_critic-seed7") == "ours"
 
 
+def test_validation_sweep_alone(smoke_workdir, tmp_path, capsys):
+    """python -m jpg.evaluate --sweep: ours at every tau on validation scenes; no test scene runs."""
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    (work / "eval" / "episodes.jsonl").unlink()
+    out = tmp_path / "sweep.json"
+    assert evaluate.main(["--workdir", str(work), "--sweep", "--scenes", "3", "--no-progress", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    recipe = json.loads((work / "recipe.json").read_text())
+    taus = sorted(set(recipe["eval"]["sweep_taus"]) | {recipe["eval"]["tau_threshold"]})
+    sweep = json.loads(out.read_text())["sweep"]
+    assert [q["tau"] for q in sweep] == taus
+    assert (
+        f"picks tau = {evaluate.choose_tau(sweep, recipe['eval']['tau_rule'], recipe['eval']['tau_threshold']):g}"
+        in text
+    )
+    eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    first = recipe["seeds"]["validation"][0]
+    assert sorted({e["seed"] for e in eps}) == [first, first + 1, first + 2]
+    assert len(eps) == 3 * len(taus) * len(recipe["training_seeds"])
+    by_tau = {t: [e for e in eps if e["tau"] == t] for t in taus}
+    assert sweep[0]["tcr"] == np.mean([e["grasp_success"] for e in by_tau[taus[0]]])
+    assert evaluate.main(["--workdir", str(work), "--sweep", "--scenes", "0"]) == 2
+
+
 def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     """python -m jpg.evaluate: ours against ours_critic on validation scenes only, paired."""
     work = tmp_path / "w"
