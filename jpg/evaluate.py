@@ -408,6 +408,67 @@ def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
     return "\n".join(lines)
 
 
+def compare_runs(
+    a: Path, recipe_a: Recipe, b: Path, recipe_b: Recipe, progress: bool = True, executor: Executor | None = None
+) -> dict:
+    """Ours of run ``a`` against ours of run ``b`` (two workdirs: a variant and its baseline)
+    on the same validation scenes, each at the tau its own rule picks from its own
+    validation sweep (:func:`validation_sweep`), paired by scene for each training seed,
+    and the mean difference over the seeds with its t-interval across them. The test
+    scenes are not touched."""
+    seeds = recipe_a.validation_seeds()
+    if not seeds or seeds != recipe_b.validation_seeds():
+        raise ValueError(
+            "the two runs must share their validation scenes (the same seeds.validation and "
+            f"eval.validation_scenes); got {len(seeds)} and {len(recipe_b.validation_seeds())} from "
+            f"{recipe_a.seeds.validation[0]} and {recipe_b.seeds.validation[0]}"
+        )
+    if len(recipe_a.training_seeds) != len(recipe_b.training_seeds):
+        raise ValueError(
+            f"the two runs must have as many training seeds: {list(recipe_a.training_seeds)} and "
+            f"{list(recipe_b.training_seeds)}"
+        )
+    side = {}
+    for name, wd, r in (("a", a, recipe_a), ("b", b, recipe_b)):
+        check_seeds(r, wd, require_sac=True)
+        sweep = validation_sweep(wd, r, progress, executor)
+        tau = choose_tau(sweep, r.eval.tau_rule, r.eval.tau_threshold)
+        runs = _runs_of(r, "ours")
+        mp = r.eval.max_pushes
+        recs = run_jobs(wd, r, [(run, s, tau, mp) for run in runs for s in seeds], False, executor)  # cached
+        eps = [[recs[_key((run, s, tau, mp))] for s in seeds] for run in runs]
+        side[name] = {"workdir": str(wd), "tau": tau, "sweep": sweep, "episodes": eps}
+    per_seed = [paired_tcr(x, y) for x, y in zip(side["a"]["episodes"], side["b"]["episodes"])]
+    diffs = [d["diff"] for d in per_seed]
+    return {
+        "block": "validation",
+        "scenes": [seeds[0], seeds[-1]],
+        **{k: {kk: v for kk, v in side[k].items() if kk != "episodes"} for k in ("a", "b")},
+        "tcr": {k: [metrics(e)["tcr"] for e in side[k]["episodes"]] for k in ("a", "b")},
+        "per_seed": per_seed,
+        "diff": float(np.mean(diffs)),
+        "ci_across_seeds": across_seeds(diffs)["ci"],
+    }
+
+
+def compare_runs_text(res: dict) -> str:
+    lines = [
+        f"ours of {res['a']['workdir']} (tau {res['a']['tau']:g}) against ours of {res['b']['workdir']} "
+        f"(tau {res['b']['tau']:g}), validation scenes {res['scenes'][0]}-{res['scenes'][1]}:"
+    ]
+    for k, (d, ta, tb) in enumerate(zip(res["per_seed"], res["tcr"]["a"], res["tcr"]["b"])):
+        lines.append(
+            f"  training seed #{k}: TCR {ta:.1%} vs {tb:.1%}, {100 * d['diff']:+.1f} points "
+            f"[{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], {d['ours_only']} / {d['other_only']}, "
+            f"McNemar p = {d['mcnemar_p']:.3g}"
+        )
+    lo, hi = res["ci_across_seeds"]
+    lines.append(
+        f"  mean over seeds: {100 * res['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}] (t, across seeds)"
+    )
+    return "\n".join(lines)
+
+
 def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
     """Choose tau on the validation scenes, then run every method once on the test scenes;
     returns results.json's dict (see the module docstring).
@@ -729,6 +790,22 @@ def compare_text(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _workdir_recipe(wd: Workdir, args) -> Recipe:
+    """A workdir's recipe with the command line's overrides (workers, candidates, --sweep's scenes)."""
+    if not wd.recipe.is_file():
+        raise FileNotFoundError(f"{wd.recipe} is missing: not a python -m jpg.train workdir")
+    recipe = from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe))
+    if args.workers is not None:
+        recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
+    if args.candidates is not None:
+        recipe = replace(recipe, eval=replace(recipe.eval, critic_candidates=args.candidates))
+    if args.sweep and args.scenes is not None:
+        if args.scenes < 1:
+            raise ValueError(f"--scenes must be at least 1, got {args.scenes}")
+        recipe = replace(recipe, eval=replace(recipe.eval, validation_scenes=args.scenes))
+    return recipe
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m jpg.evaluate``: compare methods on a finished run's validation scenes."""
     parser = argparse.ArgumentParser(
@@ -746,6 +823,12 @@ def main(argv: list[str] | None = None) -> int:
         "rule picks (what the eval stage does before Table I, without the test scenes)",
     )
     parser.add_argument(
+        "--against",
+        metavar="WORKDIR",
+        help="with --sweep: also sweep this other run and compare the two runs' ours, each at its own chosen tau, "
+        "paired by validation scene for each training seed",
+    )
+    parser.add_argument(
         "--scenes", type=int, help="the validation block's first N scenes (default: eval.validation_scenes)"
     )
     parser.add_argument("--candidates", type=int, help="ours_critic's sampled actions (default: the recipe's)")
@@ -755,23 +838,21 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     wd = Workdir(args.workdir)
     try:
-        if not wd.recipe.is_file():
-            raise FileNotFoundError(f"{wd.recipe} is missing: not a python -m jpg.train workdir")
-        recipe = from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe))
-        if args.workers is not None:
-            recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
-        if args.candidates is not None:
-            recipe = replace(recipe, eval=replace(recipe.eval, critic_candidates=args.candidates))
+        if args.against and not args.sweep:
+            raise ValueError("--against compares two runs' sweeps: give --sweep too")
+        recipe = _workdir_recipe(wd, args)
         if args.sweep:
-            if args.scenes is not None:
-                if args.scenes < 1:
-                    raise ValueError(f"--scenes must be at least 1, got {args.scenes}")
-                recipe = replace(recipe, eval=replace(recipe.eval, validation_scenes=args.scenes))
             check_seeds(recipe, wd.root, require_sac=True)
             sweep = validation_sweep(wd.root, recipe, progress=not args.no_progress)
             print(sweep_text(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold))
+            out = {"block": "validation", "sweep": sweep}
+            if args.against:
+                other = _workdir_recipe(Workdir(args.against), args)
+                res = compare_runs(wd.root, recipe, Workdir(args.against).root, other, not args.no_progress)
+                print(compare_runs_text(res))
+                out["against"] = res
             if args.json:
-                Path(args.json).write_text(json.dumps({"block": "validation", "sweep": sweep}, indent=1))
+                Path(args.json).write_text(json.dumps(out, indent=1))
             return 0
         tau = args.tau
         if tau is None:

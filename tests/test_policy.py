@@ -119,6 +119,24 @@ def test_validation_sweep_alone(smoke_workdir, tmp_path, capsys):
     assert sweep[0]["tcr"] == np.mean([e["grasp_success"] for e in by_tau[taus[0]]])
     assert evaluate.main(["--workdir", str(work), "--sweep", "--scenes", "0"]) == 2
 
+    # two runs, paired by validation scene at their own taus: a copy of the same run ties
+    twin = tmp_path / "twin"
+    shutil.copytree(work, twin)
+    argv = ["--workdir", str(work), "--sweep", "--scenes", "3", "--no-progress", "--against", str(twin)]
+    assert evaluate.main([*argv, "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["against"]
+    assert res["a"]["tau"] == res["b"]["tau"] and res["diff"] == 0.0 and res["tcr"]["a"] == res["tcr"]["b"]
+    assert [d["n"] for d in res["per_seed"]] == [3] * len(recipe["training_seeds"])
+    assert all(d["mcnemar_p"] == 1.0 for d in res["per_seed"])
+    assert "mean over seeds: +0.0 points" in capsys.readouterr().out
+    # other validation scenes cannot be paired
+    shifted = json.loads((twin / "recipe.json").read_text())
+    shifted["seeds"]["validation"][0] += 1
+    (twin / "recipe.json").write_text(json.dumps(shifted))
+    assert evaluate.main(argv) == 2
+    assert "must share their validation scenes" in capsys.readouterr().err
+    assert evaluate.main(["--workdir", str(work), "--against", str(twin)]) == 2
+
 
 def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     """python -m jpg.evaluate: ours against ours_critic on validation scenes only, paired."""
