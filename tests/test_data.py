@@ -114,7 +114,7 @@ def test_ctrl_c_then_resume_equals_one_run(collected, tmp_path):
         f"""
         from jpg.data import CollectConfig, collect
         if __name__ == "__main__":
-            collect(CollectConfig(num_attempts=12, shard_size=4, push_share=0.5, max_pushes=2),
+            collect(CollectConfig(num_attempts=12, shard_size=1, push_share=0.5, max_pushes=2),
                     {str(tmp_path)!r}, progress=False)
         """
     )
@@ -129,8 +129,8 @@ def test_ctrl_c_then_resume_equals_one_run(collected, tmp_path):
         time.sleep(0.05)
     os.kill(proc.pid, signal.SIGINT)
     proc.wait(timeout=60)
-    assert data.read_manifest(tmp_path)["counts"]["attempts"] < 12
-    data.collect(CFG, tmp_path, progress=False)
+    assert data.read_manifest(tmp_path)["counts"]["attempts"] < 12  # one-attempt shards: stopped well before the end
+    data.collect(replace(CFG, shard_size=1), tmp_path, progress=False)
     a, b = data.load(collected), data.load(tmp_path)
     for k in data.ARRAYS:
         np.testing.assert_array_equal(a[k], b[k])
