@@ -363,10 +363,10 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
     is written, so an address nobody answers at fails at once (``ConnectionError``).
     """
     wd = Workdir(workdir)
-    check_recipe(recipe, wd.root)  # the rules that need the workdir (its SAC runs' seeds, policy_run)
     now = to_dict(recipe)
     if wd.recipe.is_file() and not force:
         _check_unchanged(wd, now)
+    check_recipe(recipe, wd.root)  # the rules that need the workdir (its SAC runs' seeds, policy_run)
     reports = {}
     with Executor(recipe.run) as ex:  # Ray once for the whole run
         if ex.kind == "ray" and stages:

@@ -112,8 +112,11 @@ def test_other_settings_in_the_same_directory_are_refused(collected):
 def test_ctrl_c_then_resume_equals_one_run(collected, tmp_path):
     script = textwrap.dedent(
         f"""
+        import signal
         from jpg.data import CollectConfig, collect
         if __name__ == "__main__":
+            # Ctrl-C as at a terminal, even when the tests run in the background (which ignores SIGINT)
+            signal.signal(signal.SIGINT, signal.default_int_handler)
             collect(CollectConfig(num_attempts=12, shard_size=1, push_share=0.5, max_pushes=2),
                     {str(tmp_path)!r}, progress=False)
         """
