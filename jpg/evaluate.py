@@ -206,8 +206,7 @@ class Runner:
     def episode(self, method: str, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
         env, pred = self.env, self.predictor
         obs, info = env.reset(seed=seed)
-        z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
-        p = float(pred.predict_latent(z[None], obs["mask"][None])[0])
+        z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
         ps, points, shots = [p], [], []
         in_ws = True
         base = base_method(method)
@@ -228,8 +227,7 @@ class Runner:
             if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
                 raise RuntimeError(f"the env refused push {len(points) + 1} of {method} on scene {seed}")
             points.append(a.tolist())
-            z = pred.encode(obs["rgb"], obs["depth"], obs["mask"])
-            p = float(pred.predict_latent(z[None], obs["mask"][None])[0])
+            z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
             ps.append(p)
             if not info["target_in_workspace"]:
                 in_ws = False
@@ -380,12 +378,17 @@ def validation_sweep(workdir: Path, recipe: Recipe, progress: bool = True, execu
     ``eval.tau_threshold``): ``[{"tau", "tcr", "apc", "gsr", "ci", "per_seed_tcr"}]``, the
     figures averaged over the training seeds' policies. Tau is chosen on it; the test
     scenes are not touched."""
+    return _sweep(workdir, recipe, progress, executor)[0]
+
+
+def _sweep(workdir: Path, recipe: Recipe, progress: bool, executor: Executor | None) -> tuple[list, dict]:
+    """:func:`validation_sweep` and its episode records (:func:`run_jobs`' dict)."""
     cfg = recipe.eval
     val_seeds = recipe.validation_seeds()
+    if not val_seeds:
+        return [], {}
     taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
     ours_runs = _runs_of(recipe, "ours")
-    if not val_seeds:
-        return []
     val_jobs = [(r, s, t, cfg.max_pushes) for r in ours_runs for t in taus for s in val_seeds]
     recs = run_jobs(workdir, recipe, val_jobs, progress, executor)
     sweep = []
@@ -395,7 +398,7 @@ def validation_sweep(workdir: Path, recipe: Recipe, progress: bool = True, execu
         sweep.append(
             {"tau": t, **point, "ci": per[0]["ci"] if len(per) == 1 else None, "per_seed_tcr": [m["tcr"] for m in per]}
         )
-    return sweep
+    return sweep, recs
 
 
 def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
@@ -431,12 +434,9 @@ def compare_runs(
     side = {}
     for name, wd, r in (("a", a, recipe_a), ("b", b, recipe_b)):
         check_seeds(r, wd, require_sac=True)
-        sweep = validation_sweep(wd, r, progress, executor)
+        sweep, recs = _sweep(wd, r, progress, executor)
         tau = choose_tau(sweep, r.eval.tau_rule, r.eval.tau_threshold)
-        runs = _runs_of(r, "ours")
-        mp = r.eval.max_pushes
-        recs = run_jobs(wd, r, [(run, s, tau, mp) for run in runs for s in seeds], False, executor)  # cached
-        eps = [[recs[_key((run, s, tau, mp))] for s in seeds] for run in runs]
+        eps = [[recs[_key((run, s, tau, r.eval.max_pushes))] for s in seeds] for run in _runs_of(r, "ours")]
         side[name] = {"workdir": str(wd), "tau": tau, "sweep": sweep, "episodes": eps}
     per_seed = [paired_tcr(x, y) for x, y in zip(side["a"]["episodes"], side["b"]["episodes"])]
     diffs = [d["diff"] for d in per_seed]
@@ -842,13 +842,17 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError("--against compares two runs' sweeps: give --sweep too")
         recipe = _workdir_recipe(wd, args)
         if args.sweep:
-            check_seeds(recipe, wd.root, require_sac=True)
-            sweep = validation_sweep(wd.root, recipe, progress=not args.no_progress)
+            res = None
+            if args.against:  # both runs' sweeps, this one's first
+                other = Workdir(args.against)
+                res = compare_runs(wd.root, recipe, other.root, _workdir_recipe(other, args), not args.no_progress)
+                sweep = res["a"]["sweep"]
+            else:
+                check_seeds(recipe, wd.root, require_sac=True)
+                sweep = validation_sweep(wd.root, recipe, progress=not args.no_progress)
             print(sweep_text(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold))
             out = {"block": "validation", "sweep": sweep}
-            if args.against:
-                other = _workdir_recipe(Workdir(args.against), args)
-                res = compare_runs(wd.root, recipe, Workdir(args.against).root, other, not args.no_progress)
+            if res is not None:
                 print(compare_runs_text(res))
                 out["against"] = res
             if args.json:

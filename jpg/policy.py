@@ -134,8 +134,7 @@ def pusher(workdir: str | Path, run: str = "ours"):
     greedy = policy.greedy(actor)
 
     def push(obs: dict) -> np.ndarray:
-        z = predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
-        p = float(predictor.predict_latent(z[None], obs["mask"][None])[0])
+        z, p = predictor.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
         return greedy(z, p, obs["mask"])
 
     return push

@@ -147,6 +147,13 @@ class GraspPredictor:
         z = np.asarray(self._encode(rgb, depth, mask))
         return z[0] if single else z
 
+    def encode_predict(self, rgb, depth, mask) -> tuple[np.ndarray, float]:
+        """``(z, p)`` of one observation: its latent (:meth:`encode`) and P from that latent,
+        0 without target pixels (:meth:`predict_latent`), for code that needs both (a policy
+        sees the latent and P)."""
+        z = self.encode(rgb, depth, mask)
+        return z, float(self.predict_latent(z[None], np.asarray(mask)[None])[0])
+
     def predict_latent(self, z, mask=None):
         """P(success) from latents (B, latent_dim) (for code that encodes once); with the
         observations' masks (B, H, W), 0 for a view without target pixels."""

@@ -126,16 +126,13 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
     cal = calibration.fit(cfg.calibration, np.asarray(logits(params, lat["z_val"])), lat["y_val"])  # validation only
     result = {"sizes": {s: int(len(lat[f"y_{s}"])) for s in ("train", "val", "test")}}
     for split in ("val", "test"):  # the metrics of the calibrated P (AUC is the same before and after)
-        if len(lat[f"y_{split}"]):
-            result[split] = metrics.summary(
-                lat[f"y_{split}"], calibration.apply(cal, logits(params, lat[f"z_{split}"]))
-            )
-        by_policy = lat[f"policy_{split}"].astype(bool) if f"policy_{split}" in lat else np.zeros(0, bool)
-        if by_policy.any():  # a second round's attempts pushed by the earlier policy, on their own
-            y = lat[f"y_{split}"][by_policy]
-            result[f"{split}_by_policy"] = metrics.summary(
-                y, calibration.apply(cal, logits(params, lat[f"z_{split}"][by_policy]))
-            )
+        y = lat[f"y_{split}"]
+        if len(y):
+            p = calibration.apply(cal, logits(params, lat[f"z_{split}"]))
+            result[split] = metrics.summary(y, p)
+            by_policy = lat[f"policy_{split}"].astype(bool)
+            if by_policy.any():  # a second round's attempts pushed by the earlier policy, on their own
+                result[f"{split}_by_policy"] = metrics.summary(y[by_policy], np.asarray(p)[by_policy])
     result["best_epoch"] = hist["best_epoch"]
     if len(lat["y_test"]):
         y, raw = lat["y_test"], logits(params, lat["z_test"])

@@ -145,3 +145,11 @@ def test_score_on_a_data_split_matches_the_gsp_stage(predictor, smoke_workdir, t
     assert "AUC" in capsys.readouterr().out
     assert main(["--workdir", str(smoke_workdir), "--data", str(tmp_path / "none")]) == 2
     assert "manifest.json is missing" in capsys.readouterr().err
+
+
+def test_encode_predict_is_the_latent_and_its_p(predictor, obs):
+    z, p = predictor.encode_predict(obs["rgb"][0], obs["depth"][0], obs["mask"][0])
+    np.testing.assert_array_equal(z, predictor.encode(obs["rgb"][0], obs["depth"][0], obs["mask"][0]))
+    assert isinstance(p, float) and p == float(predictor.predict_latent(z[None], obs["mask"][:1])[0])
+    empty = np.zeros_like(obs["mask"][0])
+    assert predictor.encode_predict(obs["rgb"][0], obs["depth"][0], empty)[1] == 0.0  # no target pixels
