@@ -53,7 +53,9 @@ TARGETS = {
 HIGHER_IS_BETTER = {"ray_over_local_pct"}  # besides every "_per_s" and "_x_torch" figure
 # the PyTorch reference (README: "Speed"), run by --torch PYTHON in the same sitting
 TORCH_SCRIPT = Path(__file__).resolve().parents[2] / "shared" / "ref" / "torch_gsp.py"
-SYNC_ENV = {"JAX_CPU_ENABLE_ASYNC_DISPATCH": "false"}  # JAX's CPU client without async dispatch
+# JAX's CPU client without async dispatch. A config flag, not an environment variable: JAX
+# ignores JAX_CPU_ENABLE_ASYNC_DISPATCH, and the flag counts only if set before the backend starts.
+SYNC_DISPATCH = "jax_cpu_enable_async_dispatch"
 
 
 def _rss_mb() -> float:
@@ -226,7 +228,8 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     The latency is measured with calls back to back and ``SPACED_MS`` apart (``_spaced``: a
     control loop's pattern, in which an idle worker thread must be woken), and the same in
     a child process whose JAX CPU client runs without async dispatch (``_sync``:
-    ``JAX_CPU_ENABLE_ASYNC_DISPATCH=false``, the README's low-latency setting).
+    ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` before JAX's first
+    computation, the README's low-latency setting; the child reports the flag it ran with).
     """
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
@@ -239,11 +242,16 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         batch.append(time.perf_counter() - t0)
     out["batch256_ms"] = _median_ms(batch)
     out["batch256_observations_per_s"] = 256 / float(np.median(batch))
-    code = f"import json; from jpg.bench import _gsp_one_observation_ms as f; print(json.dumps(f({int(repeats)})))"
-    child = subprocess.run(
-        [sys.executable, "-c", code], env={**os.environ, **SYNC_ENV}, capture_output=True, text=True, check=True
+    code = (
+        f"import jax, json; jax.config.update({SYNC_DISPATCH!r}, False)\n"
+        "from jpg.bench import _gsp_one_observation_ms as f\n"
+        f"out = f({int(repeats)}); out['async'] = jax.config.values[{SYNC_DISPATCH!r}]\n"
+        "print(json.dumps(out))"
     )
+    child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     sync = json.loads(child.stdout.strip().splitlines()[-1])
+    if sync["async"]:
+        raise RuntimeError("the sync-dispatch child of bench gsp ran with async dispatch on")
     out["one_observation_sync_ms"] = sync["one_observation_ms"]
     out["one_observation_spaced_sync_ms"] = sync["one_observation_spaced_ms"]
     return out

@@ -117,21 +117,25 @@ def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
 
     Bilinear, zero outside the image. All channels share the four corner gathers, which
     makes it several times faster on XLA:CPU than ``map_coordinates`` per channel.
+
+    The image is padded with one ring of zeros and the coordinates clamped to [-1, H] x
+    [-1, W], so every corner lies inside the padded image: no per-corner bounds test (XLA
+    fuses the index arithmetic into each channel's gather, so each test is paid five
+    times). A clamped coordinate has fraction 0, so its far corner weighs nothing, and
+    the result is exactly that of testing each corner.
     """
     h, w, c = x.shape
-    flat = x.reshape(h * w, c)
+    flat = jnp.pad(x, ((1, 1), (1, 1), (0, 0))).reshape((h + 2) * (w + 2), c)
+    rows, cols = jnp.clip(rows, -1.0, float(h)), jnp.clip(cols, -1.0, float(w))
     r0, c0 = jnp.floor(rows), jnp.floor(cols)
     fr, fc = (rows - r0)[..., None], (cols - c0)[..., None]
-    r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
-
-    def corner(r, cc):
-        inside = (r >= 0) & (r < h) & (cc >= 0) & (cc < w)
-        v = flat[jnp.clip(r, 0, h - 1) * w + jnp.clip(cc, 0, w - 1)]
-        return jnp.where(inside[..., None], v, 0.0)
-
+    # flat index of corner (r0, c0) in the padded image; the other three are +1, +row, +row+1
+    i0 = (r0.astype(jnp.int32) + 1) * (w + 2) + c0.astype(jnp.int32) + 1
+    # the far corners of a coordinate clamped to h or w fall one past the padded ring; their
+    # weight is 0, and the gather's default mode keeps the read in bounds
     return (
-        corner(r0, c0) * (1 - fr) * (1 - fc)
-        + corner(r0, c0 + 1) * (1 - fr) * fc
-        + corner(r0 + 1, c0) * fr * (1 - fc)
-        + corner(r0 + 1, c0 + 1) * fr * fc
+        flat[i0] * (1 - fr) * (1 - fc)
+        + flat[i0 + 1] * (1 - fr) * fc
+        + flat[i0 + (w + 2)] * fr * (1 - fc)
+        + flat[i0 + (w + 3)] * fr * fc
     )

@@ -142,6 +142,39 @@ def test_bilinear_matches_map_coordinates():
         np.testing.assert_allclose(got[..., k], ref, atol=1e-5)
 
 
+def test_bilinear_equals_testing_every_corner_bit_for_bit():
+    """The padded, clamped sampling gives exactly what testing each corner against the
+    image's bounds gives, far outside the image, on its edges and on whole pixels too."""
+    rng = np.random.default_rng(1)
+    h, w = 9, 7
+    x = jnp.asarray(rng.random((h, w, 5)), jnp.float32)
+    edges = np.array([-5.0, -1.0, -0.5, 0.0, 3.0, h - 1.0, h - 0.5, float(h), h + 0.5, 40.0], np.float32)
+    rows = np.concatenate([rng.uniform(-3, h + 2, 200).astype(np.float32), np.repeat(edges, len(edges))])
+    cols = np.concatenate([rng.uniform(-3, w + 2, 200).astype(np.float32), np.tile(edges * w / h, len(edges))])
+
+    def tested(x, rows, cols):  # every corner tested against the bounds, zero outside
+        flat = x.reshape(h * w, -1)
+        r0, c0 = jnp.floor(rows), jnp.floor(cols)
+        fr, fc = (rows - r0)[..., None], (cols - c0)[..., None]
+        r0, c0 = r0.astype(jnp.int32), c0.astype(jnp.int32)
+
+        def corner(r, c):
+            inside = (r >= 0) & (r < h) & (c >= 0) & (c < w)
+            return jnp.where(inside[..., None], flat[jnp.clip(r, 0, h - 1) * w + jnp.clip(c, 0, w - 1)], 0.0)
+
+        return (
+            corner(r0, c0) * (1 - fr) * (1 - fc)
+            + corner(r0, c0 + 1) * (1 - fr) * fc
+            + corner(r0 + 1, c0) * fr * (1 - fc)
+            + corner(r0 + 1, c0 + 1) * fr * fc
+        )
+
+    got = np.asarray(jax.jit(view.bilinear)(x, jnp.asarray(rows), jnp.asarray(cols)))
+    ref = np.asarray(jax.jit(tested)(x, jnp.asarray(rows), jnp.asarray(cols)))
+    assert (got == 0).sum() > 50  # the set reaches well outside the image
+    np.testing.assert_array_equal(got, ref)
+
+
 @pytest.mark.parametrize("yaw", [0.0, 0.6, -1.1, 2.0])
 def test_aligned_frame_maps_back_to_the_world(env, yaw):
     """A neighbour seen at (u, v) in the aligned view lies along aligned_to_world((u, v)) in
