@@ -119,6 +119,29 @@ def depth_to_space(x: jax.Array) -> jax.Array:
     return x.reshape(*lead, 2 * h, 2 * w, c)
 
 
+def patch_conv(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+    """``nn.Dense``'s product on patches ``(B, N / 4, 4C)`` of a patch-order image ``(B, N, C)``,
+    computed as a stride-4 1-D convolution of the image. The same products, summed in another
+    order (latents agree to about 2e-6); on XLA:CPU at batch 1 it is faster than the
+    reshape and dot (``python -m jpg.bench gsp``)."""
+    if dimension_numbers != (((lhs.ndim - 1,), (0,)), ((), ())) or lhs.ndim != 3:
+        raise ValueError(
+            f"patch_conv is Dense's product on (B, N, 4C) patches, got {lhs.shape} and {dimension_numbers}"
+        )
+    b, n, c4 = lhs.shape
+    image = lhs.reshape(b, 4 * n, c4 // 4)
+    kernel = rhs.reshape(4, c4 // 4, rhs.shape[-1])
+    return jax.lax.conv_general_dilated(
+        image,
+        kernel,
+        (4,),
+        "VALID",
+        dimension_numbers=("NWC", "WIO", "NWC"),
+        precision=precision,
+        preferred_element_type=preferred_element_type,
+    )
+
+
 class Encoder(nn.Module):
     channels: tuple[int, ...]
     latent_dim: int
@@ -126,10 +149,15 @@ class Encoder(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """x: (B, H, W, 5), or (B, H * W, 5) in patch order (:func:`jpg.view.patch_order`:
-        then each space-to-depth is a reshape), -> latent (B, latent_dim)."""
-        for c in self.channels:
-            x = x.reshape(x.shape[0], x.shape[1] // 4, 4 * x.shape[2]) if x.ndim == 3 else space_to_depth(x)
-            x = nn.relu(nn.Dense(c)(x))
+        then each space-to-depth is a reshape, and the first layer a convolution,
+        :func:`patch_conv`), -> latent (B, latent_dim). The parameters are the same."""
+        for i, c in enumerate(self.channels):
+            if x.ndim == 3:
+                x = x.reshape(x.shape[0], x.shape[1] // 4, 4 * x.shape[2])
+                dense = nn.Dense(c, dot_general=patch_conv if i == 0 else None)
+            else:
+                x, dense = space_to_depth(x), nn.Dense(c)
+            x = nn.relu(dense(x))
         x = x.reshape(x.shape[0], -1)
         return nn.Dense(self.latent_dim)(x)
 
