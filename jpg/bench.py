@@ -58,6 +58,18 @@ TORCH_SCRIPT = Path(__file__).resolve().parents[2] / "shared" / "ref" / "torch_g
 SYNC_DISPATCH = "jax_cpu_enable_async_dispatch"
 
 
+def sync_dispatch() -> None:
+    """Make JAX's CPU client run computations on the calling thread (no async dispatch).
+
+    Only possible before JAX's first computation: the flag is read when the client starts.
+    """
+    from jax._src import xla_bridge
+
+    if xla_bridge.backends_are_initialized():
+        raise RuntimeError("JAX's backend has already started: set jax_cpu_enable_async_dispatch before it does")
+    jax.config.update(SYNC_DISPATCH, False)
+
+
 def _rss_mb() -> float:
     """Resident memory of this process in MB (Linux /proc; falls back to the peak)."""
     try:
@@ -243,8 +255,9 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     out["batch256_ms"] = _median_ms(batch)
     out["batch256_observations_per_s"] = 256 / float(np.median(batch))
     code = (
-        f"import jax, json; jax.config.update({SYNC_DISPATCH!r}, False)\n"
-        "from jpg.bench import _gsp_one_observation_ms as f\n"
+        "import jax, json\n"
+        "from jpg.bench import _gsp_one_observation_ms as f, sync_dispatch\n"
+        "sync_dispatch()\n"
         f"out = f({int(repeats)}); out['async'] = jax.config.values[{SYNC_DISPATCH!r}]\n"
         "print(json.dumps(out))"
     )
@@ -442,7 +455,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--profile", action="store_true", help="gsp: also print where one observation's time goes (JAX's profiler)"
     )
+    parser.add_argument(
+        "--sync-dispatch",
+        action="store_true",
+        help="run every benchmark with JAX's CPU client dispatching synchronously (README: lowest latency)",
+    )
     args = parser.parse_args(argv)
+    if args.sync_dispatch:
+        sync_dispatch()
     names = list(BENCHES) if args.which == "all" else [args.which]
     ref = run_torch_reference(args.torch, args.torch_script) if args.torch else None
     results = {}

@@ -39,6 +39,16 @@ def test_gsp_bench_reports_consistent_figures(tmp_path):
     assert all(0 < f[k] < f["batch256_ms"] for k in ones)
 
 
+def test_sync_dispatch_refuses_once_the_backend_runs():
+    """The flag is read when JAX's CPU client starts: setting it later would change nothing,
+    so it is refused rather than reported as set (the gsp bench's child sets it first)."""
+    import jax.numpy as jnp
+
+    float(jnp.ones(()))  # the backend is running
+    with pytest.raises(RuntimeError, match="already started"):
+        bench.sync_dispatch()
+
+
 def test_torch_reference_ratios_and_a_failing_reference(tmp_path):
     ref = {"gsp_latency_b1": {"ms": 2.0}, "gsp_throughput_b256": {"images_per_s": 1000.0}}
     ref["train_b128"] = {"samples_per_s": 300.0}
