@@ -248,3 +248,17 @@ def test_patch_ordered_input_gives_the_same_latent(mode):
     assert np.ptp(z, axis=0).max() > 1e-3  # the views differ, so a wrong pixel order would show
     np.testing.assert_allclose(encode(patches, rgb, depth, mask), z, atol=1e-5)
     np.testing.assert_allclose(encode(patches, rgb[:1], depth[:1], mask[:1]), z[:1], atol=1e-5)
+
+
+def test_patch_conv_is_dense_on_patches():
+    """The predictor's first layer (a stride-4 convolution of the patch-order view) computes
+    nn.Dense's product on the (B, N/4, 4C) patches, and refuses any other contraction."""
+    rng = np.random.default_rng(3)
+    patches = jnp.asarray(rng.standard_normal((2, 16, 20)), jnp.float32)
+    kernel = jnp.asarray(rng.standard_normal((20, 7)), jnp.float32)
+    dims = (((2,), (0,)), ((), ()))
+    got = ae.patch_conv(patches, kernel, dims)
+    np.testing.assert_allclose(got, jax.lax.dot_general(patches, kernel, dims), rtol=1e-5, atol=1e-5)
+    assert got.shape == (2, 16, 7)
+    with pytest.raises(ValueError, match="Dense's product"):
+        ae.patch_conv(patches, kernel.reshape(20, 7), (((1,), (0,)), ((), ())))
