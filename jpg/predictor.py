@@ -28,8 +28,10 @@ from jpg.workdir import Workdir
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights"
 SMALL_BATCH = 8  # batches up to this size use SMALL_BATCH_OPTIONS
-# XLA:CPU options for the small-batch predictor: Eigen's single-threaded kernels in place of
-# the thread-pooled fusions
+# XLA:CPU options for the small-batch predictor: Eigen's kernels in place of YNNPACK's fusions,
+# faster at batch 1 on this machine (measured interleaved in one process). Despite the name of
+# the second flag, XLA still hands parts of the work (the alignment's fusion, Eigen's
+# contractions) to its thread pool; no option found turns that off per executable (README).
 SMALL_BATCH_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
 
 
@@ -75,8 +77,7 @@ class GraspPredictor:
         self._pure_prob = prob
         # The parameters are constants of the compiled predictor, not arguments: no pytree
         # to flatten and copy per call (a fifth of the latency of one observation). Small
-        # batches run on one thread: on few cores, handing a 0.5 ms job to a thread pool
-        # costs more than it saves (python -m jpg.bench gsp).
+        # batches compile with SMALL_BATCH_OPTIONS (python -m jpg.bench gsp).
         self._prob = jax.jit(lambda z: prob(gsp_params, z))
         self._encode = jax.jit(lambda rgb, depth, mask: encode(ae_params, rgb, depth, mask))
         self._predict = jax.jit(predict)
