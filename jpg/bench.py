@@ -241,7 +241,7 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     control loop's pattern, in which an idle worker thread must be woken), and the same in
     a child process whose JAX CPU client runs without async dispatch (``_sync``:
     ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` before JAX's first
-    computation, the README's low-latency setting; the child reports the flag it ran with).
+    computation, the README's low-latency setting; :func:`sync_dispatch` refuses if it cannot).
     """
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
@@ -254,17 +254,14 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         batch.append(time.perf_counter() - t0)
     out["batch256_ms"] = _median_ms(batch)
     out["batch256_observations_per_s"] = 256 / float(np.median(batch))
+    # sync_dispatch() raises in the child if the flag cannot take, and check=True passes that on
     code = (
-        "import jax, json\n"
+        "import json\n"
         "from jpg.bench import _gsp_one_observation_ms as f, sync_dispatch\n"
-        "sync_dispatch()\n"
-        f"out = f({int(repeats)}); out['async'] = jax.config.values[{SYNC_DISPATCH!r}]\n"
-        "print(json.dumps(out))"
+        f"sync_dispatch(); print(json.dumps(f({int(repeats)})))"
     )
     child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     sync = json.loads(child.stdout.strip().splitlines()[-1])
-    if sync["async"]:
-        raise RuntimeError("the sync-dispatch child of bench gsp ran with async dispatch on")
     out["one_observation_sync_ms"] = sync["one_observation_ms"]
     out["one_observation_spaced_sync_ms"] = sync["one_observation_spaced_ms"]
     return out

@@ -261,4 +261,4 @@ def test_patch_conv_is_dense_on_patches():
     np.testing.assert_allclose(got, jax.lax.dot_general(patches, kernel, dims), rtol=1e-5, atol=1e-5)
     assert got.shape == (2, 16, 7)
     with pytest.raises(ValueError, match="Dense's product"):
-        ae.patch_conv(patches, kernel.reshape(20, 7), (((1,), (0,)), ((), ())))
+        ae.patch_conv(patches, kernel, (((1,), (0,)), ((), ())))
