@@ -314,6 +314,74 @@ def profile_gsp(calls: int = 300, top: int = 25) -> list[tuple[str, float]]:
     return sorted(total.items(), key=lambda kv: -kv[1])[:top]
 
 
+POOL_THREAD = "tf_XLAEigen"  # the name XLA:CPU gives its intra-op pool's threads
+
+
+def _thread_counters() -> dict[int, tuple[str, float, int]]:
+    """``{thread id: (name, CPU seconds, voluntary context switches)}`` of this process's
+    threads, from Linux's ``/proc/self/task`` (``schedstat``: nanoseconds run)."""
+    out = {}
+    for tid in os.listdir("/proc/self/task"):
+        d = f"/proc/self/task/{tid}"
+        try:
+            name = Path(f"{d}/comm").read_text().strip()
+            ran_ns = int(Path(f"{d}/schedstat").read_text().split()[0])
+            status = Path(f"{d}/status").read_text().splitlines()
+        except (FileNotFoundError, ProcessLookupError):  # the thread ended meanwhile
+            continue
+        switches = next(int(line.split()[1]) for line in status if line.startswith("voluntary_ctxt_switches"))
+        out[int(tid)] = (name, ran_ns / 1e9, switches)
+    return out
+
+
+def thread_use(fn: Callable[[], object], calls: int = 1000) -> list[dict]:
+    """Which of this process's threads do the work of ``fn()``: over ``calls`` calls, per
+    group of threads (the calling one; XLA's thread pool, ``POOL_THREAD``; every other),
+    their count, CPU microseconds per call and *wake-ups* per call (voluntary context
+    switches: each is a sleep and a wake-up, the hand-off whose cost on this machine is
+    described in the README's Benchmarks), and the wall microseconds per call (the same
+    in every group). Linux only (``/proc/self/task``)."""
+    if not Path("/proc/self/task").is_dir():
+        raise RuntimeError("thread_use reads Linux's /proc/self/task, which this system does not have")
+    import threading
+
+    me = threading.get_native_id()
+    before = _thread_counters()
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    wall_us = (time.perf_counter() - t0) * 1e6 / calls
+    after = _thread_counters()
+    groups: dict[str, dict] = {}
+    for tid, (name, cpu, switches) in after.items():
+        cpu0, sw0 = before.get(tid, (name, 0.0, 0))[1:]
+        group = "calling thread" if tid == me else ("XLA pool" if name == POOL_THREAD else "other threads")
+        g = groups.setdefault(
+            group,
+            {
+                "group": group,
+                "threads": 0,
+                "cpu_us_per_call": 0.0,
+                "wakeups_per_call": 0.0,
+                "wall_us_per_call": wall_us,
+            },
+        )
+        g["threads"] += 1
+        g["cpu_us_per_call"] += (cpu - cpu0) * 1e6 / calls
+        g["wakeups_per_call"] += (switches - sw0) / calls
+    order = ("calling thread", "XLA pool", "other threads")
+    return [groups[k] for k in order if k in groups]
+
+
+def thread_use_gsp(calls: int = 1000) -> list[dict]:
+    """:func:`thread_use` of the predictor on one observation (random weights)."""
+    pred = random_predictor()
+    rgb, depth, mask, _ = _fake_batch(1)
+    for _ in range(100):
+        pred(rgb[0], depth[0], mask[0])
+    return thread_use(lambda: pred(rgb[0], depth[0], mask[0]), calls)
+
+
 def run_torch_reference(python: str, script: Path = TORCH_SCRIPT) -> dict:
     """The PyTorch reference's JSON (``script`` run by ``python``, a venv with torch)."""
     if not Path(script).is_file():
@@ -503,6 +571,14 @@ def main(argv: list[str] | None = None) -> int:
         print("\n# one observation under JAX's profiler (microseconds per call, largest events)")
         for name, us in profile_gsp():
             print(f"{us:10.1f}  {name[:80]}")
+        use = thread_use_gsp()
+        wall = use[0]["wall_us_per_call"]
+        print(f"\n# one observation, which threads work (without the profiler; {wall:.0f} us per call)")
+        for g in use:
+            print(
+                f"{g['group']:>15s} ({g['threads']:2d} threads): {g['cpu_us_per_call']:7.1f} us CPU, "
+                f"{g['wakeups_per_call']:5.2f} wake-ups"
+            )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

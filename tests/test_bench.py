@@ -8,6 +8,8 @@ import math
 import os
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -119,6 +121,21 @@ def test_sac_bench_reports_every_figure(tmp_path):
         assert f[f"{loop}_loop_overhead_pct"] >= 0
         assert f[f"{loop}_loop_ms_per_push"] > 0.5 * f["bare_push_ms"] > 0
     assert f["updates_per_s"] > 0 and f["updates_per_s_1_per_call"] > 0
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="thread_use reads Linux's /proc")
+def test_thread_use_counts_the_calling_threads_work_and_sleeps():
+    """A call that sleeps once is one wake-up of the calling thread; a call that computes in
+    Python is CPU time of the calling thread; neither wakes XLA's pool."""
+    sleepy = {g["group"]: g for g in bench.thread_use(lambda: time.sleep(0.001), calls=50)}
+    assert 0.9 <= sleepy["calling thread"]["wakeups_per_call"] <= 1.5
+    assert sleepy["calling thread"]["wall_us_per_call"] >= 1000
+    assert sleepy["calling thread"]["cpu_us_per_call"] < 500  # asleep, not running, for most of the 1 ms
+    busy = {g["group"]: g for g in bench.thread_use(lambda: sum(range(20_000)), calls=50)}
+    assert busy["calling thread"]["cpu_us_per_call"] > 50
+    assert busy["calling thread"]["wakeups_per_call"] < 0.5
+    assert busy.get("XLA pool", {"cpu_us_per_call": 0.0})["cpu_us_per_call"] < 20
+    assert sum(g["threads"] for g in busy.values()) == len(os.listdir("/proc/self/task"))
 
 
 def test_gsp_profile_names_the_predictors_kernels():
