@@ -14,8 +14,8 @@ decided by the previous tick inside the jit:
 * ``END``: the episode is over (P reached tau, ``max_pushes`` pushes, or the target left
   the workspace): grasp (if the target is still in the workspace and no grasp was made
   yet), record the outcome, and reset to the next scene.
-* ``SKIP``: the new scene's P is already >= tau, so it needs no push (paper's rule):
-  count it and reset to the next scene.
+* ``SKIP``: the new scene's P is already >= tau, so it needs no push (paper's rule;
+  ``skip_threshold`` moves that bar): count it and reset to the next scene.
 * ``START``: the first tick of a run: reset to the first scene.
 
 Three rewards (``SACStageConfig.reward``):
@@ -94,6 +94,10 @@ class SACStageConfig:
     max_pushes: int = field(default=5, metadata=bounds(1, 100))
     # Eq. 2's 0.5: a push is paid 1 + dP when P(s') is above it, else -1 ("gsp" reward)
     reward_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.0))
+    # a new scene whose first P is at least this is skipped (rewards from P only); unset:
+    # tau_threshold, the paper's rule. Above tau_threshold, the scenes in between give
+    # episodes that start where an evaluation at a higher tau still pushes
+    skip_threshold: float | None = field(default=None, metadata=bounds(0.0, 1.01))
     latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward
     grasp_reward: float = field(default=1.0, metadata=bounds(-100.0, 100.0))  # latent reward
     chunk_ticks: int = field(default=50, metadata=bounds(1, 100_000))
@@ -333,6 +337,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
     agent = policy.agent
     sac_cfg = cfg.agent
     use_p = cfg.reward in GSP_REWARDS
+    skip_at = cfg.tau_threshold if cfg.skip_threshold is None else cfg.skip_threshold
 
     def tick(c: Carry, key, ae_params, gsp_params) -> tuple[Carry, None]:
         k_rand, k_act, k_upd = jax.random.split(key, 3)
@@ -387,7 +392,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         buf = replay.add(c.buf, trans, valid=is_push)
         if not cfg.overlap_env:
             sac_state, metrics = learn_from(buf, k_upd)
-        fresh_next = jnp.where(use_p & (p2 >= cfg.tau_threshold), SKIP, PUSH)
+        fresh_next = jnp.where(use_p & (p2 >= skip_at), SKIP, PUSH)
         next_mode = jnp.where(is_push, jnp.where(term | trunc, END, PUSH), fresh_next).astype(jnp.int32)
         new = Carry(
             sac=sac_state,

@@ -196,6 +196,34 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
     assert eps[0]["return"] == pytest.approx(float(want_r[:3].sum()), abs=1e-5)
 
 
+@pytest.mark.parametrize("skip_threshold", [None, 0.95])
+def test_skip_threshold_moves_the_bar_for_skipping_a_scene(skip_threshold):
+    """A scene that starts at P = 0.8 is skipped with tau 0.7 (the paper's rule); with
+    skip_threshold 0.95 it is pushed, and its first push that keeps P >= tau ends it."""
+    import jax
+    import jax.numpy as jnp
+
+    seed0 = 2_000_000
+    script = {seed0: [0.8, 0.9], seed0 + 1: [0.2, 0.3, 0.4, 0.3], seed0 + 2: [0.1, 0.1, 0.1, 0.1]}
+    cfg = _cfg(tau_threshold=0.7, skip_threshold=skip_threshold, max_pushes=3, chunk_ticks=7, first_seed=seed0)
+    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
+        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], 4)
+    )
+    policy = rollout.make_policy(cfg, 4, aligned=False)
+    host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
+    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
+    carry = chunk(rollout.init_carry(cfg, policy.agent, 4, jax.random.PRNGKey(0)), None, None)
+    done = np.asarray(carry.buf.data["done"])[: int(carry.buf.size)]
+    first_p = np.asarray(carry.buf.data["obs"])[: int(carry.buf.size), -1]
+    if skip_threshold is None:
+        assert host.skipped == 1 and [e["seed"] for e in host.episodes] == [seed0 + 1]
+        assert first_p[0] == pytest.approx(0.2, abs=0.01)
+    else:
+        assert host.skipped == 0 and [e["seed"] for e in host.episodes] == [seed0, seed0 + 1]
+        assert host.episodes[0]["pushes"] == 1 and done[0] == 1  # 0.9 >= tau: terminal
+        assert first_p[0] == pytest.approx(0.8, abs=0.01)
+
+
 @pytest.mark.parametrize("grasp_ok", [True, False])
 def test_latent_grasp_bonus_is_stored_before_any_update_samples_it(grasp_ok):
     """The last push's tick grasps and stores its transition with the bonus already in
