@@ -134,14 +134,26 @@ class _ScriptedEnv:
         return self._obs(0.9 if out else p, visible=not out), 0.0, out, False, {"target_in_workspace": not out}
 
 
+def _scripted_chunk(cfg, host, latent=4):
+    """The jitted chunk over a :class:`_ScriptedEnv` host (the latent is the pixels' P,
+    which the "GSP" reads back), and the carry after its first run from START."""
+    import jax
+    import jax.numpy as jnp
+
+    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
+        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], latent)
+    )
+    policy = rollout.make_policy(cfg, latent, aligned=False)
+    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
+    return chunk, chunk(rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0)), None, None)
+
+
 @pytest.mark.parametrize("reward, threshold", [("gsp", 0.5), ("gsp", 0.7), ("gsp_gain", 0.5)])
 def test_gsp_rewards_and_terminal_transitions(reward, threshold):
     """Scripted P: rewards follow Eq. 2 on both sides of P(s') = reward_threshold (``gsp``;
     0.5 is the paper's, 0.7 this test's tau) or are the gain P(s') - P(s) (``gsp_gain``), -1
     when the target left; a transition is terminal when P(s') >= tau or the target left the
     workspace, and not when the episode is truncated."""
-    import jax
-    import jax.numpy as jnp
 
     seed0 = 2_000_000
     script = {
@@ -160,15 +172,8 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
         chunk_ticks=12,
         first_seed=seed0,
     )
-    latent = 4
-    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
-        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], latent)
-    )
-    prob = lambda params, z: z[:, 0]
-    policy = rollout.make_policy(cfg, latent, aligned=False)
     host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
-    chunk = rollout.make_chunk(cfg, policy, host, encode, prob)
-    carry = chunk(rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0)), None, None)
+    _, carry = _scripted_chunk(cfg, host)
     n = int(carry.buf.size)
     d = {k: np.asarray(v)[:n] for k, v in carry.buf.data.items()}
     q = lambda x: np.round(x * 255) / 255  # P as the scripted pixels carry it
@@ -200,19 +205,12 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
 def test_skip_threshold_moves_the_bar_for_skipping_a_scene(skip_threshold):
     """A scene that starts at P = 0.8 is skipped with tau 0.7 (the paper's rule); with
     skip_threshold 0.95 it is pushed, and its first push that keeps P >= tau ends it."""
-    import jax
-    import jax.numpy as jnp
 
     seed0 = 2_000_000
     script = {seed0: [0.8, 0.9], seed0 + 1: [0.2, 0.3, 0.4, 0.3], seed0 + 2: [0.1, 0.1, 0.1, 0.1]}
     cfg = _cfg(tau_threshold=0.7, skip_threshold=skip_threshold, max_pushes=3, chunk_ticks=7, first_seed=seed0)
-    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
-        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], 4)
-    )
-    policy = rollout.make_policy(cfg, 4, aligned=False)
     host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
-    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
-    carry = chunk(rollout.init_carry(cfg, policy.agent, 4, jax.random.PRNGKey(0)), None, None)
+    _, carry = _scripted_chunk(cfg, host)
     done = np.asarray(carry.buf.data["done"])[: int(carry.buf.size)]
     first_p = np.asarray(carry.buf.data["obs"])[: int(carry.buf.size), -1]
     if skip_threshold is None:
@@ -228,20 +226,12 @@ def test_skip_threshold_moves_the_bar_for_skipping_a_scene(skip_threshold):
 def test_latent_grasp_bonus_is_stored_before_any_update_samples_it(grasp_ok):
     """The last push's tick grasps and stores its transition with the bonus already in
     it: after START + 3 pushes (before the END tick) the buffer holds the final reward."""
-    import jax
-    import jax.numpy as jnp
 
     seed0 = 2_500_000
     script = {seed0: [0.2, 0.3, 0.4, 0.5], seed0 + 1: [0.2, 0.2, 0.2, 0.2]}
     cfg = _cfg(reward="latent", grasp_reward=7.0, max_pushes=3, chunk_ticks=4, first_seed=seed0)
-    latent = 4
-    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
-        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], latent)
-    )
-    policy = rollout.make_policy(cfg, latent, aligned=False)
     host = rollout.PushHost(_ScriptedEnv(script, grasp_ok=grasp_ok), seed0, cfg.max_pushes, cfg.grasp_reward)
-    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
-    carry = chunk(rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0)), None, None)
+    chunk, carry = _scripted_chunk(cfg, host)
     assert int(carry.mode) == rollout.END and host.episodes == []  # the episode is not closed yet
     rewards = np.asarray(carry.buf.data["reward"])[: int(carry.buf.size)]
     np.testing.assert_array_equal(rewards, [1.0, 1.0, 1.0 + (7.0 if grasp_ok else 0.0)])  # the latent moved each time
@@ -267,19 +257,12 @@ def test_overlapped_loop_is_the_sequential_one_without_updates(tmp_path, predict
 def test_overlapped_updates_learn_from_the_buffer_before_the_push(overlap):
     """Sequential: a push's updates already sample its own transition. Overlapped: they run
     while the env pushes, on the buffer as it was, so the first push (empty buffer) makes none."""
-    import jax
-    import jax.numpy as jnp
 
     seed0 = 2_000_000
     agent = SACConfig(hidden=(16, 16), batch_size=2, buffer_size=64, learning_starts=0, updates_per_step=2)
     cfg = _cfg(agent=agent, overlap_env=overlap, chunk_ticks=2, first_seed=seed0)
-    policy = rollout.make_policy(cfg, 4, aligned=False)
     host = rollout.PushHost(_ScriptedEnv({seed0: [0.2, 0.3, 0.4, 0.5]}), seed0, cfg.max_pushes)
-    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
-        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], 4)
-    )
-    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
-    carry = chunk(rollout.init_carry(cfg, policy.agent, 4, jax.random.PRNGKey(0)), None, None)  # START, push 1
+    chunk, carry = _scripted_chunk(cfg, host)  # START, push 1
     assert int(carry.env_steps) == 1 and int(carry.buf.size) == 1
     assert int(carry.sac.step) == (0 if overlap else 2)
     carry = chunk(carry, None, None)  # pushes 2 and 3
