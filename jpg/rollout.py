@@ -59,7 +59,7 @@ import json
 import math
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -116,6 +116,19 @@ class SACStageConfig:
     def _check(self) -> str | None:
         if self.agent.batch_size > self.agent.buffer_size:
             return f"agent.batch_size ({self.agent.batch_size}) cannot exceed agent.buffer_size"
+        # a setting the chosen reward never reads is refused rather than silently ignored
+        defaults = {f.name: f.default for f in fields(self)}
+        unused = {
+            "gsp": ("latent_delta", "grasp_reward"),
+            "gsp_gain": ("reward_threshold", "latent_delta", "grasp_reward"),
+            "latent": ("reward_threshold", "skip_threshold"),
+        }[self.reward]
+        for name in unused:
+            if getattr(self, name) != defaults[name]:
+                return (
+                    f"{name} = {getattr(self, name)!r} is not used by reward = {self.reward!r} "
+                    f"(it would be silently ignored); remove it or leave it at {defaults[name]!r}"
+                )
         return None
 
 

@@ -96,6 +96,19 @@ def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monk
         ("[eval]\nmax_pushes = 6\n", "'eval.max_pushes' is 6, but the scene"),
         ("[sac_no_gsp]\nreward = 'latent'\nmax_pushes = 7\n", "'sac_no_gsp.max_pushes' is 7, but the scene"),
         ("[sac]\nfirst_seed = 2500000\n", "overlap"),
+        (
+            "[sac_no_gsp]\nreward = 'latent'\nskip_threshold = 0.9\n",
+            "sac_no_gsp: skip_threshold = 0.9 is not used by reward = 'latent'",
+        ),
+        (
+            "[sac_no_gsp]\nreward = 'latent'\nreward_threshold = 0.7\n",
+            "reward_threshold = 0.7 is not used by reward = 'latent'",
+        ),
+        (
+            "[sac]\nreward = 'gsp_gain'\nreward_threshold = 0.7\n",
+            "reward_threshold = 0.7 is not used by reward = 'gsp_gain'",
+        ),
+        ("[sac]\nlatent_delta = 0.05\n", "sac: latent_delta = 0.05 is not used by reward = 'gsp'"),
     ],
 )
 def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
