@@ -231,10 +231,11 @@ def _fake_batch(n: int, seed: int = 0):
 SPACED_MS = 5.0  # the gap between calls of the "spaced" latency, as in a control loop
 
 
-def _gsp_one_observation_ms(repeats: int = 30, pred=None) -> dict[str, float]:
-    """Median ms of ``jpg.load_gsp``'s predictor (default: random weights) on one observation:
-    calls back to back (``one_observation_ms``), and ``SPACED_MS`` apart (``..._spaced_ms``)."""
-    pred = pred or random_predictor()
+def _gsp_one_observation_ms(repeats: int = 30, pred=None, own_client: bool = True) -> dict[str, float]:
+    """Median ms of ``jpg.load_gsp``'s predictor (default: random weights, ``own_client`` as
+    given) on one observation: calls back to back (``one_observation_ms``), and ``SPACED_MS``
+    apart (``..._spaced_ms``)."""
+    pred = pred or random_predictor(own_client=own_client)
     rgb, depth, mask, _ = _fake_batch(256)
     for i in range(20):
         pred(rgb[i], depth[i], mask[i])
@@ -260,15 +261,20 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     one observation and throughput at batch 256. Random weights: the cost is the same.
 
     The latency is measured with calls back to back and ``SPACED_MS`` apart (``_spaced``: a
-    control loop's pattern, in which an idle worker thread must be woken), and the same in
-    a child process whose JAX CPU client runs without async dispatch (``_sync``:
+    control loop's pattern, in which an idle worker thread must be woken): as the package
+    runs it (``one_observation_ms``: on its own CPU client, :func:`jpg.predictor.own_cpu_device`),
+    on JAX's client as it runs by default (``_jax_client``), and on JAX's client in a child
+    process that runs it without async dispatch (``_sync``:
     ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` before JAX's first
-    computation, the README's low-latency setting; :func:`sync_dispatch` refuses if it cannot).
+    computation; :func:`sync_dispatch` refuses if it cannot).
     """
     pred = random_predictor()
     rgb, depth, mask, _ = _fake_batch(256)
     pred(rgb, depth, mask)
     out = _gsp_one_observation_ms(repeats, pred)
+    on_jax = _gsp_one_observation_ms(repeats, own_client=False)
+    out["one_observation_jax_client_ms"] = on_jax["one_observation_ms"]
+    out["one_observation_spaced_jax_client_ms"] = on_jax["one_observation_spaced_ms"]
     batch = []
     for _ in range(max(repeats // 3, 5)):
         t0 = time.perf_counter()
@@ -280,7 +286,7 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     code = (
         "import json\n"
         "from jpg.bench import _gsp_one_observation_ms as f, sync_dispatch\n"
-        f"sync_dispatch(); print(json.dumps(f({int(repeats)})))"
+        f"sync_dispatch(); print(json.dumps(f({int(repeats)}, own_client=False)))"
     )
     child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     sync = json.loads(child.stdout.strip().splitlines()[-1])
@@ -373,9 +379,10 @@ def thread_use(fn: Callable[[], object], calls: int = 1000) -> list[dict]:
     return [groups[k] for k in order if k in groups]
 
 
-def thread_use_gsp(calls: int = 1000) -> list[dict]:
-    """:func:`thread_use` of the predictor on one observation (random weights)."""
-    pred = random_predictor()
+def thread_use_gsp(calls: int = 1000, own_client: bool = True) -> list[dict]:
+    """:func:`thread_use` of the predictor on one observation (random weights), on its own
+    CPU client (the package's default) or on JAX's."""
+    pred = random_predictor(own_client=own_client)
     rgb, depth, mask, _ = _fake_batch(1)
     for _ in range(100):
         pred(rgb[0], depth[0], mask[0])
@@ -401,6 +408,8 @@ def torch_ratios(results: dict[str, dict[str, float]], ref: dict) -> None:
         g |= {"torch_one_observation_ms": t1, "torch_batch256_observations_per_s": t256}
         g["one_observation_x_torch"] = t1 / g["one_observation_ms"]
         g["one_observation_sync_x_torch"] = t1 / g["one_observation_sync_ms"]
+        if "one_observation_jax_client_ms" in g:
+            g["one_observation_jax_client_x_torch"] = t1 / g["one_observation_jax_client_ms"]
         g["batch256_x_torch"] = g["batch256_observations_per_s"] / t256
     if "ae" in results:
         a, t = results["ae"], ref["train_b128"]["samples_per_s"]
@@ -571,14 +580,15 @@ def main(argv: list[str] | None = None) -> int:
         print("\n# one observation under JAX's profiler (microseconds per call, largest events)")
         for name, us in profile_gsp():
             print(f"{us:10.1f}  {name[:80]}")
-        use = thread_use_gsp()
-        wall = use[0]["wall_us_per_call"]
-        print(f"\n# one observation, which threads work (without the profiler; {wall:.0f} us per call)")
-        for g in use:
-            print(
-                f"{g['group']:>15s} ({g['threads']:2d} threads): {g['cpu_us_per_call']:7.1f} us CPU, "
-                f"{g['wakeups_per_call']:5.2f} wake-ups"
-            )
+        for own, client in ((True, "the predictor's own CPU client"), (False, "JAX's CPU client")):
+            use = thread_use_gsp(own_client=own)
+            wall = use[0]["wall_us_per_call"]
+            print(f"\n# one observation on {client}: which threads work (no profiler; {wall:.0f} us per call)")
+            for g in use:
+                print(
+                    f"{g['group']:>15s} ({g['threads']:2d} threads): {g['cpu_us_per_call']:7.1f} us CPU, "
+                    f"{g['wakeups_per_call']:5.2f} wake-ups"
+                )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

@@ -13,11 +13,15 @@ leading batch shape for all three and the image size the autoencoder was trained
 
 from __future__ import annotations
 
+import os
+import threading
+import warnings
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import SingleDeviceSharding
 
 from jpg import autoencoder as ae_lib
 from jpg import calibration as calibration_lib
@@ -34,6 +38,50 @@ SMALL_BATCH = 8  # batches up to this size use SMALL_BATCH_OPTIONS
 # contractions) to its thread pool; no option found turns that off per executable (README).
 SMALL_BATCH_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
 
+_OWN = {"pid": None, "client": None}  # own_cpu_device()'s client, one per process
+_OWN_LOCK = threading.Lock()
+
+
+def own_cpu_device():
+    """The device of this process's private XLA CPU client for small batches, or None.
+
+    JAX's own CPU client hands each computation to a worker thread (async dispatch) and
+    splits its kernels over a pool of one thread per CPU: for one observation the hand-offs
+    and wake-ups cost more than the work (README, "Benchmarks"). This client dispatches
+    synchronously, so the work runs on the calling thread, and its intra-op pool has one
+    thread (XLA sizes it by the CPUs the creating thread may use, and the thread is pinned
+    to one of them only while the client is made), so no other thread is woken. JAX's
+    client, its settings and every other computation are left as they are.
+
+    None where it cannot be made (no ``os.sched_setaffinity``, i.e. not Linux, or a jaxlib
+    without ``xla_client.make_cpu_client``): then small batches run on JAX's client, as
+    before. Made on first use, once per process (a forked child makes its own).
+    """
+    with _OWN_LOCK:
+        if _OWN["pid"] != os.getpid():
+            _OWN.update(pid=os.getpid(), client=_make_own_client())
+        client = _OWN["client"]
+    return None if client is None else client.devices()[0]
+
+
+def _make_own_client():
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    try:
+        from jaxlib import xla_client
+
+        make = xla_client.make_cpu_client
+    except (ImportError, AttributeError):
+        warnings.warn("this jaxlib has no xla_client.make_cpu_client: small batches use JAX's CPU client", stacklevel=3)
+        return None
+    jax.devices("cpu")  # JAX's own backend first, so that its start-up (and logging set-up) comes before
+    allowed = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(allowed)})  # this thread only, and only while the client is made
+    try:
+        return make(asynchronous=False)
+    finally:
+        os.sched_setaffinity(0, allowed)
+
 
 def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
     """P (B,) with 0 where the view (mask (B, H, W)) shows no pixel of the target.
@@ -48,7 +96,16 @@ class GraspPredictor:
     """P(grasp success) from an observation; see the module docstring."""
 
     def __init__(
-        self, ae_cfg, ae_params, gsp_cfg, gsp_params, image_shape, eye_height_m, depth_range_m, calibration=None
+        self,
+        ae_cfg,
+        ae_params,
+        gsp_cfg,
+        gsp_params,
+        image_shape,
+        eye_height_m,
+        depth_range_m,
+        calibration=None,
+        own_client: bool = True,
     ):
         self.ae_cfg, self.gsp_cfg = ae_cfg, gsp_cfg
         self.calibration = calibration or {"method": "none"}  # jpg.calibration.fit's map, applied to every P
@@ -73,15 +130,34 @@ class GraspPredictor:
         def predict(rgb, depth, mask):
             return without_target_is_zero(prob(gsp_params, encode(ae_params, rgb, depth, mask)), mask)
 
+        def encode_and_predict(rgb, depth, mask):
+            z = encode(ae_params, rgb, depth, mask)
+            return z, without_target_is_zero(prob(gsp_params, z), mask)
+
         self._pure_encode = encode
         self._pure_prob = prob
         # The parameters are constants of the compiled predictor, not arguments: no pytree
-        # to flatten and copy per call (a fifth of the latency of one observation). Small
-        # batches compile with SMALL_BATCH_OPTIONS (python -m jpg.bench gsp).
+        # to flatten and copy per call (a fifth of the latency of one observation).
         self._prob = jax.jit(lambda z: prob(gsp_params, z))
         self._encode = jax.jit(lambda rgb, depth, mask: encode(ae_params, rgb, depth, mask))
         self._predict = jax.jit(predict)
-        self._predict_small = jax.jit(predict, compiler_options=SMALL_BATCH_OPTIONS)
+        # Batches of up to SMALL_BATCH: compiled with SMALL_BATCH_OPTIONS, on own_cpu_device()
+        # where it exists (own_client), made on first use (python -m jpg.bench gsp)
+        self.own_client = bool(own_client)
+        self._small_fns = (predict, lambda rgb, depth, mask: encode(ae_params, rgb, depth, mask), encode_and_predict)
+        self._small = None
+        self.small_batch_device = None  # own_cpu_device() once small batches have compiled, if used
+
+    def _small_batch(self):
+        """``(predict, encode, encode_and_predict)`` compiled for batches of up to SMALL_BATCH."""
+        if self._small is None:
+            kw = {"compiler_options": SMALL_BATCH_OPTIONS}
+            device = own_cpu_device() if self.own_client else None
+            if device is not None:  # numpy inputs go straight to that client; results come back from it
+                kw["in_shardings"] = kw["out_shardings"] = SingleDeviceSharding(device)
+            self.small_batch_device = device
+            self._small = tuple(jax.jit(fn, **kw) for fn in self._small_fns)
+        return self._small
 
     @property
     def ae_params(self):
@@ -136,7 +212,7 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]
-        fn = self._predict_small if rgb.shape[0] <= SMALL_BATCH else self._predict
+        fn = self._small_batch()[0] if rgb.shape[0] <= SMALL_BATCH else self._predict
         p = np.asarray(fn(rgb, depth, mask))
         return float(p[0]) if single else p
 
@@ -145,15 +221,19 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]
-        z = np.asarray(self._encode(rgb, depth, mask))
+        fn = self._small_batch()[1] if rgb.shape[0] <= SMALL_BATCH else self._encode
+        z = np.asarray(fn(rgb, depth, mask))
         return z[0] if single else z
 
     def encode_predict(self, rgb, depth, mask) -> tuple[np.ndarray, float]:
-        """``(z, p)`` of one observation: its latent (:meth:`encode`) and P from that latent,
-        0 without target pixels (:meth:`predict_latent`), for code that needs both (a policy
-        sees the latent and P)."""
-        z = self.encode(rgb, depth, mask)
-        return z, float(self.predict_latent(z[None], np.asarray(mask)[None])[0])
+        """``(z, p)`` of one observation in one call: its latent (:meth:`encode`) and P from
+        that latent, 0 without target pixels (as :meth:`predict_latent`), for code that needs
+        both (a policy sees the latent and P)."""
+        _, single = self._check(rgb, depth, mask)
+        if not single:
+            raise ValueError(f"encode_predict takes one observation, got a batch of shape {tuple(rgb.shape[:-3])}")
+        z, p = self._small_batch()[2](rgb[None], depth[None], mask[None])
+        return np.asarray(z)[0], float(np.asarray(p)[0])
 
     def predict_latent(self, z, mask=None):
         """P(success) from latents (B, latent_dim) (for code that encodes once); with the
@@ -175,12 +255,13 @@ def load_autoencoder(ae_dir: str | Path):
     return cfg, params, meta
 
 
-def load_gsp(path: str | Path | None = None) -> GraspPredictor:
+def load_gsp(path: str | Path | None = None, own_client: bool = True) -> GraspPredictor:
     """The predictor of a ``jpg.train`` workdir (``path/ckpt/ae`` and ``path/ckpt/gsp``).
 
     ``path`` may also be a folder holding ``ae/`` and ``gsp/`` checkpoint folders (what
     ``python -m jpg.weights export`` writes); without it, the weights shipped in the
-    package (``jpg/weights/``, their card in ``jpg/weights/CARD.md``).
+    package (``jpg/weights/``, their card in ``jpg/weights/CARD.md``). ``own_client``:
+    batches of up to ``SMALL_BATCH`` run on :func:`own_cpu_device` (false: on JAX's client).
     """
     root = Path(path) if path is not None else SHIPPED_WEIGHTS
     wd = Workdir(root)
@@ -204,10 +285,13 @@ def load_gsp(path: str | Path | None = None) -> GraspPredictor:
         ae_meta["eye_height_m"],
         ae_meta["depth_range_m"],
         gsp_meta.get("calibration"),
+        own_client=own_client,
     )
 
 
-def random_predictor(seed: int = 0, image_shape=(64, 64), eye_height_m: float = 0.6, far_m: float = 0.65):
+def random_predictor(
+    seed: int = 0, image_shape=(64, 64), eye_height_m: float = 0.6, far_m: float = 0.65, own_client: bool = True
+):
     """A predictor with untrained weights (default configs): for benchmarks and tests of code
     around the predictor, where the cost matters and the predictions do not."""
     ae_cfg, gsp_cfg = ae_lib.AEConfig(), gsp_lib.GSPConfig()
@@ -215,7 +299,9 @@ def random_predictor(seed: int = 0, image_shape=(64, 64), eye_height_m: float = 
     x = jnp.zeros((1, *image_shape, ae_lib.IN_CHANNELS))
     ae_params = ae_lib.make_model(ae_cfg, tuple(image_shape)).init(k_ae, x)["params"]
     g_params = gsp_lib.make_model(gsp_cfg).init(k_gsp, jnp.zeros((1, ae_cfg.latent_dim)))["params"]
-    return GraspPredictor(ae_cfg, ae_params, gsp_cfg, g_params, image_shape, eye_height_m, (0.0, far_m))
+    return GraspPredictor(
+        ae_cfg, ae_params, gsp_cfg, g_params, image_shape, eye_height_m, (0.0, far_m), own_client=own_client
+    )
 
 
 # ------------------------------------------------------------------ scoring on a data set

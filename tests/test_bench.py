@@ -36,7 +36,8 @@ def test_gsp_bench_reports_consistent_figures(tmp_path):
     out = tmp_path / "b.json"
     assert bench.main(["gsp", "--repeats", "3", "--no-progress", "--json", str(out)]) == 0
     f = json.loads(out.read_text())["gsp"]
-    ones = {f"one_observation{s}_ms" for s in ("", "_sync", "_spaced", "_spaced_sync")}
+    ones = {f"one_observation{s}_ms" for s in ("", "_sync", "_spaced", "_spaced_sync", "_jax_client")}
+    ones.add("one_observation_spaced_jax_client_ms")
     assert set(f) == {"batch256_ms", "batch256_observations_per_s", *ones}
     # a batch of 256 takes longer than one observation, and less than 256 single calls
     assert f["one_observation_ms"] < f["batch256_ms"] < 256 * f["one_observation_ms"]

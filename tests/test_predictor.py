@@ -1,9 +1,13 @@
+import os
+from pathlib import Path
+
+import jax
 import numpy as np
 import pytest
 
 import jpg
-from jpg import data
-from jpg.predictor import SMALL_BATCH
+from jpg import bench, data
+from jpg.predictor import SMALL_BATCH, own_cpu_device
 
 
 @pytest.fixture(scope="module")
@@ -153,3 +157,40 @@ def test_encode_predict_is_the_latent_and_its_p(predictor, obs):
     assert isinstance(p, float) and p == float(predictor.predict_latent(z[None], obs["mask"][:1])[0])
     empty = np.zeros_like(obs["mask"][0])
     assert predictor.encode_predict(obs["rgb"][0], obs["depth"][0], empty)[1] == 0.0  # no target pixels
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="own_cpu_device needs os.sched_setaffinity")
+def test_small_batches_on_the_own_client_give_jax_clients_bits(predictor, obs, smoke_workdir):
+    """One observation and a batch of 3 run on the private client (not JAX's) and give the
+    same P and latents, bit for bit, as the same predictor on JAX's client."""
+    shared = jpg.load_gsp(smoke_workdir, own_client=False)
+    one = (obs["rgb"][0], obs["depth"][0], obs["mask"][0])
+    three = (obs["rgb"][:3], obs["depth"][:3], obs["mask"][:3])
+    assert predictor(*one) == shared(*one)
+    np.testing.assert_array_equal(predictor(*three), shared(*three))
+    np.testing.assert_array_equal(predictor.encode(*one), shared.encode(*one))
+    z, p = predictor.encode_predict(*one)
+    z2, p2 = shared.encode_predict(*one)
+    np.testing.assert_array_equal(z, z2)
+    assert p == p2
+    own = predictor.small_batch_device
+    assert own is not None and own is own_cpu_device() and shared.small_batch_device is None
+    assert own.client is not jax.devices("cpu")[0].client
+    with pytest.raises(ValueError, match="one observation"):
+        predictor.encode_predict(*three)
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="thread_use reads Linux's /proc")
+def test_one_observation_runs_on_the_calling_thread_alone(predictor, obs, smoke_workdir):
+    """On the own client no other thread works or is woken for one observation; on JAX's
+    client (async dispatch, a pool of one thread per CPU) others do."""
+    one = (obs["rgb"][0], obs["depth"][0], obs["mask"][0])
+    for pred in (predictor, jpg.load_gsp(smoke_workdir, own_client=False)):
+        pred(*one)
+        use = {g["group"]: g for g in bench.thread_use(lambda p=pred: p(*one), calls=200)}
+        others = sum(g["cpu_us_per_call"] for k, g in use.items() if k != "calling thread")
+        if pred is predictor:
+            assert others < 5 and use["calling thread"]["wakeups_per_call"] < 0.1
+            assert use["calling thread"]["cpu_us_per_call"] > 50  # the model's work is there
+        else:
+            assert others > 20
