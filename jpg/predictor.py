@@ -130,33 +130,38 @@ class GraspPredictor:
         def predict(rgb, depth, mask):
             return without_target_is_zero(prob(gsp_params, encode(ae_params, rgb, depth, mask)), mask)
 
-        def encode_and_predict(rgb, depth, mask):
-            z = encode(ae_params, rgb, depth, mask)
-            return z, without_target_is_zero(prob(gsp_params, z), mask)
-
         self._pure_encode = encode
         self._pure_prob = prob
+
         # The parameters are constants of the compiled predictor, not arguments: no pytree
         # to flatten and copy per call (a fifth of the latency of one observation).
-        self._prob = jax.jit(lambda z: prob(gsp_params, z))
-        self._encode = jax.jit(lambda rgb, depth, mask: encode(ae_params, rgb, depth, mask))
+        def latent(rgb, depth, mask):
+            return encode(ae_params, rgb, depth, mask)
+
+        def prob_of(z):
+            return prob(gsp_params, z)
+
+        self._prob = jax.jit(prob_of)
+        self._encode = jax.jit(latent)
         self._predict = jax.jit(predict)
-        # Batches of up to SMALL_BATCH: compiled with SMALL_BATCH_OPTIONS, on own_cpu_device()
-        # where it exists (own_client), made on first use (python -m jpg.bench gsp)
+        # Batches of up to SMALL_BATCH run on own_cpu_device() where it exists (own_client),
+        # compiled on first use: the same programs as on JAX's client (P with SMALL_BATCH_OPTIONS,
+        # python -m jpg.bench gsp; the latent and P from it with XLA's defaults), so the same bits
         self.own_client = bool(own_client)
-        self._small_fns = (predict, lambda rgb, depth, mask: encode(ae_params, rgb, depth, mask), encode_and_predict)
+        small = {"compiler_options": SMALL_BATCH_OPTIONS}
+        self._small_fns = ((predict, small), (latent, {}), (prob_of, {}))
         self._small = None
         self.small_batch_device = None  # own_cpu_device() once small batches have compiled, if used
 
     def _small_batch(self):
-        """``(predict, encode, encode_and_predict)`` compiled for batches of up to SMALL_BATCH."""
+        """``(predict, encode, prob)`` compiled for batches of up to SMALL_BATCH."""
         if self._small is None:
-            kw = {"compiler_options": SMALL_BATCH_OPTIONS}
             device = own_cpu_device() if self.own_client else None
+            place = {}
             if device is not None:  # numpy inputs go straight to that client; results come back from it
-                kw["in_shardings"] = kw["out_shardings"] = SingleDeviceSharding(device)
+                place["in_shardings"] = place["out_shardings"] = SingleDeviceSharding(device)
             self.small_batch_device = device
-            self._small = tuple(jax.jit(fn, **kw) for fn in self._small_fns)
+            self._small = tuple(jax.jit(fn, **kw, **place) for fn, kw in self._small_fns)
         return self._small
 
     @property
@@ -232,8 +237,10 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if not single:
             raise ValueError(f"encode_predict takes one observation, got a batch of shape {tuple(rgb.shape[:-3])}")
-        z, p = self._small_batch()[2](rgb[None], depth[None], mask[None])
-        return np.asarray(z)[0], float(np.asarray(p)[0])
+        _, encode, prob = self._small_batch()
+        z = encode(rgb[None], depth[None], mask[None])  # stays on its device for prob
+        p = float(np.asarray(prob(z))[0]) if np.any(mask) else 0.0  # without_target_is_zero
+        return np.asarray(z)[0], p
 
     def predict_latent(self, z, mask=None):
         """P(success) from latents (B, latent_dim) (for code that encodes once); with the
