@@ -365,6 +365,16 @@ def _folder(directory: str | Path, step: int | None) -> Path:
     return folder
 
 
+def shape_template(init: Any, *args: Any) -> Any:
+    """A :func:`restore` template for the tree ``init(*args)`` would return (a model's
+    ``init``): zeros of its shapes and dtypes, traced with ``jax.eval_shape`` instead of
+    computed, so a restore does not pay for an initialisation it overwrites (the
+    autoencoder's took seconds, op by op)."""
+    import jax
+
+    return jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), jax.eval_shape(init, *args))
+
+
 def restore(directory: str | Path, step: int | None = None, template: Any = None) -> Any:
     """Load checkpoint ``step`` (default: the latest) of ``directory``.
 

@@ -161,7 +161,7 @@ def _restore(directory: str | Path) -> tuple[Policy, dict]:
     policy = from_settings(meta["policy"], source=str(directory))
     agent = policy.agent
     obs = jnp.zeros((1, agent.obs_dim))
-    template = {"actor": agent.actor_net.init(jax.random.PRNGKey(0), obs)["params"]}
+    template = {"actor": ckpt.shape_template(agent.actor_net.init, jax.random.PRNGKey(0), obs)["params"]}
     if meta.get("has_critic"):
         template["critic"] = _critic_template(policy)
     return policy, ckpt.restore(directory, template=template)
@@ -175,7 +175,8 @@ def load(directory: str | Path) -> tuple[Policy, dict]:
 
 def _critic_template(policy: Policy):
     a = policy.agent
-    return a.critic_net.init(jax.random.PRNGKey(0), jnp.zeros((1, a.obs_dim)), jnp.zeros((1, ACTION_DIM)))["params"]
+    obs, act = jnp.zeros((1, a.obs_dim)), jnp.zeros((1, ACTION_DIM))
+    return ckpt.shape_template(a.critic_net.init, jax.random.PRNGKey(0), obs, act)["params"]
 
 
 def load_critic(directory: str | Path):

@@ -254,7 +254,8 @@ def load_autoencoder(ae_dir: str | Path):
     meta = ckpt.metadata(ae_dir)["user"]
     cfg = from_dict(ae_lib.AEConfig, meta["ae"], source=str(ae_dir))
     shape = tuple(meta["image_shape"])
-    template = ae_lib.make_model(cfg, shape).init(jax.random.key(0), jnp.zeros((1, *shape, ae_lib.IN_CHANNELS)))
+    x = jnp.zeros((1, *shape, ae_lib.IN_CHANNELS))
+    template = ckpt.shape_template(ae_lib.make_model(cfg, shape).init, jax.random.key(0), x)
     template = template["params"]
     if meta.get("encoder_only"):  # an inference export (jpg.weights): the decoder and head stay behind
         template = {"encoder": template["encoder"]}
@@ -281,7 +282,7 @@ def load_gsp(path: str | Path | None = None, own_client: bool = True) -> GraspPr
     gsp_cfg = from_dict(gsp_lib.GSPConfig, gsp_meta["gsp"], source=str(gsp_dir))
     image_shape = tuple(ae_meta["image_shape"])
     gsp_model = gsp_lib.make_model(gsp_cfg)
-    gsp_template = gsp_model.init(jax.random.key(0), jnp.zeros((1, ae_cfg.latent_dim)))["params"]
+    gsp_template = ckpt.shape_template(gsp_model.init, jax.random.key(0), jnp.zeros((1, ae_cfg.latent_dim)))["params"]
     gsp_params = ckpt.restore(gsp_dir, template={"params": gsp_template})["params"]
     return GraspPredictor(
         ae_cfg,
@@ -304,7 +305,7 @@ def random_predictor(
     ae_cfg, gsp_cfg = ae_lib.AEConfig(), gsp_lib.GSPConfig()
     k_ae, k_gsp = jax.random.split(jax.random.key(seed))
     x = jnp.zeros((1, *image_shape, ae_lib.IN_CHANNELS))
-    ae_params = ae_lib.make_model(ae_cfg, tuple(image_shape)).init(k_ae, x)["params"]
+    ae_params = jax.jit(ae_lib.make_model(ae_cfg, tuple(image_shape)).init)(k_ae, x)["params"]
     g_params = gsp_lib.make_model(gsp_cfg).init(k_gsp, jnp.zeros((1, ae_cfg.latent_dim)))["params"]
     return GraspPredictor(
         ae_cfg, ae_params, gsp_cfg, g_params, image_shape, eye_height_m, (0.0, far_m), own_client=own_client
