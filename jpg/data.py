@@ -242,6 +242,7 @@ def _worker_init(scene_path: str, policy_files: dict[str, bytes] | None = None) 
 def _collect_shard(args) -> tuple[int, bytes]:
     """One shard's attempts, as shard bytes (the driver writes them)."""
     index, seeds, cfg = args
+    _worker_env.rebuild()  # the shard is the same whatever this worker collected before
     return index, shard_bytes([attempt(_worker_env, s, cfg, _worker_pusher) for s in seeds])
 
 

@@ -232,6 +232,7 @@ class Runner:
 
     def episode(self, method: str, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
         env, pred = self.env, self.predictor
+        env.rebuild()  # the episode is the same whatever this worker ran before
         obs, info = env.reset(seed=seed)
         z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
         ps, points, shots = [p], [], []

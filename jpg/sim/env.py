@@ -91,6 +91,20 @@ class PushGraspEnv(gym.Env):
             self._world = World(self.cfg)
         return self._world
 
+    def rebuild(self) -> None:
+        """Start the simulator afresh (the tray and the arm built again), as a new env would.
+
+        ``reset`` removes the last scene's blocks but keeps the tray and the arm, and with
+        them what the physics engine remembers of earlier scenes (after a grasp, at least).
+        That is invisible in most scenes and changes the last bits of a few (one validation
+        episode in 120, after its fourth push), and contact physics makes the rest. Call
+        this before ``reset`` where a scene's outcome must not depend on which scenes this
+        env ran before: every evaluation episode and every collection shard do (26 ms
+        here, against about 40 for a reset).
+        """
+        self.world.rebuild()
+        self._needs_reset = True
+
     # ---------------------------------------------------------------- reset
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
         super().reset(seed=seed)

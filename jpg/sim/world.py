@@ -79,6 +79,10 @@ class World:
         pb.setPhysicsEngineParameter(deterministicOverlappingPairs=1, solverResidualThreshold=0.0)
         self._make_tray(pb)
 
+    def rebuild(self) -> None:
+        """Both clients reset and built again, blocks gone: as a new World."""
+        self._build()
+
     def _build(self) -> None:
         for pb in (self.pb, self.scene_pb):
             self._setup(pb)

@@ -258,3 +258,33 @@ def test_bad_scene_toml_in_make(tmp_path):
     p.write_text("[camera]\nfisheye = true\n")
     with pytest.raises(ConfigError, match="camera.fisheye.*not a known key"):
         gym.make(jpg.ENV_ID, scene=p)
+
+
+# Validation scene 4,000,000 + 34 and the four push points a trained policy chose there: after
+# a grasp, the same pushes on the same scene in the same env ended in another view (the
+# engine's caches keep the history), until rebuild() came before the reset.
+HISTORY_SCENE = 4_000_034
+HISTORY_PUSHES = [
+    (-0.36779895424842834, -0.9292119145393372, -0.5868977904319763),
+    (0.020511098206043243, -0.9257169961929321, -0.22541435062885284),
+    (0.29261714220046997, -0.698506772518158, -0.9212563037872314),
+    (0.3638910949230194, -0.6443585753440857, -0.7239866852760315),
+]
+
+
+def test_rebuild_makes_a_scene_independent_of_the_scenes_before():
+    env = gym.make(jpg.ENV_ID).unwrapped
+
+    def episode():
+        env.rebuild()
+        obs, _ = env.reset(seed=HISTORY_SCENE)
+        for point in HISTORY_PUSHES:
+            obs, *_ = env.step(push_action(*point))
+        env.step(grasp_action())  # the grasp is what left the history behind
+        return obs
+
+    first = episode()
+    assert _obs_equal(first, episode())
+    env.rebuild()  # a reset right after a rebuild works as before
+    obs, _ = env.reset(seed=HISTORY_SCENE)
+    env.close()
