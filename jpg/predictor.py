@@ -76,11 +76,15 @@ def _make_own_client():
         return None
     jax.devices("cpu")  # JAX's own backend first, so that its start-up (and logging set-up) comes before
     allowed = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, {min(allowed)})  # this thread only, and only while the client is made
     try:
-        return make(asynchronous=False)
-    finally:
-        os.sched_setaffinity(0, allowed)
+        os.sched_setaffinity(0, {min(allowed)})  # this thread only, and only while the client is made
+        try:
+            return make(asynchronous=False)
+        finally:
+            os.sched_setaffinity(0, allowed)
+    except (OSError, RuntimeError, TypeError) as e:  # a sandbox that refuses affinity, another jaxlib
+        warnings.warn(f"no CPU client of its own for small batches ({e}); they use JAX's", stacklevel=3)
+        return None
 
 
 def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:

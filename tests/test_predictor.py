@@ -194,3 +194,21 @@ def test_one_observation_runs_on_the_calling_thread_alone(predictor, obs, smoke_
             assert use["calling thread"]["cpu_us_per_call"] > 50  # the model's work is there
         else:
             assert others > 20
+
+
+def test_without_an_own_client_small_batches_use_jaxs(monkeypatch, obs, smoke_workdir):
+    """Where the private client cannot be made (here: affinity refused), a warning says so
+    and one observation runs on JAX's client with the same P."""
+    import jpg.predictor as predictor_lib
+
+    def refuse(*args):
+        raise OSError("affinity refused")
+
+    monkeypatch.setattr(predictor_lib.os, "sched_setaffinity", refuse)
+    monkeypatch.setattr(predictor_lib, "_OWN", {"pid": None, "client": None})
+    pred = jpg.load_gsp(smoke_workdir)
+    one = (obs["rgb"][0], obs["depth"][0], obs["mask"][0])
+    with pytest.warns(UserWarning, match="affinity refused"):
+        p = pred(*one)
+    assert pred.small_batch_device is None
+    assert p == jpg.load_gsp(smoke_workdir, own_client=False)(*one)
