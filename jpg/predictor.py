@@ -53,9 +53,10 @@ def own_cpu_device():
     to one of them only while the client is made), so no other thread is woken. JAX's
     client, its settings and every other computation are left as they are.
 
-    None where it cannot be made (no ``os.sched_setaffinity``, i.e. not Linux, or a jaxlib
-    without ``xla_client.make_cpu_client``): then small batches run on JAX's client, as
-    before. Made on first use, once per process (a forked child makes its own).
+    None where it cannot be made (no ``os.sched_setaffinity``, i.e. not Linux; affinity
+    refused; a jaxlib without a working ``xla_client.make_cpu_client``; each but the first
+    with a warning): then small batches run on JAX's client, as before. Made on first use,
+    once per process (a forked child makes its own).
     """
     with _OWN_LOCK:
         if _OWN["pid"] != os.getpid():
