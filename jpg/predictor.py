@@ -153,8 +153,7 @@ class GraspPredictor:
         # compiled on first use: the same programs as on JAX's client (P with SMALL_BATCH_OPTIONS,
         # python -m jpg.bench gsp; the latent and P from it with XLA's defaults), so the same bits
         self.own_client = bool(own_client)
-        small = {"compiler_options": SMALL_BATCH_OPTIONS}
-        self._small_fns = ((predict, small), (latent, {}), (prob_of, {}))
+        self._small_fns = (predict, latent, prob_of)
         self._small = None
         self.small_batch_device = None  # own_cpu_device() once small batches have compiled, if used
 
@@ -162,11 +161,14 @@ class GraspPredictor:
         """``(predict, encode, prob)`` compiled for batches of up to SMALL_BATCH."""
         if self._small is None:
             device = own_cpu_device() if self.own_client else None
-            place = {}
-            if device is not None:  # numpy inputs go straight to that client; results come back from it
-                place["in_shardings"] = place["out_shardings"] = SingleDeviceSharding(device)
             self.small_batch_device = device
-            self._small = tuple(jax.jit(fn, **kw, **place) for fn, kw in self._small_fns)
+            predict, latent, prob_of = self._small_fns
+            if device is None:  # JAX's client: the latent and P are the programs batches use
+                self._small = (jax.jit(predict, compiler_options=SMALL_BATCH_OPTIONS), self._encode, self._prob)
+            else:  # numpy inputs go straight to that client; results come back from it
+                on = {"in_shardings": SingleDeviceSharding(device), "out_shardings": SingleDeviceSharding(device)}
+                small = jax.jit(predict, compiler_options=SMALL_BATCH_OPTIONS, **on)
+                self._small = (small, jax.jit(latent, **on), jax.jit(prob_of, **on))
         return self._small
 
     @property

@@ -68,7 +68,7 @@ class World:
         # arm (the parked arm touches nothing but costs a third of every step), then the
         # blocks are created here at the poses and velocities they came to rest with.
         self.scene_pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
-        self._build()
+        self.rebuild()
 
     # ------------------------------------------------------------ building
     def _setup(self, pb) -> None:
@@ -81,9 +81,6 @@ class World:
 
     def rebuild(self) -> None:
         """Both clients reset and built again, blocks gone: as a new World."""
-        self._build()
-
-    def _build(self) -> None:
         for pb in (self.pb, self.scene_pb):
             self._setup(pb)
         self._shapes: dict[tuple, tuple[int, int]] = {}
@@ -139,7 +136,7 @@ class World:
         # PyBullet keeps memory for every body it made until the simulation is reset: rebuild
         # now and then (the same seed gives the same bits either way: block ids are reused)
         if len(self._shapes) > MAX_CACHED_SHAPES or self._clears % REBUILD_EVERY_CLEARS == 0:
-            self._build()
+            self.rebuild()
 
     def add_block(self, spec: BlockSpec, velocity=((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))) -> int:
         col, vis = self._shape(spec.half_extents)

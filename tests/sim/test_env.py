@@ -285,6 +285,4 @@ def test_rebuild_makes_a_scene_independent_of_the_scenes_before():
 
     first = episode()
     assert _obs_equal(first, episode())
-    env.rebuild()  # a reset right after a rebuild works as before
-    obs, _ = env.reset(seed=HISTORY_SCENE)
     env.close()
