@@ -200,6 +200,12 @@ def train(
     bar = progress_bar(range(cfg.epochs), desc="gsp: epochs", progress=progress)
     for epoch in bar:
         state, loss = train_epoch(state, zt, yt)
+        if not np.isfinite(float(loss)):
+            raise FloatingPointError(
+                f"the GSP's training loss is {float(loss)} after epoch {epoch + 1} (loss {cfg.loss!r}, "
+                f"focal_gamma {cfg.focal_gamma}, learning_rate {cfg.learning_rate}); "
+                f"non-finite latents: {int((~np.isfinite(z_train)).any(axis=1).sum())} of {len(z_train)}"
+            )
         p_train = predict(state.params, zt)
         p_val = predict(state.params, zv)
         auc = float(metrics.auc_roc(yv, p_val))

@@ -34,14 +34,23 @@ def focal_loss(logits: jax.Array, labels: jax.Array, alpha: float = 0.5, gamma: 
 
     alpha weighs the positives (1 - alpha the negatives); gamma = 0 and alpha = 0.5 give
     half the cross-entropy. Computed from logits for stability.
+
+    For 0 < gamma < 1 the modulating factor is ``exp(gamma log(1 - p_t))`` with ``log(1 -
+    p_t)`` taken from the logits: ``(1 - p_t) ** gamma`` has an infinite slope where ``p_t``
+    rounds to 1, and its gradient is NaN there (a confident example made every gradient NaN
+    within one epoch). For gamma >= 1 the power's slope is finite, and it stays as it is
+    (the bits of every recipe's GSP).
     """
     y = labels.astype(logits.dtype)
     log_p = jax.nn.log_sigmoid(logits)
     log_not_p = jax.nn.log_sigmoid(-logits)
     log_pt = y * log_p + (1 - y) * log_not_p
-    pt = jnp.exp(log_pt)
     alpha_t = y * alpha + (1 - y) * (1 - alpha)
-    return -alpha_t * (1 - pt) ** gamma * log_pt
+    if 0 < gamma < 1:
+        modulating = jnp.exp(gamma * (y * log_not_p + (1 - y) * log_p))
+    else:
+        modulating = (1 - jnp.exp(log_pt)) ** gamma
+    return -alpha_t * modulating * log_pt
 
 
 def pairwise_auc_loss(logits: jax.Array, labels: jax.Array) -> jax.Array:

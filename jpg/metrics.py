@@ -29,7 +29,9 @@ def f1(labels, probs, threshold: float = 0.5) -> jax.Array:
 
 def auc_roc(labels, probs) -> jax.Array:
     """Area under the ROC curve: the chance that a random success outranks a random
-    failure (ties count half), by the Mann-Whitney U statistic. NaN with one class only.
+    failure (ties count half), by the Mann-Whitney U statistic. NaN with one class only,
+    and NaN when any score is NaN (a NaN has no rank; sorting would put it last and count
+    it as beating every failure).
 
     Computed as the mean, over the successes, of the fraction of failures each one
     outranks. Every count is an index below N, exact in float32, and every averaged term
@@ -45,7 +47,7 @@ def auc_roc(labels, probs) -> jax.Array:
     wins = (below + upto) / 2.0  # strictly lower, plus half the ties
     frac = wins / jnp.maximum(n_neg, 1).astype(wins.dtype)
     auc = jnp.sum(jnp.where(y, frac, 0.0)) / jnp.maximum(n_pos, 1).astype(wins.dtype)
-    return jnp.where((n_pos > 0) & (n_neg > 0), auc, jnp.nan)
+    return jnp.where((n_pos > 0) & (n_neg > 0) & ~jnp.any(jnp.isnan(p)), auc, jnp.nan)
 
 
 def reliability(labels, probs, bins: int = 10) -> tuple[jax.Array, jax.Array, jax.Array]:

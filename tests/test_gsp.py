@@ -35,3 +35,25 @@ def test_same_seed_same_params():
     import jax
 
     assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+
+
+def test_a_loss_that_turns_nan_stops_training_with_the_reason():
+    import pytest
+
+    zt, yt = _toy(600, 0)
+    zt[5, 3] = np.nan  # one broken latent makes every gradient NaN
+    cfg = gsp.GSPConfig(hidden=(16,), epochs=3, patience=3, batch_size=64)
+    with pytest.raises(FloatingPointError, match=r"after epoch 1 .*non-finite latents: 1 of 600"):
+        gsp.train(cfg, zt, yt, zt[:100], yt[:100], progress=False)
+
+
+def test_focal_gamma_below_one_trains_on_confident_data():
+    # a separable toy drives p_t to 1 within a few epochs: gamma 0.5 made the params NaN before
+    rng = np.random.default_rng(0)
+    z = rng.normal(size=(2000, 8)).astype(np.float32)
+    y = (z[:, 0] > 0).astype(np.float32)
+    z[:, 0] *= 20
+    cfg = gsp.GSPConfig(hidden=(32,), epochs=30, patience=30, batch_size=128, focal_gamma=0.5, learning_rate=0.05)
+    params, hist = gsp.train(cfg, z[:1500], y[:1500], z[1500:], y[1500:], progress=False)
+    p = np.asarray(gsp.make_predict(gsp.make_model(cfg))(params, z[1500:]))
+    assert np.all(np.isfinite(p)) and float(metrics.auc_roc(y[1500:], p)) > 0.99

@@ -1,3 +1,4 @@
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -41,3 +42,20 @@ def test_pairwise_auc_loss_prefers_correct_ranking():
 def test_unknown_loss():
     with pytest.raises(ValueError, match="unknown loss 'hinge'"):
         losses.make_loss("hinge")
+
+
+@pytest.mark.parametrize("gamma", [0.25, 0.5, 0.9])
+def test_focal_below_gamma_one_has_finite_gradients_on_confident_examples(gamma):
+    # p_t rounds to 1 at these logits: the plain power's slope there is infinite, so its gradient was NaN
+    logits = jnp.array([30.0, -30.0, 20.0, 0.3, -2.0])
+    y = jnp.array([1, 0, 1, 0, 1])
+    g = jax.grad(lambda lg: losses.focal_loss(lg, y, 0.5, gamma).sum())(logits)
+    assert np.all(np.isfinite(np.asarray(g))), g
+    # and the value is still the formula, -alpha_t (1 - p_t)^gamma log p_t
+    lg64, y64 = np.asarray(logits, np.float64), np.asarray(y, np.float64)
+    pt = np.where(y64 == 1, 1 / (1 + np.exp(-lg64)), 1 / (1 + np.exp(lg64)))
+    ref = -0.5 * (1 - pt) ** gamma * np.log(pt)
+    np.testing.assert_allclose(losses.focal_loss(logits, y, 0.5, gamma), ref, rtol=1e-4, atol=1e-12)
+    # the same formula by the plain power has no finite gradient there: what the test guards against
+    plain = jax.grad(lambda lg: (-0.5 * (1 - jnp.exp(jax.nn.log_sigmoid(lg))) ** gamma * jax.nn.log_sigmoid(lg))[0])
+    assert not np.isfinite(float(plain(logits)[0]))

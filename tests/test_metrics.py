@@ -24,6 +24,8 @@ def test_auc_extremes_and_one_class():
     assert float(metrics.auc_roc(y, np.array([0.9, 0.8, 0.2, 0.1]))) == 0.0
     assert float(metrics.auc_roc(y, np.full(4, 0.5))) == 0.5
     assert np.isnan(float(metrics.auc_roc(np.ones(4), np.linspace(0, 1, 4))))
+    # a NaN score has no rank: sorted last, it counted as beating every failure (AUC 1.11 once)
+    assert np.isnan(float(metrics.auc_roc(y, np.array([0.1, 0.2, np.nan, 0.9]))))
 
 
 def test_f1_without_positives_is_zero():
