@@ -10,6 +10,10 @@ method runs once on the test scenes with that tau. Methods (each episode starts 
 * ``ours_critic`` (a variant a recipe may add to ``eval.methods``): ours' stop, pushing
   at the best of ``eval.critic_candidates`` actions sampled from its actor, scored by its
   critic (:meth:`jpg.policy.Policy.best_of`).
+* ``ours_resample`` (a variant a recipe may add): ours, except that after a push that
+  moved P by less than :data:`STILL_P` the next push is a sample of the policy's Gaussian
+  (a key from the scene seed and the push's index) instead of its mean. The mean action is
+  a function of the view, so after a push that changed nothing it repeats that push.
 * ``heuristic_gsp``, ``random_gsp`` (ablations, gated exactly like ours): the height
   heuristic's push point, or a uniform random one, while P < tau; then grasp. Ours
   against them tells the learnt push point from the gate.
@@ -206,6 +210,9 @@ def heuristic_point(obs: dict, info: dict, scene_cfg, below_top_m: float = 0.01)
 
 
 # ------------------------------------------------------------------ episodes
+STILL_P = 0.01  # ours_resample: a push that moved P by less than this is taken to have changed nothing
+
+
 class Runner:
     """Everything one worker needs: env, predictor, policies (loaded lazily)."""
 
@@ -218,13 +225,19 @@ class Runner:
 
     def policy(self, method: str):
         """``(z, p, mask, key) -> push point`` of the trained policy ``method``: its mean action,
-        or for ``ours_critic`` the best of ``eval.critic_candidates`` samples under its critic."""
+        or for ``ours_critic`` the best of ``eval.critic_candidates`` samples under its critic;
+        ``ours_resample``'s takes ``sample`` too (a sampled action when true)."""
         if method not in self._policies:
             run = self.workdir.sac(policy_run(method))
             pol, actor = policy_lib.load(run.policy)
             if base_method(method) == "ours_critic":
                 critic = policy_lib.load_critic(run.policy)
                 self._policies[method] = pol.best_of(actor, critic, self.recipe.eval.critic_candidates)
+            elif base_method(method) == "ours_resample":
+                greedy, sampled = pol.greedy(actor), pol.sampled(actor)
+                self._policies[method] = lambda z, p, mask, key, sample: (
+                    sampled(z, p, mask, key) if sample else greedy(z, p, mask)
+                )
             else:
                 greedy = pol.greedy(actor)
                 self._policies[method] = lambda z, p, mask, key: greedy(z, p, mask)
@@ -250,7 +263,11 @@ class Runner:
                 a = rng.uniform(-1.0, 1.0, 3).astype(np.float32)
             else:
                 key = jax.random.fold_in(jax.random.PRNGKey(seed), len(points))  # ours_critic's samples
-                a = self.policy(method)(z, p, obs["mask"], key)
+                if base == "ours_resample":
+                    still = len(ps) >= 2 and abs(ps[-1] - ps[-2]) < STILL_P
+                    a = self.policy(method)(z, p, obs["mask"], key, still)
+                else:
+                    a = self.policy(method)(z, p, obs["mask"], key)
             obs, _, _, _, info = env.step({"primitive": 0, "point": a})
             if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
                 raise RuntimeError(f"the env refused push {len(points) + 1} of {method} on scene {seed}")

@@ -89,6 +89,16 @@ class Policy:
         fn = jax.jit(lambda actor, z, p, mask: self.act(actor, z, p, self.frame(mask))[1])
         return lambda z, p, mask: np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask), np.float32)
 
+    def sampled(self, actor):
+        """A jitted ``(z, p, mask, key) -> point (3,) float32 numpy``: an action sampled from the
+        policy's squashed Gaussian with ``key``."""
+        fn = jax.jit(lambda actor, z, p, mask, key: self.act(actor, z, p, self.frame(mask), key)[1])
+
+        def act(z, p, mask, key):
+            return np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
+
+        return act
+
     def best_of(self, actor, critic, n: int = 64):
         """A jitted ``(z, p, mask, key) -> point (3,) float32 numpy``: of ``n`` actions sampled
         from the actor at this observation, and the mean action, the one with the highest

@@ -35,10 +35,12 @@ POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push polic
 # Table I's columns: ours, the gated ablations (ours' stop with other push points), the paper's baselines
 METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
 # Columns a recipe may add: a trained policy acting another way (ours_critic: the best of
-# sampled actions under ours' critic, jpg.policy.Policy.best_of), and the policy it uses
-VARIANTS = {"ours_critic": "ours"}
-ALL_METHODS = ("ours", "ours_critic", *METHODS[1:])  # the order of a table's columns
-GATED = ("ours", "ours_critic", "heuristic_gsp", "random_gsp")  # stop pushing once P >= tau
+# sampled actions under ours' critic, jpg.policy.Policy.best_of; ours_resample: ours, but a
+# sample of its policy instead of the mean after a push that left P where it was), and the
+# policy it uses
+VARIANTS = {"ours_critic": "ours", "ours_resample": "ours"}
+ALL_METHODS = ("ours", "ours_critic", "ours_resample", *METHODS[1:])  # the order of a table's columns
+GATED = ("ours", "ours_critic", "ours_resample", "heuristic_gsp", "random_gsp")  # stop pushing once P >= tau
 TAU_RULES = ("fixed", "max_tcr")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 
