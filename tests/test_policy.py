@@ -197,3 +197,47 @@ def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     assert "--scenes must be at least 1" in capsys.readouterr().err
     assert evaluate.main(["--workdir", str(tmp_path / "none")]) == 2
     assert "not a python -m jpg.train workdir" in capsys.readouterr().err
+
+
+def test_ours_resample_samples_after_a_push_that_left_p_where_it_was(smoke_workdir, tmp_path):
+    """ours_resample acts as ours until a push moves P by less than STILL_P; then it samples."""
+    from jpg.config import from_dict
+    from jpg.recipe import Recipe
+
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval"))
+    recipe = from_dict(Recipe, json.loads((work / "recipe.json").read_text()))
+    runner = evaluate.Runner(work, recipe)
+    seed = recipe.seeds.validation[0]
+    pol, actor = policy_lib.load(work / "ckpt" / "policy" / "ours")
+
+    # the sampled action: the policy's squashed Gaussian under the key, not its mean
+    obs, _ = runner.env.reset(seed=seed)
+    z = runner.predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
+    key = jax.random.PRNGKey(3)
+    act = runner.policy("ours_resample")
+    greedy = pol.greedy(actor)(z, 0.2, obs["mask"])
+    np.testing.assert_array_equal(act(z, 0.2, obs["mask"], key, False), greedy)
+    sampled = act(z, 0.2, obs["mask"], key, True)
+    np.testing.assert_array_equal(sampled, act(z, 0.2, obs["mask"], key, True))  # the key decides it
+    _, want = pol.act(actor, z, 0.2, pol.frame(obs["mask"]), key)
+    np.testing.assert_allclose(sampled, np.asarray(want), atol=1e-6)
+    assert np.abs(sampled - greedy).max() > 1e-3 and np.all(np.abs(sampled) <= 1)
+
+    # which pushes sample: P scripted, the policy recorded
+    calls = []
+    runner._policies["ours_resample"] = lambda z, p, mask, key, sample: calls.append(sample) or np.ones(3, np.float32)
+    for script, want_samples in (
+        ([0.1, 0.1, 0.105, 0.3, 0.3], [False, True, True, False, True]),  # still, still, moved, still
+        ([0.1, 0.2, 0.3, 0.4, 0.45], [False] * 5),  # every push moved P
+    ):
+        ps = iter(script + [0.5])
+        runner.predictor.encode_predict = lambda rgb, depth, mask, ps=ps: (z, next(ps))
+        calls.clear()
+        rec = runner.episode("ours_resample", seed, tau=0.99, max_pushes=5)
+        if rec[
+            "out_of_workspace"
+        ]:  # a push at the box's top corner touches little; if it moved the target out, the check is void
+            pytest.fail("a push at the box's top corner sent the target out")
+        assert rec["p"][: len(script)] == script and calls == want_samples[: rec["pushes"]]
+    runner.close()
