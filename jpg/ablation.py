@@ -84,20 +84,20 @@ def link_data(src: Workdir, dst: Workdir) -> None:
     """``dst``'s data and finished collect stage are the base run's (hard links where possible)."""
     if not src.stage_done("collect").is_file():
         raise FileNotFoundError(f"{src.root}: its collect stage has not finished ({src.stage_done('collect')})")
-    if dst.data.exists():
-        return
-    tmp = dst.root / "data.linking"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for f in sorted(src.data.iterdir()):
-        if f.is_file():
-            try:
-                os.link(f, tmp / f.name)
-            except OSError:
-                shutil.copy2(f, tmp / f.name)
-    tmp.rename(dst.data)
-    dst.stage_done("collect").parent.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(src.stage_done("collect"), dst.stage_done("collect"))
+    if not dst.data.exists():  # linked into a temporary folder, then renamed: never half there
+        tmp = dst.root / "data.linking"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        for f in sorted(src.data.iterdir()):
+            if f.is_file():
+                try:
+                    os.link(f, tmp / f.name)
+                except OSError:
+                    shutil.copy2(f, tmp / f.name)
+        tmp.rename(dst.data)
+    if not dst.stage_done("collect").is_file():  # after the data, so a finished collect means both
+        dst.stage_done("collect").parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src.stage_done("collect"), dst.stage_done("collect"))
 
 
 def cross_fitted_logits(cfg: gsp_lib.GSPConfig, lat, halves: np.ndarray) -> np.ndarray:

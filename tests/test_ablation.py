@@ -68,3 +68,14 @@ def _leaves(tree):
     import jax
 
     return jax.tree_util.tree_leaves(tree)
+
+
+def test_linking_interrupted_after_the_data_finishes_the_collect_stage_on_the_next_run(smoke_workdir, tmp_path):
+    base, dst = Workdir(smoke_workdir), Workdir(tmp_path / "v")
+    ablation.link_data(base, dst)
+    dst.stage_done("collect").unlink()  # as if stopped between the data's rename and the stage record
+    ablation.link_data(base, dst)
+    assert dst.stage_done("collect").read_bytes() == base.stage_done("collect").read_bytes()
+    assert sorted(f.name for f in dst.data.iterdir()) == sorted(f.name for f in base.data.iterdir())
+    with pytest.raises(FileNotFoundError, match="collect stage has not finished"):
+        ablation.link_data(Workdir(tmp_path / "empty"), Workdir(tmp_path / "w"))
