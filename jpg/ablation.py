@@ -193,7 +193,7 @@ def plot(res: dict, path: Path) -> None:
     ax.axhline(0.0, color="grey", lw=0.8)
     ax.set_xticks(range(len(names)), names)
     ax.set_ylabel(f"val AUC - {ref}'s")
-    ax.set_title(f"Autoencoder input options, {res['validation_attempts']} validation attempts (95% bootstrap)")
+    ax.set_title(f"[ae] variants, {res['validation_attempts']} validation attempts\n(cross-fitted; 95% bootstrap)")
     plots.save(fig, path)
 
 
