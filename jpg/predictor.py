@@ -38,6 +38,12 @@ SMALL_BATCH = 8  # batches up to this size use SMALL_BATCH_OPTIONS
 # contractions) to its thread pool; no option found turns that off per executable (README).
 SMALL_BATCH_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
 
+# Batches above BATCH_CHUNK run as a loop over chunks of that many observations
+# (:func:`in_chunks`): a chunk's activations stay in the cache between the encoder's layers,
+# where a whole batch of 256 streams tens of MB through memory at every layer (1.4-1.6x the
+# throughput here, the same bits)
+BATCH_CHUNK = 32
+
 _OWN = {"pid": None, "client": None}  # own_cpu_device()'s client, one per process
 _OWN_LOCK = threading.Lock()
 
@@ -97,6 +103,23 @@ def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.where(jnp.any(mask > 0, axis=(-2, -1)), p, 0.0)
 
 
+def in_chunks(fn, chunk: int = BATCH_CHUNK):
+    """``fn`` (arrays with a leading batch axis -> one array with it) run on chunks of ``chunk``
+    rows in a ``lax.map``, the last chunk padded with zeros and the padding cut off; batches
+    of at most ``chunk`` go to ``fn`` as they are. For row-wise ``fn`` the result is ``fn``'s."""
+
+    def run(*xs):
+        b = xs[0].shape[0]
+        if b <= chunk:
+            return fn(*xs)
+        n = -(-b // chunk)
+        xs = tuple(jnp.pad(x, [(0, n * chunk - b)] + [(0, 0)] * (x.ndim - 1)) for x in xs)
+        out = jax.lax.map(lambda a: fn(*a), tuple(x.reshape(n, chunk, *x.shape[1:]) for x in xs))
+        return out.reshape(n * chunk, *out.shape[2:])[:b]
+
+    return run
+
+
 class GraspPredictor:
     """P(grasp success) from an observation; see the module docstring."""
 
@@ -147,8 +170,8 @@ class GraspPredictor:
             return prob(gsp_params, z)
 
         self._prob = jax.jit(prob_of)
-        self._encode = jax.jit(latent)
-        self._predict = jax.jit(predict)
+        self._encode = jax.jit(in_chunks(latent))
+        self._predict = jax.jit(in_chunks(predict))
         # Batches of up to SMALL_BATCH run on own_cpu_device() where it exists (own_client),
         # compiled on first use: the same programs as on JAX's client (P with SMALL_BATCH_OPTIONS,
         # python -m jpg.bench gsp; the latent and P from it with XLA's defaults), so the same bits

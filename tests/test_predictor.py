@@ -212,3 +212,44 @@ def test_without_an_own_client_small_batches_use_jaxs(monkeypatch, obs, smoke_wo
         p = pred(*one)
     assert pred.small_batch_device is None
     assert p == jpg.load_gsp(smoke_workdir, own_client=False)(*one)
+
+
+def test_in_chunks_is_the_function_row_by_row():
+    import jax.numpy as jnp
+
+    from jpg.predictor import in_chunks
+
+    seen = []
+
+    def fn(x, y):
+        seen.append(x.shape[0])  # the batch each trace sees
+        return x * 2.0 + y.sum(-1)[:, None]
+
+    x = np.arange(70 * 3, dtype=np.float32).reshape(70, 3)
+    y = np.ones((70, 4), np.float32)
+    out = jax.jit(in_chunks(fn, 32))(x, y)
+    np.testing.assert_array_equal(out, x * 2.0 + 4.0)
+    assert out.shape == (70, 3) and seen == [32]  # three chunks of 32, the last one padded
+    seen.clear()
+    np.testing.assert_array_equal(jax.jit(in_chunks(fn, 32))(x[:32], y[:32]), x[:32] * 2.0 + 4.0)
+    assert seen == [32]  # at most one chunk: fn as it is
+    with pytest.raises(TypeError):
+        in_chunks(fn, 32)(jnp.ones((40, 3)))  # fn's own error for a missing argument
+
+
+def test_a_large_batch_in_chunks_gives_each_observations_p(predictor, obs):
+    from jpg.predictor import BATCH_CHUNK
+
+    n = len(obs["rgb"])
+    reps = -(-(2 * BATCH_CHUNK + 5) // n)  # more than two chunks, the last one partial
+    rgb, depth, mask = (np.concatenate([obs[k]] * reps)[: 2 * BATCH_CHUNK + 5] for k in ("rgb", "depth", "mask"))
+    p = predictor(rgb, depth, mask)
+    z = predictor.encode(rgb, depth, mask)
+    singles = np.array([predictor(obs["rgb"][i], obs["depth"][i], obs["mask"][i]) for i in range(n)])
+    np.testing.assert_allclose(p, np.resize(singles, len(p)), atol=1e-5)
+    assert z.shape == (len(p), 128)
+    z_each = predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
+    np.testing.assert_allclose(z, np.resize(z_each, z.shape), atol=1e-5)
+    # and against the whole batch in one program (the predictor before chunking), to float rounding
+    whole = np.asarray(jax.jit(predictor._small_fns[0])(rgb, depth, mask))
+    np.testing.assert_allclose(p, whole, atol=1e-5)
