@@ -100,14 +100,22 @@ def link_data(src: Workdir, dst: Workdir) -> None:
         shutil.copy2(src.stage_done("collect"), dst.stage_done("collect"))
 
 
-def cross_fitted_logits(cfg: gsp_lib.GSPConfig, lat, halves: np.ndarray) -> np.ndarray:
-    """Each validation attempt's logit from the GSP that stopped early on the other half."""
+def cross_fitted_logits(cfg: gsp_lib.GSPConfig, lat, halves: np.ndarray) -> tuple[np.ndarray, list[dict]]:
+    """Each validation attempt's logit from the GSP that stopped early on the other half
+    (``halves``: a boolean mask of the validation split), and the two trainings' histories."""
     logits = gsp_lib.make_logits(gsp_lib.make_model(cfg))
     out = np.zeros(len(lat["y_val"]), np.float32)
+    hists = []
     for stop in (halves, ~halves):
-        params, _ = gsp_lib.train(cfg, lat["z_train"], lat["y_train"], lat["z_val"][stop], lat["y_val"][stop], False)
+        params, hist = gsp_lib.train(cfg, lat["z_train"], lat["y_train"], lat["z_val"][stop], lat["y_val"][stop], False)
         out[~stop] = np.asarray(logits(params, lat["z_val"][~stop]))
-    return out
+        hists.append(hist)
+    return out, hists
+
+
+def validation_halves(n: int) -> np.ndarray:
+    """The fixed split of a validation split of ``n`` attempts into two halves (by attempt)."""
+    return np.random.default_rng(0).random(n) < 0.5
 
 
 def _auc(y: np.ndarray, s: np.ndarray) -> float:
@@ -137,10 +145,10 @@ def compare(out: Path, names: list[str], reference: str, changes: dict | None = 
         lat = dict(np.load(wd.latents))
         if y is None:
             y = lat["y_val"]
-            halves = np.random.default_rng(0).random(len(y)) < 0.5
+            halves = validation_halves(len(y))
         elif not np.array_equal(y, lat["y_val"]):
             raise ValueError(f"{wd.root}: its validation split differs from {names[0]}'s (not the same data)")
-        s = cross_fitted_logits(recipe.gsp, lat, halves)
+        s, _ = cross_fitted_logits(recipe.gsp, lat, halves)
         cal = calibration.fit(recipe.gsp.calibration, s, y)  # a figure of the cross-fitted scores, val only
         stage = json.loads(wd.gsp_metrics.read_text())
         ae_report = json.loads(wd.stage_done("ae").read_text())

@@ -13,6 +13,7 @@ import pytest
 from nbclient import NotebookClient
 
 from jpg import gsp
+from jpg.ablation import validation_halves
 from jpg.config import from_dict
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
@@ -31,7 +32,7 @@ LOSS_NAMES = [
 
 # appended to the in-memory notebook only: the predictions behind the reported figures
 DUMP_PROBS = """
-(WORKDIR / "test_probs.json").write_text(
+(WORKDIR / "eval_probs.json").write_text(
     json.dumps({"eval": EVAL, "probs": {k: np.asarray(v, np.float64).tolist() for k, v in probs.items()}})
 )
 """
@@ -69,8 +70,8 @@ def _ece(y, p, bins=10):
     return float(total / len(y))
 
 
-def _printed_table(nb) -> dict[str, list[float]]:
-    """The notebook's printed results table: name -> [accuracy, F1, AUC, ECE, epochs]."""
+def _printed_table(nb) -> dict[str, list]:
+    """The notebook's printed results table: name -> [accuracy, F1, AUC, ECE, "epochs/epochs"]."""
     cell = next(c for c in nb.cells if c.cell_type == "code" and "header =" in c.source)
     text = "".join(o.get("text", "") for o in cell.outputs if o.output_type == "stream")
     rows = {}
@@ -78,7 +79,8 @@ def _printed_table(nb) -> dict[str, list[float]]:
         for name in LOSS_NAMES:
             rest = line[len(name) :]
             if line.startswith(name) and rest[:1] == " " and len(rest.split()) == 5:
-                rows[name] = [float(v) for v in rest.split()]
+                *figures, epochs = rest.split()
+                rows[name] = [float(v) for v in figures] + [epochs]
     return rows
 
 
@@ -105,10 +107,11 @@ def test_gsp_losses_notebook_runs_on_tiny_data(smoke_workdir, tmp_path, monkeypa
     assert "learning_rate=0.1," in printed and "warmup_epochs=0," in printed  # it read our recipe
 
     out = json.loads((work / "gsp" / "losses.json").read_text())
-    dump = json.loads((work / "test_probs.json").read_text())
+    dump = json.loads((work / "eval_probs.json").read_text())
     lat = dict(np.load(work / "gsp" / "latents.npz"))
-    assert out["split"] == dump["eval"] == "test"  # the smoke workdir has a test split
-    y = lat["y_test"]
+    assert out["split"] == dump["eval"] == "val"  # choices are made on validation, never on test
+    assert "test split" not in printed  # nor is the test split read
+    y = lat["y_val"]
     assert out["size"] == len(y) and 0 < y.sum() < len(y)
     assert list(out["results"]) == LOSS_NAMES == list(dump["probs"])
 
@@ -121,14 +124,15 @@ def test_gsp_losses_notebook_runs_on_tiny_data(smoke_workdir, tmp_path, monkeypa
         assert r["f1"] == pytest.approx(_f1(y, p), abs=1e-6), name
         assert r["auc"] == pytest.approx(_auc(y, p), abs=1e-6), name
         assert r["ece"] == pytest.approx(_ece(y, p), abs=1e-5), name
-        assert 1 <= r["best_epoch"] <= r["epochs"] <= 3, name  # QUICK: 3 epochs
+        assert len(r["epochs"]) == len(r["best_epoch"]) == 2, name  # cross-fitted: trained twice
+        assert all(1 <= b <= e <= 3 for b, e in zip(r["best_epoch"], r["epochs"], strict=True)), name  # QUICK
     # ... and the printed table shows the same figures
     table = _printed_table(nb)
     assert list(table) == LOSS_NAMES
     for name, row in table.items():
         r = out["results"][name]
         np.testing.assert_allclose(row[:4], [r["accuracy"], r["f1"], r["auc"], r["ece"]], atol=6e-4, err_msg=name)
-        assert row[4] == r["epochs"], name
+        assert row[4] == "/".join(map(str, r["epochs"])), name
 
     # the losses really differ: no two variants give the same predictions (the closest,
     # focal g=0.5 and class-weighted BCE, differ by ~2e-3), and their calibration differs
@@ -142,9 +146,12 @@ def test_gsp_losses_notebook_runs_on_tiny_data(smoke_workdir, tmp_path, monkeypa
     # names label the losses they say
     base = from_dict(gsp.GSPConfig, json.loads((work / "recipe.json").read_text())["gsp"])
     base = replace(base, hidden=(32,), epochs=3, patience=2, batch_size=16)
+    halves = validation_halves(len(y))
     for name, cfg in (("BCE", replace(base, loss="bce")), ("focal g=5", replace(base, loss="focal", focal_gamma=5.0))):
-        params, _ = gsp.train(cfg, lat["z_train"], lat["y_train"], lat["z_val"], lat["y_val"], progress=False)
-        p = np.asarray(gsp.make_predict(gsp.make_model(cfg))(params, lat["z_test"]))
+        p = np.zeros(len(y))
+        for stop in (halves, ~halves):  # written out here, not through jpg.ablation's helper
+            params, _ = gsp.train(cfg, lat["z_train"], lat["y_train"], lat["z_val"][stop], lat["y_val"][stop], False)
+            p[~stop] = np.asarray(gsp.make_predict(gsp.make_model(cfg))(params, lat["z_val"][~stop]))
         np.testing.assert_allclose(p, probs[name], rtol=0, atol=1e-6, err_msg=name)
 
     assert (work / "figures" / "gsp_losses.png").stat().st_size > 5000
