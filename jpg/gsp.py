@@ -158,6 +158,33 @@ def plot_reliability(labels, before, after, path, title: str) -> None:
     plots.save(fig, path)
 
 
+_TRAINERS: dict = {}  # (cfg, steps per epoch, success rate) -> (model, tx, train_epoch, predict); see _trainer
+_TRAINERS_KEPT = 32
+
+
+def _trainer(cfg: GSPConfig, steps_per_epoch: int, y_train: np.ndarray):
+    """``(model, tx, train_epoch, predict)`` for ``cfg`` on ``steps_per_epoch`` batches, made
+    once and reused: a second training with the same settings (the cross-fitted halves of
+    :mod:`jpg.ablation`, a notebook's reruns) compiles nothing again. Everything the compiled
+    functions close over is determined by the key (the class weight by the labels' success
+    rate), so they compute what freshly made ones would, bit for bit."""
+    key = (cfg, steps_per_epoch, float(np.mean(y_train)))
+    try:
+        hit = _TRAINERS.get(key)
+    except TypeError:  # a config with an unhashable field (a list where a tuple belongs): no reuse
+        key, hit = None, None
+    if hit is not None:
+        return hit
+    model = make_model(cfg)
+    tx = make_optimizer(cfg, steps_per_epoch)
+    made = (model, tx, make_train_epoch(model, tx, loss_for(cfg, y_train), cfg.batch_size), make_predict(model))
+    if key is not None:
+        if len(_TRAINERS) >= _TRAINERS_KEPT:
+            _TRAINERS.pop(next(iter(_TRAINERS)))
+        _TRAINERS[key] = made
+    return made
+
+
 def init_state(cfg: GSPConfig, model: GSP, tx, latent_dim: int) -> GSPState:
     key = jax.random.key(cfg.seed)
     k_init, k_run = jax.random.split(key)
@@ -186,13 +213,9 @@ def train(
         raise ValueError("need a validation split for early stopping; got 0 validation latents")
     if len(z_train) < cfg.batch_size:
         raise ValueError(f"need at least batch_size = {cfg.batch_size} training latents, got {len(z_train)}")
-    model = make_model(cfg)
     steps_per_epoch = len(z_train) // cfg.batch_size
-    tx = make_optimizer(cfg, steps_per_epoch)
-    loss_fn = loss_for(cfg, y_train)
+    model, tx, train_epoch, predict = _trainer(cfg, steps_per_epoch, y_train)
     state = init_state(cfg, model, tx, z_train.shape[1])
-    train_epoch = make_train_epoch(model, tx, loss_fn, cfg.batch_size)
-    predict = make_predict(model)
     zt, yt = jnp.asarray(z_train, jnp.float32), jnp.asarray(y_train, jnp.float32)
     zv, yv = jnp.asarray(z_val, jnp.float32), jnp.asarray(y_val)
     hist: dict[str, Any] = {k: [] for k in ("train_loss", "train_accuracy", "val_accuracy", "val_auc", "val_f1")}

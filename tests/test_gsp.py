@@ -57,3 +57,23 @@ def test_focal_gamma_below_one_trains_on_confident_data():
     params, hist = gsp.train(cfg, z[:1500], y[:1500], z[1500:], y[1500:], progress=False)
     p = np.asarray(gsp.make_predict(gsp.make_model(cfg))(params, z[1500:]))
     assert np.all(np.isfinite(p)) and float(metrics.auc_roc(y[1500:], p)) > 0.99
+
+
+def test_a_second_training_with_the_same_settings_reuses_the_compiled_code_and_gives_the_same_params():
+    import jax
+
+    zt, yt = _toy(600, 0)
+    cfg = gsp.GSPConfig(hidden=(16,), epochs=3, patience=3, batch_size=64, seed=3)
+    a, _ = gsp.train(cfg, zt, yt, zt[:200], yt[:200], progress=False)
+    made = gsp._trainer(cfg, len(zt) // cfg.batch_size, yt)
+    gsp.train(cfg, zt, yt, zt[200:], yt[200:], progress=False)  # other early-stopping data
+    assert gsp._trainer(cfg, len(zt) // cfg.batch_size, yt) is made
+    # the same as freshly made functions give, bit for bit
+    gsp._TRAINERS.clear()
+    c, _ = gsp.train(cfg, zt, yt, zt[:200], yt[:200], progress=False)
+    assert gsp._trainer(cfg, len(zt) // cfg.batch_size, yt) is not made
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(c), strict=True):
+        np.testing.assert_array_equal(x, y)
+    # other labels (another class weight for weighted BCE) get their own functions
+    other = gsp._trainer(cfg, len(zt) // cfg.batch_size, 1 - yt)
+    assert other is not gsp._trainer(cfg, len(zt) // cfg.batch_size, yt)
