@@ -18,7 +18,8 @@ on the variant's training latents, stopping early on one half of the validation 
 scoring the other half (a fixed split by attempt, the same for every variant), and each
 attempt's P comes from the model that did not stop on it. The AUC difference of each
 variant against the base recipe's options is paired by attempt, with a bootstrap 95 %
-interval. Written: ``OUT/ablation.json``, ``OUT/ablation.md`` and ``OUT/ablation.png``.
+interval. Written: ``OUT/NAME.json``, ``OUT/NAME.md`` and ``OUT/NAME.png`` (``--name``,
+default ``ablation``), so comparisons of other variants in the same ``OUT`` sit side by side.
 """
 
 from __future__ import annotations
@@ -205,8 +206,11 @@ def plot(res: dict, path: Path) -> None:
     plots.save(fig, path)
 
 
-def run(base: Path, out: Path, variants: list[tuple[str, dict]], progress: bool = True) -> dict:
-    """Train every variant (resumable) and compare them; the first variant is the reference."""
+def run(base: Path, out: Path, variants: list[tuple[str, dict]], progress: bool = True, name: str = "ablation") -> dict:
+    """Train every variant (resumable) and compare them; the first variant is the reference.
+    The comparison is written to ``out/<name>.{json,md,png}``."""
+    if not name.replace("-", "_").isidentifier():
+        raise ValueError(f"--name {name!r} must be a plain file name (letters, digits, _ and -)")
     from jpg import train
 
     src = Workdir(base)
@@ -216,16 +220,16 @@ def run(base: Path, out: Path, variants: list[tuple[str, dict]], progress: bool 
     recipes = {name: variant_recipe(base_recipe, name, changes) for name, changes in variants}  # all checked first
     if len(recipes) != len(variants):
         raise ValueError(f"variant names repeat: {[n for n, _ in variants]}")
-    for name, recipe in recipes.items():
-        wd = Workdir(out / name)
-        print(f"== variant {name}: {to_dict(recipe.ae)}", flush=True)
+    for variant, recipe in recipes.items():
+        wd = Workdir(out / variant)
+        print(f"== variant {variant}: {to_dict(recipe.ae)}", flush=True)
         link_data(src, wd)
         train.run(recipe, wd.root, stages=("ae", "gsp"), progress=progress)
     res = compare(out, list(recipes), variants[0][0], dict(variants))
     res["base"] = str(base)
-    (out / "ablation.json").write_text(json.dumps(res, indent=1))
-    (out / "ablation.md").write_text(report(res))
-    plot(res, out / "ablation.png")
+    (out / f"{name}.json").write_text(json.dumps(res, indent=1))
+    (out / f"{name}.md").write_text(report(res))
+    plot(res, out / f"{name}.png")
     return res
 
 
@@ -243,11 +247,12 @@ def main(argv: list[str] | None = None) -> int:
         help=f"repeatable; one of {sorted(VARIANTS)} or name:key=value,... (the first is the reference; "
         "default: recipe, no_aux, whole_view, paper)",
     )
+    parser.add_argument("--name", default="ablation", help="the report's file name in --out (default: ablation)")
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     try:
         variants = [parse_variant(v) for v in (args.variant or list(VARIANTS))]
-        res = run(Path(args.base), Path(args.out), variants, progress=not args.no_progress)
+        res = run(Path(args.base), Path(args.out), variants, progress=not args.no_progress, name=args.name)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -59,9 +59,14 @@ def test_ablation_reuses_the_data_reproduces_the_base_and_compares_on_validation
     assert "vs_recipe" not in res["variants"]["recipe"]
     assert json.loads((out / "ablation.json").read_text())["variants"].keys() == {"recipe", "no_aux"}
     assert "| no_aux |" in (out / "ablation.md").read_text() and (out / "ablation.png").stat().st_size > 0
-    # run again: every variant's stages are finished, so the same figures come back without training
-    again = ablation.run(smoke_workdir, out, variants, progress=False)
-    assert again["variants"]["no_aux"]["vs_recipe"] == d
+    # run again: every variant's stages are finished, so the same figures come back without training;
+    # under another name, beside the first report
+    again = ablation.run(smoke_workdir, out, variants[::-1], progress=False, name="reversed")
+    assert again["reference"] == "no_aux" and (out / "reversed.md").is_file() and (out / "ablation.md").is_file()
+    back = again["variants"]["recipe"]["vs_no_aux"]
+    assert back["diff"] == pytest.approx(-d["diff"]) and back["n"] == d["n"]
+    with pytest.raises(ValueError, match="plain file name"):
+        ablation.run(smoke_workdir, out, variants, progress=False, name="../x")
 
 
 def _leaves(tree):
