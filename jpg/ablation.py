@@ -29,6 +29,7 @@ import json
 import os
 import shutil
 import sys
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -52,8 +53,6 @@ SHOWN = ("align_to_target", "aux_gsp_weight")  # the [ae] options every row of t
 
 def parse_variant(text: str) -> tuple[str, dict]:
     """``name`` (one of :data:`VARIANTS`) or ``name:key=value,key=value`` (values as TOML scalars)."""
-    import tomllib
-
     name, _, spec = text.partition(":")
     if not name.isidentifier():
         raise ValueError(f"variant name {name!r} must be an identifier (letters, digits, _)")

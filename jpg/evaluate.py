@@ -234,10 +234,8 @@ class Runner:
                 critic = policy_lib.load_critic(run.policy)
                 self._policies[method] = pol.best_of(actor, critic, self.recipe.eval.critic_candidates)
             elif base_method(method) == "ours_resample":
-                greedy, sampled = pol.greedy(actor), pol.sampled(actor)
-                self._policies[method] = lambda z, p, mask, key, sample: (
-                    sampled(z, p, mask, key) if sample else greedy(z, p, mask)
-                )
+                point = pol.point(actor)  # the mean action, or with a key a sample
+                self._policies[method] = lambda z, p, mask, key, sample: point(z, p, mask, key if sample else None)
             else:
                 greedy = pol.greedy(actor)
                 self._policies[method] = lambda z, p, mask, key: greedy(z, p, mask)

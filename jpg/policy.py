@@ -84,20 +84,20 @@ class Policy:
         a = self.agent.act(actor, self.features(z, p), key)
         return a, self.to_world(a, theta)
 
-    def greedy(self, actor):
-        """A jitted ``(z, p, mask) -> point (3,) float32 numpy`` of the mean action (evaluation)."""
-        fn = jax.jit(lambda actor, z, p, mask: self.act(actor, z, p, self.frame(mask))[1])
-        return lambda z, p, mask: np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask), np.float32)
-
-    def sampled(self, actor):
-        """A jitted ``(z, p, mask, key) -> point (3,) float32 numpy``: an action sampled from the
-        policy's squashed Gaussian with ``key``."""
+    def point(self, actor):
+        """A jitted ``(z, p, mask, key=None) -> point (3,) float32 numpy``: the mean action, or
+        with ``key`` an action sampled from the policy's squashed Gaussian."""
         fn = jax.jit(lambda actor, z, p, mask, key: self.act(actor, z, p, self.frame(mask), key)[1])
 
-        def act(z, p, mask, key):
+        def act(z, p, mask, key=None):
             return np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
 
         return act
+
+    def greedy(self, actor):
+        """A jitted ``(z, p, mask) -> point (3,) float32 numpy`` of the mean action (evaluation)."""
+        act = self.point(actor)
+        return lambda z, p, mask: act(z, p, mask)
 
     def best_of(self, actor, critic, n: int = 64):
         """A jitted ``(z, p, mask, key) -> point (3,) float32 numpy``: of ``n`` actions sampled
