@@ -35,7 +35,8 @@ the exact McNemar p-value (:func:`paired_tcr`).
 
 Episodes run on the ``[run]`` executor's workers (:mod:`jpg.executor`), each with its own
 env, predictor and policies (sent by the driver); per-episode records are cached in the
-workdir's ``eval/episodes.jsonl`` so an interrupted evaluation resumes.
+workdir's ``eval/episodes.jsonl`` so an interrupted evaluation resumes; a record is reused
+only under the settings its method ran with (:data:`SETTINGS`).
 """
 
 from __future__ import annotations
@@ -318,8 +319,7 @@ def _job(job: tuple) -> dict:
     method, seed, tau, max_pushes = job
     rec = _RUNNER.episode(method, seed, tau, max_pushes)
     rec["max_pushes"] = max_pushes
-    if base_method(method) == "ours_critic":
-        rec["critic_candidates"] = _RUNNER.recipe.eval.critic_candidates
+    rec.update(method_settings(method, _RUNNER.recipe))
     return rec
 
 
@@ -328,10 +328,32 @@ def _key(job: tuple) -> str:
     return f"{method}|{seed}|{tau:.4f}|{max_pushes}"
 
 
-def _cache_key(job: tuple, candidates: int | None) -> str:
-    """An episode's key in the cache: ``ours_critic``'s also names its number of candidates,
-    so a run with another ``eval.critic_candidates`` does not reuse its episodes."""
-    return _key(job) + (f"|{candidates}" if base_method(job[0]) == "ours_critic" else "")
+# What an episode of a method depends on besides (scene, tau, max_pushes) and the trained
+# models: each is written into its record and is part of its key in the cache, so a run
+# with another value (a recipe's, ``--candidates``, a changed constant) runs its own episodes.
+SETTINGS = {
+    "ours_critic": ("critic_candidates",),
+    "ours_resample": ("still_p",),
+    "heuristic": ("heuristic_below_top_m",),
+    "heuristic_gsp": ("heuristic_below_top_m",),
+}
+
+
+def method_settings(method: str, recipe: Recipe) -> dict:
+    """The settings of :data:`SETTINGS` that an episode of ``method`` runs with."""
+    values = {
+        "critic_candidates": recipe.eval.critic_candidates,
+        "still_p": STILL_P,
+        "heuristic_below_top_m": recipe.eval.heuristic_below_top_m,
+    }
+    return {k: values[k] for k in SETTINGS.get(base_method(method), ())}
+
+
+def _cache_key(job: tuple, settings: dict) -> str:
+    """An episode's key in the cache: its job and its method's settings (:data:`SETTINGS`).
+    A record written before a setting was recorded lacks it, so it matches no job and that
+    episode runs again."""
+    return _key(job) + "".join(f"|{k}={settings[k]!r}" for k in SETTINGS.get(base_method(job[0]), ()) if k in settings)
 
 
 def run_jobs(
@@ -351,9 +373,9 @@ def run_jobs(
             except json.JSONDecodeError:  # a line cut by a crash: that episode runs again
                 continue
             job = (rec["method"], rec["seed"], rec["tau"], rec["max_pushes"])
-            done[_cache_key(job, rec.get("critic_candidates"))] = rec
-    n_cand = recipe.eval.critic_candidates
-    todo = [j for j in jobs if _cache_key(j, n_cand) not in done]
+            done[_cache_key(job, rec)] = rec
+    keys = {j: _cache_key(j, method_settings(j[0], recipe)) for j in jobs}
+    todo = [j for j in jobs if keys[j] not in done]
     bar = progress_bar(
         total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
     )
@@ -366,13 +388,13 @@ def run_jobs(
                 for job, rec in zip(todo, executor.map(_job, todo, _init_worker, (models, recipe))):
                     f.write(json.dumps(rec) + "\n")
                     f.flush()
-                    done[_cache_key(job, n_cand)] = rec
+                    done[keys[job]] = rec
                     bar.update(1)
         finally:
             if own:
                 executor.close()
     bar.close()
-    return {_key(j): done[_cache_key(j, n_cand)] for j in jobs}
+    return {_key(j): done[keys[j]] for j in jobs}
 
 
 def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:

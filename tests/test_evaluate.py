@@ -245,3 +245,70 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
         assert len(mine) == res["tau"]["validation_scenes"]
         assert point["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
         assert point["apc"] == pytest.approx(sum(len(e["points"]) for e in mine) / len(mine))
+
+
+def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
+    """An episode is reused only under the settings it ran with: the heuristic's depth below
+    the top, ours_critic's candidates, ours_resample's threshold. Another value, or a record
+    written before the setting was recorded, runs again; the other methods' episodes stay."""
+    import shutil
+    from dataclasses import replace
+
+    from jpg.recipe import load_recipe
+
+    recipe = load_recipe("train/smoke.toml")
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    cache = work / "eval" / "episodes.jsonl"
+    cached = [json.loads(x) for x in cache.read_text().splitlines()]
+    heur = [e for e in cached if e["method"] in ("heuristic", "heuristic_gsp")]
+    assert {e["method"] for e in heur} == {"heuristic", "heuristic_gsp"} and all(
+        e["heuristic_below_top_m"] == recipe.eval.heuristic_below_top_m for e in heur
+    )
+    jobs = [(e["method"], e["seed"], e["tau"], e["max_pushes"]) for e in cached]
+
+    class Recording:  # an executor that runs nothing and records what it was given
+        def __init__(self):
+            self.jobs = []
+
+        def map(self, fn, todo, init, init_args):
+            self.jobs += list(todo)
+            for m, s, t, n in todo:
+                yield {
+                    "method": m,
+                    "seed": s,
+                    "tau": t,
+                    "max_pushes": n,
+                    "new": True,
+                    **evaluate.method_settings(m, init_args[1]),
+                }
+
+    ex = Recording()
+    assert evaluate.run_jobs(work, recipe, jobs, progress=False, executor=ex) == {
+        evaluate._key(j): e for j, e in zip(jobs, cached)
+    }
+    assert ex.jobs == []  # the same settings: everything from the cache
+
+    deeper = replace(recipe, eval=replace(recipe.eval, heuristic_below_top_m=0.02))
+    got = evaluate.run_jobs(work, deeper, jobs, progress=False, executor=ex)
+    assert sorted(ex.jobs) == sorted((e["method"], e["seed"], e["tau"], e["max_pushes"]) for e in heur)
+    assert all(bool(got[evaluate._key(j)].get("new")) == j[0].startswith("heuristic") for j in jobs)
+    ex.jobs.clear()  # both values are in the cache now
+    evaluate.run_jobs(work, recipe, jobs, progress=False, executor=ex)
+    evaluate.run_jobs(work, deeper, jobs, progress=False, executor=ex)
+    assert ex.jobs == []
+
+    # a record from before the setting was recorded is not taken for one with it
+    first = dict(heur[0])
+    del first["heuristic_below_top_m"]
+    legacy = [json.dumps(first if e == heur[0] else e) for e in cached]
+    cache.write_text("\n".join(legacy) + "\n")
+    job = (first["method"], first["seed"], first["tau"], first["max_pushes"])
+    evaluate.run_jobs(work, recipe, [job], progress=False, executor=ex)
+    assert ex.jobs == [job]
+
+    key = ("ours_resample", 7, 0.5, 5)
+    assert evaluate._cache_key(key, {"still_p": 0.01}) != evaluate._cache_key(key, {"still_p": 0.02})
+    assert evaluate._cache_key(key, {}) != evaluate._cache_key(key, {"still_p": evaluate.STILL_P})
+    assert evaluate.method_settings("ours_critic-seed1", recipe) == {"critic_candidates": recipe.eval.critic_candidates}
+    assert evaluate.method_settings("ours", recipe) == {} == evaluate.method_settings("direct", recipe)
