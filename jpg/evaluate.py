@@ -5,7 +5,8 @@ sweep of ``ours`` over ``eval.sweep_taus``, the rule ``eval.tau_rule``); then ev
 method runs once on the test scenes with that tau. Methods (each episode starts from
 ``env.reset(seed=s)``, the same seeds for every method):
 
-* ``ours``: while P < tau and fewer than ``max_pushes`` pushes, push with the SAC
+* ``ours``: while P < tau and fewer than ``eval.gated_max_pushes`` pushes (unset:
+  ``eval.max_pushes``; the same budget for every gated method), push with the SAC
   policy's mean action; then grasp.
 * ``ours_critic`` (a variant a recipe may add to ``eval.methods``): ours' stop, pushing
   at the best of ``eval.critic_candidates`` actions sampled from its actor, scored by its
@@ -19,9 +20,10 @@ method runs once on the test scenes with that tau. Methods (each episode starts 
   against them tells the learnt push point from the gate.
 * ``heuristic``: the paper's height baseline: push at the highest point of the depth
   image inside the push box around the target (the target's own pixels excluded, since
-  the point is to clear what stands around it), ``max_pushes`` pushes, then grasp.
+  the point is to clear what stands around it), ``eval.max_pushes`` pushes (the paper's
+  five), then grasp.
 * ``sac_no_gsp``: the SAC trained without the predictor (latent-change + grasp reward),
-  mean action, ``max_pushes`` pushes, then grasp.
+  mean action, ``eval.max_pushes`` pushes, then grasp.
 * ``direct``: grasp at once.
 
 An episode also ends, without a grasp, when a push sends the target out of the workspace.
@@ -60,6 +62,7 @@ from jpg.executor import Executor
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
 from jpg.recipe import ALL_METHODS, GATED, Recipe, base_method, check_seeds, policy_run, trained_policy
+from jpg.sim.config import load_scene
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
 
@@ -220,7 +223,11 @@ class Runner:
     def __init__(self, workdir: str | Path, recipe: Recipe):
         self.workdir = Workdir(workdir)
         self.recipe = recipe
-        self.env = PushGraspEnv(recipe.collect.scene)
+        scene = load_scene(recipe.collect.scene)
+        budget = max(recipe.eval.max_pushes, recipe.eval.gated_max_pushes or 0)
+        if budget > scene.max_pushes:  # the gated methods' budget (eval.gated_max_pushes) is the eval's own
+            scene = replace(scene, max_pushes=budget)
+        self.env = PushGraspEnv(scene)
         self.predictor = load_gsp(self.workdir.root)
         self._policies = {}
 
@@ -454,11 +461,11 @@ def _sweep(workdir: Path, recipe: Recipe, progress: bool, executor: Executor | N
         return [], {}
     taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
     ours_runs = _runs_of(recipe, "ours")
-    val_jobs = [(r, s, t, cfg.max_pushes) for r in ours_runs for t in taus for s in val_seeds]
+    val_jobs = [(r, s, t, cfg.pushes(r)) for r in ours_runs for t in taus for s in val_seeds]
     recs = run_jobs(workdir, recipe, val_jobs, progress, executor)
     sweep = []
     for t in taus:
-        per = [metrics([recs[_key((r, s, t, cfg.max_pushes))] for s in val_seeds]) for r in ours_runs]
+        per = [metrics([recs[_key((r, s, t, cfg.pushes(r)))] for s in val_seeds]) for r in ours_runs]
         point = {k: float(np.mean([m[k] for m in per])) for k in ("tcr", "apc", "gsr")}
         sweep.append(
             {"tau": t, **point, "ci": per[0]["ci"] if len(per) == 1 else None, "per_seed_tcr": [m["tcr"] for m in per]}
@@ -501,8 +508,9 @@ def compare_runs(
         check_seeds(r, wd, require_sac=True)
         sweep, recs = _sweep(wd, r, progress, executor)
         tau = choose_tau(sweep, r.eval.tau_rule, r.eval.tau_threshold)
-        eps = [[recs[_key((run, s, tau, r.eval.max_pushes))] for s in seeds] for run in _runs_of(r, "ours")]
-        side[name] = {"workdir": str(wd), "tau": tau, "sweep": sweep, "episodes": eps}
+        eps = [[recs[_key((run, s, tau, r.eval.pushes(run)))] for s in seeds] for run in _runs_of(r, "ours")]
+        side[name] = {"workdir": str(wd), "tau": tau, "gated_max_pushes": r.eval.pushes("ours"), "sweep": sweep}
+        side[name]["episodes"] = eps
     per_seed = [paired_tcr(x, y) for x, y in zip(side["a"]["episodes"], side["b"]["episodes"])]
     diffs = [d["diff"] for d in per_seed]
     return {
@@ -516,10 +524,15 @@ def compare_runs(
     }
 
 
+def _side(side: dict) -> str:
+    budget = f", at most {side['gated_max_pushes']} pushes" if "gated_max_pushes" in side else ""
+    return f"tau {side['tau']:g}{budget}"
+
+
 def compare_runs_text(res: dict) -> str:
     lines = [
-        f"ours of {res['a']['workdir']} (tau {res['a']['tau']:g}) against ours of {res['b']['workdir']} "
-        f"(tau {res['b']['tau']:g}), validation scenes {res['scenes'][0]}-{res['scenes'][1]}:"
+        f"ours of {res['a']['workdir']} ({_side(res['a'])}) against ours of {res['b']['workdir']} "
+        f"({_side(res['b'])}), validation scenes {res['scenes'][0]}-{res['scenes'][1]}:"
     ]
     for k, (d, ta, tb) in enumerate(zip(res["per_seed"], res["tcr"]["a"], res["tcr"]["b"])):
         lines.append(
@@ -580,6 +593,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         "tau": {"value": tau, "rule": cfg.tau_rule, "validation_scenes": len(val_seeds), "sweep": sweep},
         "paired": paired,
         "max_pushes": cfg.max_pushes,
+        "gated_max_pushes": cfg.pushes("ours"),
         "paper": PAPER,
     }
 
@@ -599,11 +613,11 @@ def seed_tables(
     each method's metrics (its k-th run's episodes) and ``reference`` against every other
     method, paired by scene (none when ``reference`` is not among them)."""
     attach_critics(workdir, [n for ns in names.values() for n in ns])
-    jobs = ((n, s, tau, recipe.eval.max_pushes) for ns in names.values() for n in ns for s in seeds)
+    jobs = ((n, s, tau, recipe.eval.pushes(n)) for ns in names.values() for n in ns for s in seeds)
     recs = run_jobs(workdir, recipe, list(dict.fromkeys(jobs)), progress, executor)
     out = []
     for k, seed in enumerate(recipe.training_seeds):
-        eps = {m: [recs[_key((ns[k], s, tau, recipe.eval.max_pushes))] for s in seeds] for m, ns in names.items()}
+        eps = {m: [recs[_key((ns[k], s, tau, recipe.eval.pushes(ns[k])))] for s in seeds] for m, ns in names.items()}
         ref = eps.get(reference)
         paired = {m: paired_tcr(ref, e) for m, e in eps.items() if m != reference} if ref is not None else {}
         out.append({"training_seed": seed, "methods": {m: metrics(e) for m, e in eps.items()}, "paired": paired})
@@ -629,7 +643,7 @@ def filmstrip(workdir: Path, recipe, path: Path, tau: float, max_seeds: int = 30
         rec = None
         first = recipe.seeds.test[0]  # the test block's first scenes (an illustration, no figure of the table)
         for s in range(first, min(first + max_seeds, recipe.seeds.test[1] + 1)):
-            r = runner.episode("ours", s, tau, cfg.max_pushes, frames=True)
+            r = runner.episode("ours", s, tau, cfg.pushes("ours"), frames=True)
             if r["pushes"] >= 1:
                 rec = r
                 break
@@ -769,7 +783,9 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "Metrics: GSR = successful grasps / grasp attempts; TCR = episodes that end with the target grasped /",
         "episodes; APC = pushes per episode; PSR = pushes after which P rose / pushes (the same GSP for every",
         f"method). tau = {results['tau']['value']:g}, chosen by the rule '{results['tau']['rule']}' on "
-        f"{results['tau']['validation_scenes']} validation scenes; at most {results['max_pushes']} pushes. The",
+        f"{results['tau']['validation_scenes']} validation scenes; the gated methods push at most "
+        f"{results.get('gated_max_pushes', results['max_pushes'])} times, heuristic and sac_no_gsp "
+        f"{results['max_pushes']} times. The",
         "paper's columns are its reported figures (its baseline is a height heuristic with a SAC trained without",
         "the GSP), not ours. heuristic_gsp and random_gsp push at the heuristic's or random points but stop like",
         "ours (P >= tau), so ours against them isolates the learnt push point from the gate.",
@@ -860,8 +876,9 @@ def compare_text(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _workdir_recipe(wd: Workdir, args) -> Recipe:
-    """A workdir's recipe with the command line's overrides (workers, candidates, --sweep's scenes)."""
+def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> Recipe:
+    """A workdir's recipe with the command line's overrides (workers, candidates, --sweep's
+    scenes, and ``gated_max_pushes`` where given)."""
     if not wd.recipe.is_file():
         raise FileNotFoundError(f"{wd.recipe} is missing: not a python -m jpg.train workdir")
     recipe = from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe))
@@ -873,6 +890,10 @@ def _workdir_recipe(wd: Workdir, args) -> Recipe:
         if args.scenes < 1:
             raise ValueError(f"--scenes must be at least 1, got {args.scenes}")
         recipe = replace(recipe, eval=replace(recipe.eval, validation_scenes=args.scenes))
+    if gated_max_pushes is not None:
+        if not 1 <= gated_max_pushes <= 50:
+            raise ValueError(f"--gated-max-pushes must be in [1, 50], got {gated_max_pushes}")
+        recipe = replace(recipe, eval=replace(recipe.eval, gated_max_pushes=gated_max_pushes))
     return recipe
 
 
@@ -902,6 +923,13 @@ def main(argv: list[str] | None = None) -> int:
         "--scenes", type=int, help="the validation block's first N scenes (default: eval.validation_scenes)"
     )
     parser.add_argument("--candidates", type=int, help="ours_critic's sampled actions (default: the recipe's)")
+    parser.add_argument(
+        "--gated-max-pushes",
+        type=int,
+        metavar="N",
+        help="the push budget of ours and the other gated methods in this run (not --against's; default: the "
+        "recipe's eval.gated_max_pushes): --sweep --gated-max-pushes 8 --against THE_SAME_WORKDIR compares budgets",
+    )
     parser.add_argument("--workers", type=int, help="worker processes (default: the recipe's [run] workers)")
     parser.add_argument("--json", help="also write the comparison here")
     parser.add_argument("--no-progress", action="store_true")
@@ -910,12 +938,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.against and not args.sweep:
             raise ValueError("--against compares two runs' sweeps: give --sweep too")
-        recipe = _workdir_recipe(wd, args)
+        recipe = _workdir_recipe(wd, args, args.gated_max_pushes)
         if args.sweep:
             res = None
             if args.against:  # both runs' sweeps, this one's first
                 other = Workdir(args.against)
-                res = compare_runs(wd.root, recipe, other.root, _workdir_recipe(other, args), not args.no_progress)
+                other_recipe = _workdir_recipe(other, args)
+                res = compare_runs(wd.root, recipe, other.root, other_recipe, not args.no_progress)
                 sweep = res["a"]["sweep"]
             else:
                 check_seeds(recipe, wd.root, require_sac=True)
@@ -923,6 +952,9 @@ def main(argv: list[str] | None = None) -> int:
             print(sweep_text(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold))
             out = {"block": "validation", "sweep": sweep}
             if res is not None:
+                print(f"\n--against {args.against}:")
+                print(sweep_text(res["b"]["sweep"], other_recipe.eval.tau_rule, other_recipe.eval.tau_threshold))
+                print()
                 print(compare_runs_text(res))
                 out["against"] = res
             if args.json:

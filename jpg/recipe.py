@@ -108,6 +108,10 @@ class EvalConfig:
     ``fixed`` keeps ``tau_threshold``; ``max_tcr`` takes the tau of ``sweep_taus`` (and
     ``tau_threshold``) with the highest task completion on them, ties going to fewer
     pushes, then to the lower tau. Table I then runs once on ``num_scenes`` test scenes.
+
+    ``max_pushes`` is the push count of the baselines that do not stop (``heuristic``,
+    ``sac_no_gsp``: the paper's five); ``gated_max_pushes`` is the budget of the methods that
+    push only while P < tau (:data:`GATED`), unset: ``max_pushes`` (:meth:`pushes`).
     """
 
     num_scenes: int = field(default=200, metadata=bounds(1, 1_000_000))  # test scenes: the block's first
@@ -115,10 +119,16 @@ class EvalConfig:
     tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
     tau_rule: str = field(default="max_tcr", metadata=choices(*TAU_RULES))
     max_pushes: int = field(default=5, metadata=bounds(0, 50))  # at most the scene's max_pushes (checked)
+    gated_max_pushes: int | None = field(default=None, metadata=bounds(0, 50))  # GATED methods' budget
     methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*ALL_METHODS))
     critic_candidates: int = field(default=64, metadata=bounds(1, 100_000))  # ours_critic's sampled actions
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
+
+    def pushes(self, method: str) -> int:
+        """The most pushes an episode of ``method`` (a column or run name) may make."""
+        gated = base_method(method) in GATED and self.gated_max_pushes is not None
+        return self.gated_max_pushes if gated else self.max_pushes
 
 
 @dataclass(frozen=True)

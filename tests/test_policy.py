@@ -138,6 +138,45 @@ def test_validation_sweep_alone(smoke_workdir, tmp_path, capsys):
     assert evaluate.main(["--workdir", str(work), "--against", str(twin)]) == 2
 
 
+def test_gated_push_budget_on_validation(smoke_workdir, tmp_path, capsys):
+    """eval.gated_max_pushes is the budget of the gated methods only, beyond the scene's own
+    cap; --sweep --gated-max-pushes N --against the same workdir compares two budgets, and an
+    episode that ended within the smaller budget is the same under the larger one."""
+    from jpg.config import from_dict
+    from jpg.recipe import EvalConfig, Recipe
+    from jpg.sim.config import load_scene
+
+    cfg = EvalConfig(max_pushes=5, gated_max_pushes=8)
+    assert [cfg.pushes(m) for m in ("ours", "ours-seed2", "ours_critic", "heuristic_gsp", "random_gsp")] == [8] * 5
+    assert [cfg.pushes(m) for m in ("heuristic", "sac_no_gsp-seed1", "direct")] == [5] * 3
+    assert EvalConfig(max_pushes=5).pushes("ours") == 5
+
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    recipe = from_dict(Recipe, json.loads((work / "recipe.json").read_text()))
+    small, big = recipe.eval.max_pushes, load_scene(recipe.collect.scene).max_pushes + 1  # beyond the scene's cap
+    out = tmp_path / "budget.json"
+    argv = ["--workdir", str(work), "--sweep", "--scenes", "2", "--no-progress", "--against", str(work)]
+    assert evaluate.main([*argv, "--gated-max-pushes", str(big), "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    res = json.loads(out.read_text())["against"]
+    assert (res["a"]["gated_max_pushes"], res["b"]["gated_max_pushes"]) == (big, small)
+    assert f"at most {big} pushes) against ours of" in text and "--against" in text
+    eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    ours = {(e["seed"], e["tau"], e["max_pushes"]): e for e in eps if e["method"] == "ours"}
+    longer = [e for (s, t, n), e in ours.items() if n == big]
+    assert longer and all(len(e["points"]) <= big for e in longer)
+    assert max(len(e["points"]) for e in longer) == big  # past the scene's cap: the eval's env allows it
+    for e in longer:
+        short = ours[(e["seed"], e["tau"], small)]
+        if len(short["points"]) < small or short["p"][-1] >= e["tau"] or short["out_of_workspace"]:
+            assert (e["points"], e["p"], e["grasp_success"]) == (short["points"], short["p"], short["grasp_success"])
+        else:  # the smaller budget ran out: the larger one goes on from the same pushes
+            assert e["points"][:small] == short["points"] and e["p"][: small + 1] == short["p"]
+    assert evaluate.main([*argv, "--gated-max-pushes", "0"]) == 2
+    assert "--gated-max-pushes must be in [1, 50], got 0" in capsys.readouterr().err
+
+
 def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     """python -m jpg.evaluate: ours against ours_critic on validation scenes only, paired."""
     work = tmp_path / "w"
