@@ -844,6 +844,8 @@ def compare(
         "tau": tau,
         "reference": methods[0],
         "critic_candidates": recipe.eval.critic_candidates,
+        "max_pushes": recipe.eval.max_pushes,
+        "gated_max_pushes": recipe.eval.pushes("ours"),
         "per_seed": per_seed,
     }
 
@@ -852,7 +854,8 @@ def compare_text(result: dict) -> str:
     """The comparison as one table per training seed (TCR, GSR, APC) and its paired lines."""
     lines = [
         f"validation scenes {result['scenes'][0]}-{result['scenes'][1]}, tau {result['tau']:g}, "
-        f"{result['reference']} against each other method"
+        f"{result['reference']} against each other method; the gated methods push at most "
+        f"{result['gated_max_pushes']} times, the others {result['max_pushes']}"
     ]
     for t in result["per_seed"]:
         lines.append(f"\ntraining seed {t['training_seed']}:")
@@ -891,8 +894,8 @@ def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> R
             raise ValueError(f"--scenes must be at least 1, got {args.scenes}")
         recipe = replace(recipe, eval=replace(recipe.eval, validation_scenes=args.scenes))
     if gated_max_pushes is not None:
-        if not 1 <= gated_max_pushes <= 50:
-            raise ValueError(f"--gated-max-pushes must be in [1, 50], got {gated_max_pushes}")
+        if not 0 <= gated_max_pushes <= 50:
+            raise ValueError(f"--gated-max-pushes must be in [0, 50], got {gated_max_pushes}")
         recipe = replace(recipe, eval=replace(recipe.eval, gated_max_pushes=gated_max_pushes))
     return recipe
 

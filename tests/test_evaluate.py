@@ -280,6 +280,8 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
                     "tau": t,
                     "max_pushes": n,
                     "new": True,
+                    **{"pushes": 0, "p": [0.5], "points": [], "grasped": True, "grasp_success": True},
+                    "out_of_workspace": False,
                     **evaluate.method_settings(m, init_args[1]),
                 }
 
@@ -312,3 +314,12 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
     assert evaluate._cache_key(key, {}) != evaluate._cache_key(key, {"still_p": evaluate.STILL_P})
     assert evaluate.method_settings("ours_critic-seed1", recipe) == {"critic_candidates": recipe.eval.critic_candidates}
     assert evaluate.method_settings("ours", recipe) == {} == evaluate.method_settings("direct", recipe)
+
+    # a comparison with a gated budget: the gated methods' jobs have it, the heuristic's not
+    gated = replace(recipe, eval=replace(recipe.eval, gated_max_pushes=recipe.eval.max_pushes + 1))
+    ex.jobs.clear()
+    res = evaluate.compare(work, gated, ["ours", "heuristic", "random_gsp"], 0.9, 1, progress=False, executor=ex)
+    assert sorted(j[0] for j in ex.jobs) == ["heuristic", "ours", "random_gsp"]
+    assert all(j[3] == recipe.eval.max_pushes + (j[0] != "heuristic") for j in ex.jobs)
+    assert (res["gated_max_pushes"], res["max_pushes"]) == (recipe.eval.max_pushes + 1, recipe.eval.max_pushes)
+    assert f"push at most {recipe.eval.max_pushes + 1} times" in evaluate.compare_text(res)

@@ -173,8 +173,8 @@ def test_gated_push_budget_on_validation(smoke_workdir, tmp_path, capsys):
             assert (e["points"], e["p"], e["grasp_success"]) == (short["points"], short["p"], short["grasp_success"])
         else:  # the smaller budget ran out: the larger one goes on from the same pushes
             assert e["points"][:small] == short["points"] and e["p"][: small + 1] == short["p"]
-    assert evaluate.main([*argv, "--gated-max-pushes", "0"]) == 2
-    assert "--gated-max-pushes must be in [1, 50], got 0" in capsys.readouterr().err
+    assert evaluate.main([*argv, "--gated-max-pushes", "51"]) == 2
+    assert "--gated-max-pushes must be in [0, 50], got 51" in capsys.readouterr().err
 
 
 def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
