@@ -704,6 +704,26 @@ def plot_sweep(results: dict, path: Path) -> None:
     plots.save(fig, path)
 
 
+def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scenes: int) -> None:
+    """Validation sweeps as task completion against pushes per episode, one curve per
+    ``(label, sweep, chosen tau)``, each point named by its tau and the chosen one ringed:
+    where two runs, or two budgets, trade pushes for completed tasks."""
+    fig, ax = plots.subplots(figsize=(6, 4.5))
+    for (label, sweep, chosen), color in zip(curves, ("tab:blue", "tab:orange", "tab:green", "tab:red")):
+        apc, tcr = [q["apc"] for q in sweep], [q["tcr"] for q in sweep]
+        ax.plot(apc, tcr, "o-", color=color, label=label)
+        for q in sweep:
+            ax.annotate(f"{q['tau']:g}", (q["apc"], q["tcr"]), textcoords="offset points", xytext=(4, -10), fontsize=7)
+            if q["tau"] == chosen:
+                ax.plot(q["apc"], q["tcr"], "o", ms=13, mfc="none", mec=color)
+    ax.set_xlabel("average push count (APC)")
+    ax.set_ylabel("task completion rate (TCR)")
+    ax.set_title(f"Validation sweeps of ours on {scenes} scenes (tau at each point; ringed: chosen)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    plots.save(fig, path)
+
+
 def _fmt_rate(m: dict, k: str) -> str:
     v, (lo, hi) = m[k], m["ci"][k]
     if math.isnan(v):
@@ -879,6 +899,10 @@ def compare_text(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _curve_label(root: Path, recipe: Recipe) -> str:
+    return f"{Path(root).name}, at most {recipe.eval.pushes('ours')} pushes"
+
+
 def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> Recipe:
     """A workdir's recipe with the command line's overrides (workers, candidates, --sweep's
     scenes, and ``gated_max_pushes`` where given)."""
@@ -935,12 +959,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--workers", type=int, help="worker processes (default: the recipe's [run] workers)")
     parser.add_argument("--json", help="also write the comparison here")
+    parser.add_argument(
+        "--plot", metavar="PNG", help="with --sweep: TCR against APC of the sweep (and --against's) as a figure"
+    )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
     wd = Workdir(args.workdir)
     try:
-        if args.against and not args.sweep:
-            raise ValueError("--against compares two runs' sweeps: give --sweep too")
+        if (args.against or args.plot) and not args.sweep:
+            raise ValueError(f"{'--against' if args.against else '--plot'} works on sweeps: give --sweep too")
         recipe = _workdir_recipe(wd, args, args.gated_max_pushes)
         if args.sweep:
             res = None
@@ -962,6 +989,17 @@ def main(argv: list[str] | None = None) -> int:
                 out["against"] = res
             if args.json:
                 Path(args.json).write_text(json.dumps(out, indent=1))
+            if args.plot:
+                curves = [
+                    (
+                        _curve_label(wd.root, recipe),
+                        sweep,
+                        choose_tau(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold),
+                    )
+                ]
+                if res is not None:
+                    curves.append((_curve_label(other.root, other_recipe), res["b"]["sweep"], res["b"]["tau"]))
+                plot_frontier(curves, Path(args.plot), len(recipe.validation_seeds()))
             return 0
         tau = args.tau
         if tau is None:

@@ -157,8 +157,10 @@ def test_gated_push_budget_on_validation(smoke_workdir, tmp_path, capsys):
     small, big = recipe.eval.max_pushes, load_scene(recipe.collect.scene).max_pushes + 1  # beyond the scene's cap
     out = tmp_path / "budget.json"
     argv = ["--workdir", str(work), "--sweep", "--scenes", "2", "--no-progress", "--against", str(work)]
-    assert evaluate.main([*argv, "--gated-max-pushes", str(big), "--json", str(out)]) == 0
+    png = tmp_path / "frontier.png"
+    assert evaluate.main([*argv, "--gated-max-pushes", str(big), "--json", str(out), "--plot", str(png)]) == 0
     text = capsys.readouterr().out
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     res = json.loads(out.read_text())["against"]
     assert (res["a"]["gated_max_pushes"], res["b"]["gated_max_pushes"]) == (big, small)
     assert f"at most {big} pushes) against ours of" in text and "--against" in text
@@ -173,6 +175,8 @@ def test_gated_push_budget_on_validation(smoke_workdir, tmp_path, capsys):
             assert (e["points"], e["p"], e["grasp_success"]) == (short["points"], short["p"], short["grasp_success"])
         else:  # the smaller budget ran out: the larger one goes on from the same pushes
             assert e["points"][:small] == short["points"] and e["p"][: small + 1] == short["p"]
+    assert evaluate.main(["--workdir", str(work), "--plot", str(png)]) == 2
+    assert "--plot works on sweeps: give --sweep too" in capsys.readouterr().err
     assert evaluate.main([*argv, "--gated-max-pushes", "51"]) == 2
     assert "--gated-max-pushes must be in [0, 50], got 51" in capsys.readouterr().err
 
