@@ -31,6 +31,11 @@ Three rewards (``SACStageConfig.reward``):
   constant 1 pays every push that stays above 0.5, so with a ``tau`` above 0.5 it pays
   more to hover below ``tau`` than to reach it; this one does not.
 
+With either, ``still_reward`` (unset: off) pays a push that did not move the scene (its
+latent changed by at most ``latent_delta``, relative) that value instead: Eq. 2 pays such
+a push 1 when P stays above 0.5, and in evaluation at a tau above 0.5 the mean action
+can repeat a push through empty space until the budget runs out.
+
 With either reward, a push that sends the target out of the workspace is a failure: the
 transition is terminal with reward -1 (Eq. 2's failure value), and P of a view without
 target pixels is 0 (:func:`jpg.predictor.without_target_is_zero`), not the GSP's guess on
@@ -98,7 +103,10 @@ class SACStageConfig:
     # tau_threshold, the paper's rule. Above tau_threshold, the scenes in between give
     # episodes that start where an evaluation at a higher tau still pushes
     skip_threshold: float | None = field(default=None, metadata=bounds(0.0, 1.01))
-    latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward
+    latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward; still_reward
+    # ours' rewards: a push that changes the latent by at most latent_delta (relative; the
+    # scene did not move) is paid this instead. Unset: Eq. 2 (or the gain) as it is
+    still_reward: float | None = field(default=None, metadata=bounds(-100.0, 100.0))
     grasp_reward: float = field(default=1.0, metadata=bounds(-100.0, 100.0))  # latent reward
     chunk_ticks: int = field(default=50, metadata=bounds(1, 100_000))
     ckpt_every: int = field(default=2, metadata=bounds(1, 100_000))  # chunks
@@ -118,10 +126,11 @@ class SACStageConfig:
             return f"agent.batch_size ({self.agent.batch_size}) cannot exceed agent.buffer_size"
         # a setting the chosen reward never reads is refused rather than silently ignored
         defaults = {f.name: f.default for f in fields(self)}
+        still = () if self.still_reward is not None else ("latent_delta",)
         unused = {
-            "gsp": ("latent_delta", "grasp_reward"),
-            "gsp_gain": ("reward_threshold", "latent_delta", "grasp_reward"),
-            "latent": ("reward_threshold", "skip_threshold"),
+            "gsp": (*still, "grasp_reward"),
+            "gsp_gain": ("reward_threshold", *still, "grasp_reward"),
+            "latent": ("reward_threshold", "skip_threshold", "still_reward"),
         }[self.reward]
         for name in unused:
             if getattr(self, name) != defaults[name]:
@@ -389,6 +398,9 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         if use_p:  # Eq. 2, or the gain alone
             gain = p2 - c.p
             r = gain if cfg.reward == "gsp_gain" else jnp.where(p2 > cfg.reward_threshold, 1.0 + gain, -1.0)
+            if cfg.still_reward is not None:  # a push that moved nothing
+                still = jnp.linalg.norm(z2 - c.z) <= cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)
+                r = jnp.where(still, cfg.still_reward, r)
             term = (p2 >= cfg.tau_threshold) | out
         else:
             moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from jpg import rollout
+from jpg.config import ConfigError, from_dict
 from jpg.predictor import random_predictor
 from jpg.sac import SACConfig
 from jpg.sim.env import PushGraspEnv
@@ -199,6 +200,39 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
         (seed0 + 2, 2, True, False),
     ]
     assert eps[0]["return"] == pytest.approx(float(want_r[:3].sum()), abs=1e-5)
+
+
+def test_still_reward_pays_a_push_that_moved_nothing():
+    """still_reward replaces Eq. 2's value for a push whose latent did not change (here the
+    latent is the view's P), also above Eq. 2's 0.5, where Eq. 2 pays such a push 1; a
+    target pushed out is still the failure value, and the recipe check refuses the setting
+    where the reward never reads it."""
+    seed0 = 2_000_000
+    script = {
+        seed0: [0.6, 0.6, 0.6, 0.65],  # above 0.5 (skip_threshold 0.95): two still pushes, then one that moves
+        seed0 + 1: [0.2, 0.2, "out"],  # a still push below 0.5, then the target leaves
+        **{seed0 + k: [0.99] for k in range(2, 12)},  # skipped (P >= 0.95 at the start) to the chunk's end
+    }
+    cfg = _cfg(
+        still_reward=-2.0,
+        tau_threshold=0.7,
+        skip_threshold=0.95,
+        max_pushes=3,
+        total_steps=5,
+        chunk_ticks=8,
+        first_seed=seed0,
+    )
+    host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
+    _, carry = _scripted_chunk(cfg, host)
+    n = int(carry.buf.size)
+    r = np.asarray(carry.buf.data["reward"])[:n]
+    q = lambda x: np.round(x * 255) / 255
+    np.testing.assert_allclose(r, [-2.0, -2.0, 1.0 + q(0.65) - q(0.6), -2.0, -1.0], atol=1e-5)
+    plain = _cfg(tau_threshold=0.7, skip_threshold=0.95, max_pushes=3, total_steps=5, chunk_ticks=8, first_seed=seed0)
+    _, carry = _scripted_chunk(plain, rollout.PushHost(_ScriptedEnv(script), seed0, plain.max_pushes))
+    np.testing.assert_allclose(np.asarray(carry.buf.data["reward"])[:n][:2], [1.0, 1.0], atol=1e-5)  # Eq. 2
+    with pytest.raises(ConfigError, match="still_reward = -1.0 is not used by reward = 'latent'"):
+        from_dict(rollout.SACStageConfig, {"reward": "latent", "still_reward": -1.0})
 
 
 @pytest.mark.parametrize("skip_threshold", [None, 0.95])
