@@ -509,8 +509,13 @@ def compare_runs(
         sweep, recs = _sweep(wd, r, progress, executor)
         tau = choose_tau(sweep, r.eval.tau_rule, r.eval.tau_threshold)
         eps = [[recs[_key((run, s, tau, r.eval.pushes(run)))] for s in seeds] for run in _runs_of(r, "ours")]
-        side[name] = {"workdir": str(wd), "tau": tau, "gated_max_pushes": r.eval.pushes("ours"), "sweep": sweep}
-        side[name]["episodes"] = eps
+        side[name] = {
+            "workdir": str(wd),
+            "tau": tau,
+            "gated_max_pushes": r.eval.pushes("ours"),
+            "sweep": sweep,
+            "episodes": eps,
+        }
     per_seed = [paired_tcr(x, y) for x, y in zip(side["a"]["episodes"], side["b"]["episodes"])]
     diffs = [d["diff"] for d in per_seed]
     return {
@@ -525,8 +530,7 @@ def compare_runs(
 
 
 def _side(side: dict) -> str:
-    budget = f", at most {side['gated_max_pushes']} pushes" if "gated_max_pushes" in side else ""
-    return f"tau {side['tau']:g}{budget}"
+    return f"tau {side['tau']:g}, at most {side['gated_max_pushes']} pushes"
 
 
 def compare_runs_text(res: dict) -> str:
@@ -990,13 +994,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.json:
                 Path(args.json).write_text(json.dumps(out, indent=1))
             if args.plot:
-                curves = [
-                    (
-                        _curve_label(wd.root, recipe),
-                        sweep,
-                        choose_tau(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold),
-                    )
-                ]
+                tau = res["a"]["tau"] if res else choose_tau(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold)
+                curves = [(_curve_label(wd.root, recipe), sweep, tau)]
                 if res is not None:
                     curves.append((_curve_label(other.root, other_recipe), res["b"]["sweep"], res["b"]["tau"]))
                 plot_frontier(curves, Path(args.plot), len(recipe.validation_seeds()))

@@ -395,15 +395,14 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
         out = reply.left_workspace
+        moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)  # the scene changed
         if use_p:  # Eq. 2, or the gain alone
             gain = p2 - c.p
             r = gain if cfg.reward == "gsp_gain" else jnp.where(p2 > cfg.reward_threshold, 1.0 + gain, -1.0)
             if cfg.still_reward is not None:  # a push that moved nothing
-                still = jnp.linalg.norm(z2 - c.z) <= cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)
-                r = jnp.where(still, cfg.still_reward, r)
+                r = jnp.where(moved, r, cfg.still_reward)
             term = (p2 >= cfg.tau_threshold) | out
         else:
-            moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)
             r = jnp.where(moved, 1.0, -1.0) + jnp.where(reply.grasp_success, cfg.grasp_reward, 0.0)
             term = out
         r = jnp.where(out, -1.0, r)  # pushing the target out of the workspace fails the episode

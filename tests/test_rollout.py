@@ -149,6 +149,19 @@ def _scripted_chunk(cfg, host, latent=4):
     return chunk, chunk(rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0)), None, None)
 
 
+def _scripted_buffer(cfg, script):
+    """The replay buffer's transitions (cut to its size) after one chunk over ``script``, and the host."""
+    host = rollout.PushHost(_ScriptedEnv(script), cfg.first_seed, cfg.max_pushes)
+    _, carry = _scripted_chunk(cfg, host)
+    n = int(carry.buf.size)
+    return {k: np.asarray(v)[:n] for k, v in carry.buf.data.items()}, host
+
+
+def _q(x):
+    """P as the scripted pixels carry it (a uint8 grey level)."""
+    return np.round(np.asarray(x) * 255) / 255
+
+
 @pytest.mark.parametrize("reward, threshold", [("gsp", 0.5), ("gsp", 0.7), ("gsp_gain", 0.5)])
 def test_gsp_rewards_and_terminal_transitions(reward, threshold):
     """Scripted P: rewards follow Eq. 2 on both sides of P(s') = reward_threshold (``gsp``;
@@ -173,14 +186,10 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
         chunk_ticks=12,
         first_seed=seed0,
     )
-    host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
-    _, carry = _scripted_chunk(cfg, host)
-    n = int(carry.buf.size)
-    d = {k: np.asarray(v)[:n] for k, v in carry.buf.data.items()}
-    q = lambda x: np.round(x * 255) / 255  # P as the scripted pixels carry it
-    want_p = q(np.array([0.3, 0.6, 0.4, 0.2, 0.3, 0.1, 0.2, 0.2]))
+    d, host = _scripted_buffer(cfg, script)
+    want_p = _q([0.3, 0.6, 0.4, 0.2, 0.3, 0.1, 0.2, 0.2])
     # the view after the target left shows no target: its P is 0, not the picture's 0.9
-    want_next = q(np.array([0.6, 0.4, 0.8, 0.3, 0.0, 0.2, 0.2, 0.2]))
+    want_next = _q([0.6, 0.4, 0.8, 0.3, 0.0, 0.2, 0.2, 0.2])
     np.testing.assert_allclose(d["obs"][:, -1], want_p, atol=1e-6)
     np.testing.assert_allclose(d["next_obs"][:, -1], want_next, atol=1e-6)
     if reward == "gsp":
@@ -213,24 +222,11 @@ def test_still_reward_pays_a_push_that_moved_nothing():
         seed0 + 1: [0.2, 0.2, "out"],  # a still push below 0.5, then the target leaves
         **{seed0 + k: [0.99] for k in range(2, 12)},  # skipped (P >= 0.95 at the start) to the chunk's end
     }
-    cfg = _cfg(
-        still_reward=-2.0,
-        tau_threshold=0.7,
-        skip_threshold=0.95,
-        max_pushes=3,
-        total_steps=5,
-        chunk_ticks=8,
-        first_seed=seed0,
-    )
-    host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
-    _, carry = _scripted_chunk(cfg, host)
-    n = int(carry.buf.size)
-    r = np.asarray(carry.buf.data["reward"])[:n]
-    q = lambda x: np.round(x * 255) / 255
-    np.testing.assert_allclose(r, [-2.0, -2.0, 1.0 + q(0.65) - q(0.6), -2.0, -1.0], atol=1e-5)
-    plain = _cfg(tau_threshold=0.7, skip_threshold=0.95, max_pushes=3, total_steps=5, chunk_ticks=8, first_seed=seed0)
-    _, carry = _scripted_chunk(plain, rollout.PushHost(_ScriptedEnv(script), seed0, plain.max_pushes))
-    np.testing.assert_allclose(np.asarray(carry.buf.data["reward"])[:n][:2], [1.0, 1.0], atol=1e-5)  # Eq. 2
+    base = dict(tau_threshold=0.7, skip_threshold=0.95, max_pushes=3, total_steps=5, chunk_ticks=8, first_seed=seed0)
+    r = _scripted_buffer(_cfg(still_reward=-2.0, **base), script)[0]["reward"]
+    np.testing.assert_allclose(r, [-2.0, -2.0, 1.0 + _q(0.65) - _q(0.6), -2.0, -1.0], atol=1e-5)
+    plain = _scripted_buffer(_cfg(**base), script)[0]["reward"]
+    np.testing.assert_allclose(plain[:2], [1.0, 1.0], atol=1e-5)  # Eq. 2
     with pytest.raises(ConfigError, match="still_reward = -1.0 is not used by reward = 'latent'"):
         from_dict(rollout.SACStageConfig, {"reward": "latent", "still_reward": -1.0})
 
@@ -243,10 +239,8 @@ def test_skip_threshold_moves_the_bar_for_skipping_a_scene(skip_threshold):
     seed0 = 2_000_000
     script = {seed0: [0.8, 0.9], seed0 + 1: [0.2, 0.3, 0.4, 0.3], seed0 + 2: [0.1, 0.1, 0.1, 0.1]}
     cfg = _cfg(tau_threshold=0.7, skip_threshold=skip_threshold, max_pushes=3, chunk_ticks=7, first_seed=seed0)
-    host = rollout.PushHost(_ScriptedEnv(script), seed0, cfg.max_pushes)
-    _, carry = _scripted_chunk(cfg, host)
-    done = np.asarray(carry.buf.data["done"])[: int(carry.buf.size)]
-    first_p = np.asarray(carry.buf.data["obs"])[: int(carry.buf.size), -1]
+    d, host = _scripted_buffer(cfg, script)
+    done, first_p = d["done"], d["obs"][:, -1]
     if skip_threshold is None:
         assert host.skipped == 1 and [e["seed"] for e in host.episodes] == [seed0 + 1]
         assert first_p[0] == pytest.approx(0.2, abs=0.01)
