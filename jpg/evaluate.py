@@ -15,6 +15,11 @@ method runs once on the test scenes with that tau. Methods (each episode starts 
   moved P by less than :data:`STILL_P` the next push is a sample of the policy's Gaussian
   (a key from the scene seed and the push's index) instead of its mean. The mean action is
   a function of the view, so after a push that changed nothing it repeats that push.
+* ``ours_contact`` (a variant a recipe may add): ours, except that a mean action whose push
+  would sweep empty floor as far as the depth image shows (:func:`push_touches`) gives way
+  to the first of ``eval.contact_candidates`` samples of the policy that meets something
+  (a key from the scene seed and the push's index; none: the mean). The record's
+  ``contact`` lists each push's choice: 0 the mean, i the i-th sample, -1 none met anything.
 * ``heuristic_gsp``, ``random_gsp`` (ablations, gated exactly like ours): the height
   heuristic's push point, or a uniform random one, while P < tau; then grasp. Ours
   against them tells the learnt push point from the gate.
@@ -64,6 +69,7 @@ from jpg.progress import bar as progress_bar
 from jpg.recipe import ALL_METHODS, GATED, Recipe, base_method, check_seeds, policy_run, trained_policy
 from jpg.sim.config import load_scene
 from jpg.sim.env import PushGraspEnv
+from jpg.sim.world import push_direction
 from jpg.workdir import Workdir
 
 PAPER = {  # the paper's Table I, as reported there (its baseline: height heuristic + SAC without GSP)
@@ -178,6 +184,53 @@ def metrics(episodes: list[dict]) -> dict:
 
 
 # ------------------------------------------------------------------ the heuristic
+def tray_points(depth: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(x, y, height)`` (H, W) in metres of every pixel of a depth image (metres from the
+    camera), lifted to the tray (pinhole camera looking straight down:
+    ``xy = floor_xy(pixel) * depth / eye_height``, height ``eye_height - depth``)."""
+    h, w = depth.shape
+    half_h = cam.view_m / 2
+    half_w = half_h * w / h
+    cols = (np.arange(w) + 0.5) / w * 2 * half_w - half_w
+    rows = half_h - (np.arange(h) + 0.5) / h * 2 * half_h
+    scale = depth / cam.eye_height_m
+    return cols[None, :] * scale, rows[:, None] * scale, cam.eye_height_m - depth
+
+
+# ours_contact's corridor: half its width across the push (the closed jaw's broad side
+# leads), how far it starts behind the contact point (the fingertips come down just behind
+# it, and the fingers and wrist around them) and how far above the fingertips a pixel must
+# stand to be in the way. Chosen by replaying pushes of ours on validation scenes and
+# comparing the test with what the simulator moved (session note of 2026-12-16).
+CONTACT_HALF_WIDTH_M = 0.02
+CONTACT_BACK_M = 0.02
+CONTACT_MARGIN_M = 0.0
+
+
+def push_touches(obs: dict, info: dict, scene_cfg, point: np.ndarray) -> bool:
+    """Whether the push at ``point`` (the action's [-1, 1]^3) would meet anything, as far as
+    the depth image shows: some pixel inside the corridor the closed gripper sweeps (from
+    ``CONTACT_BACK_M`` behind the contact point to ``length_m`` past it,
+    ``CONTACT_HALF_WIDTH_M`` to each side) stands more than ``CONTACT_MARGIN_M`` above the
+    fingertips' height. The push
+    geometry is the env's (``jpg.sim.world.push_direction``, the floor clearance). A push
+    for which this is false sweeps empty floor and moves nothing; the view cannot show what
+    hides under an overhang, so it is a test of the image, not of the scene."""
+    push = scene_cfg.push
+    box = np.asarray(push.box_m, float)
+    centre = np.asarray(info["target_position"], float)
+    contact = centre + np.asarray(point, float) * box / 2
+    tip_z = max(contact[2], push.floor_clearance_m)
+    d = push_direction(centre[:2], contact[:2], push)
+    x, y, height = tray_points(np.asarray(obs["depth"], float), scene_cfg.camera)
+    dx, dy = x - contact[0], y - contact[1]
+    along = dx * d[0] + dy * d[1]
+    across = -dx * d[1] + dy * d[0]
+    corridor = (along >= -CONTACT_BACK_M) & (along <= push.length_m)
+    corridor &= np.abs(across) <= CONTACT_HALF_WIDTH_M
+    return bool(np.any(corridor & (height > tip_z + CONTACT_MARGIN_M)))
+
+
 def heuristic_point(obs: dict, info: dict, scene_cfg, below_top_m: float = 0.01) -> np.ndarray:
     """The height baseline's push point, in the action's [-1, 1]^3 coordinates.
 
@@ -188,18 +241,9 @@ def heuristic_point(obs: dict, info: dict, scene_cfg, below_top_m: float = 0.01)
     and the floor clip the rest). With nothing but floor around, the box's highest point
     is used, the target included.
     """
-    cam = scene_cfg.camera
     box = np.asarray(scene_cfg.push.box_m, float)
     depth = np.asarray(obs["depth"], float)
-    h, w = depth.shape
-    half_h = cam.view_m / 2
-    half_w = half_h * w / h
-    cols = (np.arange(w) + 0.5) / w * 2 * half_w - half_w
-    rows = half_h - (np.arange(h) + 0.5) / h * 2 * half_h
-    scale = depth / cam.eye_height_m
-    x = cols[None, :] * scale
-    y = rows[:, None] * scale
-    height = cam.eye_height_m - depth
+    x, y, height = tray_points(depth, scene_cfg.camera)
     centre = np.asarray(info["target_position"], float)
     inside = (np.abs(x - centre[0]) <= box[0] / 2) & (np.abs(y - centre[1]) <= box[1] / 2)
     around = inside & (obs["mask"] == 0)
@@ -241,6 +285,8 @@ class Runner:
             if base_method(method) == "ours_critic":
                 critic = policy_lib.load_critic(run.policy)
                 self._policies[method] = pol.best_of(actor, critic, self.recipe.eval.critic_candidates)
+            elif base_method(method) == "ours_contact":
+                self._policies[method] = pol.candidates(actor, self.recipe.eval.contact_candidates)
             elif base_method(method) == "ours_resample":
                 point = pol.point(actor)  # the mean action, or with a key a sample
                 self._policies[method] = lambda z, p, mask, key, sample: point(z, p, mask, key if sample else None)
@@ -259,6 +305,7 @@ class Runner:
         base = base_method(method)
         stop_at_tau = base in GATED
         n_push = 0 if base == "direct" else max_pushes
+        contact = []  # ours_contact's choices
         rng = np.random.default_rng([seed, 11])  # random_gsp's points: the same for a scene, whatever runs it
         while len(points) < n_push and not (stop_at_tau and p >= tau):
             if frames:
@@ -268,10 +315,15 @@ class Runner:
             elif base == "random_gsp":
                 a = rng.uniform(-1.0, 1.0, 3).astype(np.float32)
             else:
-                key = jax.random.fold_in(jax.random.PRNGKey(seed), len(points))  # ours_critic's samples
+                key = jax.random.fold_in(jax.random.PRNGKey(seed), len(points))  # the variants' samples
                 if base == "ours_resample":
                     still = len(ps) >= 2 and abs(ps[-1] - ps[-2]) < STILL_P
                     a = self.policy(method)(z, p, obs["mask"], key, still)
+                elif base == "ours_contact":
+                    cands = self.policy(method)(z, p, obs["mask"], key)
+                    pick = next((i for i, c in enumerate(cands) if push_touches(obs, info, env.cfg, c)), -1)
+                    contact.append(pick)
+                    a = cands[max(pick, 0)]
                 else:
                     a = self.policy(method)(z, p, obs["mask"], key)
             obs, _, _, _, info = env.step({"primitive": 0, "point": a})
@@ -303,6 +355,8 @@ class Runner:
             "grasp_success": success,
             "out_of_workspace": not in_ws,
         }
+        if base == "ours_contact":
+            rec["contact"] = contact
         if frames:
             rec["frames"] = shots
         return rec
@@ -341,6 +395,7 @@ def _key(job: tuple) -> str:
 SETTINGS = {
     "ours_critic": ("critic_candidates",),
     "ours_resample": ("still_p",),
+    "ours_contact": ("contact_candidates", "contact_corridor_m"),
     "heuristic": ("heuristic_below_top_m",),
     "heuristic_gsp": ("heuristic_below_top_m",),
 }
@@ -351,6 +406,8 @@ def method_settings(method: str, recipe: Recipe) -> dict:
     values = {
         "critic_candidates": recipe.eval.critic_candidates,
         "still_p": STILL_P,
+        "contact_candidates": recipe.eval.contact_candidates,
+        "contact_corridor_m": [CONTACT_HALF_WIDTH_M, CONTACT_BACK_M, CONTACT_MARGIN_M],
         "heuristic_below_top_m": recipe.eval.heuristic_below_top_m,
     }
     return {k: values[k] for k in SETTINGS.get(base_method(method), ())}
@@ -868,6 +925,7 @@ def compare(
         "tau": tau,
         "reference": methods[0],
         "critic_candidates": recipe.eval.critic_candidates,
+        "contact_candidates": recipe.eval.contact_candidates,
         "max_pushes": recipe.eval.max_pushes,
         "gated_max_pushes": recipe.eval.pushes("ours"),
         "per_seed": per_seed,
@@ -916,7 +974,8 @@ def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> R
     if args.workers is not None:
         recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
     if args.candidates is not None:
-        recipe = replace(recipe, eval=replace(recipe.eval, critic_candidates=args.candidates))
+        ev = replace(recipe.eval, critic_candidates=args.candidates, contact_candidates=args.candidates)
+        recipe = replace(recipe, eval=ev)
     if args.sweep and args.scenes is not None:
         if args.scenes < 1:
             raise ValueError(f"--scenes must be at least 1, got {args.scenes}")
@@ -953,7 +1012,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--scenes", type=int, help="the validation block's first N scenes (default: eval.validation_scenes)"
     )
-    parser.add_argument("--candidates", type=int, help="ours_critic's sampled actions (default: the recipe's)")
+    parser.add_argument(
+        "--candidates", type=int, help="the sampled actions of ours_critic and ours_contact (default: the recipe's)"
+    )
     parser.add_argument(
         "--gated-max-pushes",
         type=int,

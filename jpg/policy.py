@@ -108,9 +108,7 @@ class Policy:
 
         def choose(actor, critic, z, p, mask, key):
             obs = self.features(z, p)
-            mean, log_std = self.agent.dist(actor, obs)
-            u = mean + jnp.exp(log_std) * jax.random.normal(key, (n, ACTION_DIM))
-            cand = jnp.concatenate([jnp.tanh(mean)[None], jnp.tanh(u)])
+            cand = self._candidates(actor, obs, key, n)
             q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (n + 1, obs.shape[0])), cand)
             return self.to_world(cand[jnp.argmax(q.min(axis=0))], self.frame(mask))
 
@@ -118,6 +116,29 @@ class Policy:
 
         def act(z, p, mask, key):
             return np.asarray(fn(actor, critic, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
+
+        return act
+
+    def _candidates(self, actor, obs, key, n: int) -> jax.Array:
+        """(n + 1, 3) actions in the policy's frame: the mean one, then ``n`` sampled from the
+        policy's squashed Gaussian at ``obs`` with ``key``."""
+        mean, log_std = self.agent.dist(actor, obs)
+        u = mean + jnp.exp(log_std) * jax.random.normal(key, (n, ACTION_DIM))
+        return jnp.concatenate([jnp.tanh(mean)[None], jnp.tanh(u)])
+
+    def candidates(self, actor, n: int = 16):
+        """A jitted ``(z, p, mask, key) -> points (n + 1, 3) float32 numpy`` in the env's
+        frame: the mean action first, then ``n`` samples (what ``ours_contact`` picks from)."""
+        if n < 1:
+            raise ValueError(f"candidates needs n >= 1 samples, got {n}")
+        fn = jax.jit(
+            lambda actor, z, p, mask, key: self.to_world(
+                self._candidates(actor, self.features(z, p), key, n), self.frame(mask)
+            )
+        )
+
+        def act(z, p, mask, key):
+            return np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
 
         return act
 

@@ -36,11 +36,12 @@ POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push polic
 METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
 # Columns a recipe may add: a trained policy acting another way (ours_critic: the best of
 # sampled actions under ours' critic, jpg.policy.Policy.best_of; ours_resample: ours, but a
-# sample of its policy instead of the mean after a push that left P where it was), and the
-# policy it uses
-VARIANTS = {"ours_critic": "ours", "ours_resample": "ours"}
-ALL_METHODS = ("ours", "ours_critic", "ours_resample", *METHODS[1:])  # the order of a table's columns
-GATED = ("ours", "ours_critic", "ours_resample", "heuristic_gsp", "random_gsp")  # stop pushing once P >= tau
+# sample of its policy instead of the mean after a push that left P where it was; ours_contact:
+# ours, but a sample that the depth image says meets something in place of a mean action that
+# would sweep empty floor), and the policy it uses
+VARIANTS = {"ours_critic": "ours", "ours_resample": "ours", "ours_contact": "ours"}
+ALL_METHODS = ("ours", "ours_critic", "ours_resample", "ours_contact", *METHODS[1:])  # a table's columns, in order
+GATED = ("ours", "ours_critic", "ours_resample", "ours_contact", "heuristic_gsp", "random_gsp")  # stop once P >= tau
 TAU_RULES = ("fixed", "max_tcr")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 
@@ -122,6 +123,7 @@ class EvalConfig:
     gated_max_pushes: int | None = field(default=None, metadata=bounds(0, 50))  # GATED methods' budget
     methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*ALL_METHODS))
     critic_candidates: int = field(default=64, metadata=bounds(1, 100_000))  # ours_critic's sampled actions
+    contact_candidates: int = field(default=64, metadata=bounds(1, 100_000))  # ours_contact's sampled actions
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
 

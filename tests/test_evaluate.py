@@ -2,11 +2,14 @@
 
 import json
 import math
+import shutil
 
+import jax
 import numpy as np
 import pytest
 
 from jpg import evaluate
+from jpg import policy as policy_lib
 
 
 def test_wilson_interval_known_values():
@@ -91,6 +94,78 @@ def test_heuristic_pushes_the_tallest_neighbour(env):
     # its top is 6 cm; the push goes 1 cm under it, clipped by the box's +2.5 cm over the target's centre
     assert offset[2] == pytest.approx(0.025, abs=1e-6)
     assert a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+
+
+def test_push_touches_reads_the_corridor_from_the_depth_image(env):
+    """A block 4 cm east of the target: a push starting between them towards the east meets it
+    (and the simulator moves it), one going west over empty floor does not (and moves
+    nothing), and one whose fingertips pass above the block's top does not either."""
+    scene = [
+        {"half_extents": [0.015, 0.015, 0.01], "position": [0.0, 0.0, 0.01], "yaw": 0.0},
+        {"half_extents": [0.012, 0.012, 0.015], "position": [0.045, 0.0, 0.015], "yaw": 0.0},
+    ]
+    box = np.asarray(env.cfg.push.box_m)
+
+    def point(offset):
+        return (np.asarray(offset, float) / (box / 2)).astype(np.float32)
+
+    for offset, touches in (
+        ([0.02, 0.0, -0.005], True),  # east, at 5 mm: through the block
+        ([-0.04, 0.0, -0.005], False),  # west, 2.5 cm clear of the target: empty floor
+        ([0.02, 0.0, 0.024], False),  # east, fingertips at 3.4 cm: over the block's 3 cm top
+    ):
+        obs, info = env.reset(seed=0, options={"scene": scene, "target": 0})
+        a = point(offset)
+        assert evaluate.push_touches(obs, info, env.cfg, a) is touches, offset
+        w = env.world
+        before = np.array([w.pose(b)[0] for b in w.blocks])
+        env.step({"primitive": 0, "point": a})
+        moved = np.abs(np.array([w.pose(b)[0] for b in w.blocks]) - before).max()
+        assert bool(moved > 0.005) is touches, (offset, moved)
+
+
+def test_ours_contact_replaces_a_push_into_empty_floor(smoke_workdir, tmp_path, monkeypatch):
+    """ours_contact pushes at the mean action when it meets something, else at the first
+    sample that does (recorded in ``contact``), and at the mean when none does."""
+    from jpg.config import from_dict
+    from jpg.recipe import Recipe
+
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval"))
+    recipe = from_dict(Recipe, json.loads((work / "recipe.json").read_text()))
+    runner = evaluate.Runner(work, recipe)
+    seed = recipe.seeds.validation[0]
+    cands = np.array([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2], [0.3, 0.3, 0.3], [0.4, 0.4, 0.4]], np.float32)
+    runner._policies["ours_contact"] = lambda z, p, mask, key: cands
+    for meets, want in (({0.1, 0.3}, 0), ({0.3, 0.4}, 2), (set(), -1)):
+        tried, pushed = [], []
+
+        def touches(obs, info, cfg, c, meets=meets, tried=tried):
+            tried.append(round(float(c[0]), 3))
+            return round(float(c[0]), 3) in meets
+
+        monkeypatch.setattr(evaluate, "push_touches", touches)
+
+        def step(action, step=runner.env.step, pushed=pushed):
+            pushed.append(action["point"])
+            return step(action)
+
+        monkeypatch.setattr(runner.env, "step", step)
+        rec = runner.episode("ours_contact", seed, tau=1.01, max_pushes=1)
+        assert rec["contact"] == [want]
+        np.testing.assert_array_equal(pushed[0], cands[max(want, 0)])  # none met anything: the mean
+        assert tried == [0.1, 0.2, 0.3, 0.4][: want + 1 if want >= 0 else 4]  # stops at the first that does
+        monkeypatch.undo()
+    # the real policy: the mean action first, then samples under the key
+    pol, actor = policy_lib.load(work / "ckpt" / "policy" / "ours")
+    obs, _ = runner.env.reset(seed=seed)
+    z = runner.predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
+    key = jax.random.PRNGKey(3)
+    got = pol.candidates(actor, 5)(z, 0.2, obs["mask"], key)
+    assert got.shape == (6, 3) and np.all(np.abs(got) <= 1)
+    np.testing.assert_array_equal(got[0], pol.greedy(actor)(z, 0.2, obs["mask"]))
+    assert np.abs(got[1:] - got[0]).max() > 1e-3
+    runner.close()
 
 
 def test_eval_checks_every_sac_runs_real_seed_range(tmp_path):

@@ -33,6 +33,17 @@ APPROACH_RADIUS_M = 0.08
 APPROACH_MARGIN_M = 0.015
 
 
+def push_direction(centre_xy, contact_xy, cfg) -> np.ndarray:
+    """The unit xy vector a push travels along (``PushConfig.direction``): away from the
+    target's centre through the contact point ("radial"; ``fixed_direction`` within
+    ``radial_min_m`` of the centre), or always ``fixed_direction`` ("fixed")."""
+    radial = np.asarray(contact_xy, float) - np.asarray(centre_xy, float)
+    if cfg.direction == "radial" and np.linalg.norm(radial) >= cfg.radial_min_m:
+        return radial / np.linalg.norm(radial)
+    direction = np.asarray(cfg.fixed_direction, float)
+    return direction / np.linalg.norm(direction)
+
+
 @dataclass(frozen=True)
 class BlockSpec:
     """One block: half extents (x, y, z) in its own frame, pose, colour."""
@@ -311,12 +322,7 @@ class World:
         centre, _ = self.pose(target)
         contact = centre + offset
         contact[2] = max(contact[2], cfg.floor_clearance_m)
-        radial = contact[:2] - centre[:2]
-        if cfg.direction == "radial" and np.linalg.norm(radial) >= cfg.radial_min_m:
-            direction = radial / np.linalg.norm(radial)
-        else:
-            direction = np.asarray(cfg.fixed_direction, float)
-            direction = direction / np.linalg.norm(direction)
+        direction = push_direction(centre[:2], contact[:2], cfg)
         # The jaw axis across the travel, so the closed fingers lead with their broad side;
         # the fingertips come down just behind the contact point, so that their leading
         # face starts at it.
