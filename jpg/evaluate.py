@@ -928,8 +928,75 @@ def compare(
         "contact_candidates": recipe.eval.contact_candidates,
         "max_pushes": recipe.eval.max_pushes,
         "gated_max_pushes": recipe.eval.pushes("ours"),
+        "runs": names,
         "per_seed": per_seed,
     }
+
+
+MOVED_M = 0.001  # replay_pushes: a block whose centre moved less than this was not moved
+
+
+def replay_pushes(workdir: Path, recipe: Recipe, result: dict, progress: bool = True) -> dict:
+    """What the pushes of :func:`compare`'s episodes did: each run's cached episodes replayed
+    in the env (the simulator is deterministic, so they are the same episodes), recording
+    before every push whether :func:`push_touches` says it meets something, and after it
+    whether any block's centre moved by ``MOVED_M`` or more. Per run: pushes, the still
+    ones (P moved by less than ``STILL_P``) and how many of those moved no block, the
+    episodes that used up their budget, the pushes after which P differs from the episode's
+    by more than 1e-5 (``p_differs``, 0 unless the replay is not the episode), and the
+    test's agreement with the simulator
+    (``touch_vs_moved``: ``[[empty, not moved], [empty, moved]], [[meets, not moved], [meets,
+    moved]]``)."""
+    tau, (first, last) = result["tau"], result["scenes"]
+    runner = Runner(workdir, recipe)
+    env = runner.env
+    out = {}
+    try:
+        for names in result["runs"].values():
+            jobs = [(n, s, tau, recipe.eval.pushes(n)) for n in names for s in range(first, last + 1)]
+            recs = run_jobs(workdir, recipe, jobs, progress=False)
+            for n in names:
+                eps = [recs[_key((n, s, tau, recipe.eval.pushes(n)))] for s in range(first, last + 1)]
+                counts = {"pushes": 0, "still": 0, "still_unmoved": 0, "episodes_out_of_pushes": 0, "p_differs": 0}
+                confusion = np.zeros((2, 2), int)
+                bar = progress_bar(eps, desc=f"replay {n}", unit="ep", progress=progress)
+                for rec in bar:
+                    env.rebuild()
+                    obs, info = env.reset(seed=rec["seed"])
+                    counts["episodes_out_of_pushes"] += rec["pushes"] == rec["max_pushes"] and rec["p"][-1] < tau
+                    for i, a in enumerate(rec["points"]):
+                        touches = push_touches(obs, info, env.cfg, np.asarray(a))
+                        w = env.world
+                        before = np.array([w.pose(b)[0] for b in w.blocks])
+                        obs, _, _, _, info = env.step({"primitive": 0, "point": np.asarray(a, np.float32)})
+                        _, p = runner.predictor.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+                        counts["p_differs"] += abs(p - rec["p"][i + 1]) > 1e-5  # 0 unless the replay is not the episode
+                        after = np.array([w.pose(b)[0] for b in w.blocks])
+                        moved = len(after) != len(before) or float(np.abs(after - before).max()) >= MOVED_M
+                        still = abs(rec["p"][i + 1] - rec["p"][i]) < STILL_P
+                        counts["pushes"] += 1
+                        counts["still"] += still
+                        counts["still_unmoved"] += still and not moved
+                        confusion[int(touches), int(moved)] += 1
+                bar.close()
+                out[n] = {**counts, "touch_vs_moved": confusion.tolist()}
+    finally:
+        runner.close()
+    return out
+
+
+def replay_text(replay: dict) -> str:
+    """:func:`replay_pushes`' counts, one line per run."""
+    lines = ["what the pushes did (replayed; a block moved: its centre by 1 mm or more)"]
+    for n, r in replay.items():
+        (e0, e1), (t0, t1) = r["touch_vs_moved"]
+        lines.append(
+            f"  {n:<20} {r['pushes']} pushes, {r['still']} still (P within {STILL_P}), {r['still_unmoved']} of them "
+            f"moved no block; {r['episodes_out_of_pushes']} episodes used up their pushes; push_touches: "
+            f"{e0 + e1} called empty ({e0} moved nothing), {t0 + t1} meeting something ({t1} moved a block)"
+            + (f"; P differs from the episode's after {r['p_differs']} pushes" if r["p_differs"] else "")
+        )
+    return "\n".join(lines)
 
 
 def compare_text(result: dict) -> str:
@@ -1022,6 +1089,12 @@ def main(argv: list[str] | None = None) -> int:
         help="the push budget of ours and the other gated methods in this run (not --against's; default: the "
         "recipe's eval.gated_max_pushes): --sweep --gated-max-pushes 8 --against THE_SAME_WORKDIR compares budgets",
     )
+    parser.add_argument(
+        "--replay",
+        action="store_true",
+        help="then replay the compared episodes in the env and count what their pushes moved (jpg.evaluate."
+        "replay_pushes): still pushes, pushes that moved nothing, and push_touches against the simulator",
+    )
     parser.add_argument("--workers", type=int, help="worker processes (default: the recipe's [run] workers)")
     parser.add_argument("--json", help="also write the comparison here")
     parser.add_argument(
@@ -1033,6 +1106,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if (args.against or args.plot) and not args.sweep:
             raise ValueError(f"{'--against' if args.against else '--plot'} works on sweeps: give --sweep too")
+        if args.replay and args.sweep:
+            raise ValueError("--replay replays a comparison's episodes: leave out --sweep")
         recipe = _workdir_recipe(wd, args, args.gated_max_pushes)
         if args.sweep:
             res = None
@@ -1078,6 +1153,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(compare_text(result))
+    if args.replay:
+        result["replay"] = replay_pushes(wd.root, recipe, result, progress=not args.no_progress)
+        print()
+        print(replay_text(result["replay"]))
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
     return 0

@@ -219,6 +219,33 @@ def test_tau_rule_and_paired_statistics():
         evaluate.paired_tcr(ours, other[::-1])
 
 
+def test_replay_counts_what_the_pushes_moved(smoke_workdir, tmp_path, capsys):
+    """``--replay`` replays a comparison's cached episodes: every push is counted once, the
+    replayed P are the episodes' own, and an episode whose record does not match the scene
+    (its points changed in the cache) is caught."""
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval"))
+    argv = ["--workdir", str(work), "--methods", "heuristic_gsp,random_gsp", "--tau", "0.99", "--scenes", "3"]
+    assert evaluate.main([*argv, "--replay", "--no-progress", "--json", str(tmp_path / "r.json")]) == 0
+    assert "what the pushes did" in capsys.readouterr().out
+    res = json.loads((tmp_path / "r.json").read_text())
+    eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    for method in ("heuristic_gsp", "random_gsp"):
+        r = res["replay"][method]
+        pushes = sum(e["pushes"] for e in eps if e["method"] == method)
+        assert pushes > 0 and r["pushes"] == pushes and np.sum(r["touch_vs_moved"]) == pushes
+        assert r["p_differs"] == 0 and 0 <= r["still_unmoved"] <= r["still"] <= pushes
+    # a cached episode whose pushes are not what the scene saw: the replay's P differ
+    for e in eps:
+        if e["method"] == "random_gsp" and e["pushes"]:
+            e["points"] = [[-p for p in a] for a in e["points"]]
+    (work / "eval" / "episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in eps))
+    assert evaluate.main([*argv, "--replay", "--no-progress", "--json", str(tmp_path / "r.json")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["replay"]["random_gsp"]["p_differs"] > 0
+    assert evaluate.main([*argv, "--replay", "--sweep"]) == 2
+    assert "leave out --sweep" in capsys.readouterr().err
+
+
 def test_smoke_results_table(smoke_workdir):
     from jpg.recipe import load_recipe
 
