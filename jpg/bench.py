@@ -425,7 +425,9 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     it). ``*_loop_overhead_pct`` is what the loop adds to the time spent inside the env,
     ``*_loop_ms_per_push`` its wall time per push (resets and grasps included), and
     ``bare_push_ms`` the env's push alone. Untrained encoder and GSP weights (the cost is
-    the same); tau > 1 so every episode makes 5 pushes."""
+    the same); tau > 1 so every episode makes 5 pushes. ``update_gflop`` is one update's
+    floating-point work as XLA counts it, ``update_gflop_per_s`` the rate one update per call
+    ran at: with them, the least time the recipe's updates can add to a push in sequence."""
     agent = SAC(SACConfig(), 129, 3)
     state = agent.init(jax.random.PRNGKey(0))
     buf = replay.init(10_000, transition_example(129, 3))
@@ -454,6 +456,12 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
             jax.block_until_ready(state)
             times.append((time.perf_counter() - t0) / k)
         out[name] = 1.0 / float(np.median(times))
+        if k == 1:  # XLA's own count of one update's floating-point work, and the rate it ran at
+            cost = fn.lower(state, buf, key).compile().cost_analysis()
+            flops = (cost[0] if isinstance(cost, list) else cost or {}).get("flops")
+            if flops:
+                out["update_gflop"] = flops / 1e9
+                out["update_gflop_per_s"] = flops / 1e9 * out[name]
 
     env = PushGraspEnv()
     pushes = []

@@ -115,7 +115,12 @@ def test_sac_bench_reports_every_figure(tmp_path):
         "sequential_loop_overhead_pct",
         "overlapped_loop_ms_per_push",
         "overlapped_loop_overhead_pct",
+        "update_gflop",
+        "update_gflop_per_s",
     }
+    # at least the two critics' forward products on a batch of 256 (132 -> 256 -> 256 -> 1)
+    assert 2 * 256 * 2 * (132 * 256 + 256 * 256 + 256) / 1e9 < f["update_gflop"] < 10
+    assert f["update_gflop_per_s"] == pytest.approx(f["update_gflop"] * f["updates_per_s_1_per_call"])
     assert f["loop_updates_per_push"] == load_recipe("train/default.toml").sac.agent.updates_per_step
     for loop in ("sequential", "overlapped"):
         # the env's time is part of the loop's wall time, so the loop adds a non-negative share
