@@ -855,6 +855,19 @@ def _per_seed_lines(results: dict) -> list[str]:
     return [*lines, ""]
 
 
+def _budget_sentence(results: dict) -> str:
+    """How many pushes each kind of method had, naming only the methods of the table."""
+    ms = results["methods"]
+    gated = [m for m in ALL_METHODS if m in ms and m in GATED]
+    others = [m for m in ALL_METHODS if m in ms and m not in GATED and m != "direct"]
+    parts = []
+    if gated:
+        parts.append(f"{', '.join(gated)} push at most {results.get('gated_max_pushes', results['max_pushes'])} times")
+    if others:
+        parts.append(f"{' and '.join(others)} {results['max_pushes']} times")
+    return f"{'; '.join(parts)}." if parts else ""
+
+
 def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
     lines = [
         f"# jpg: Table I from run `{recipe.name}`",
@@ -864,9 +877,7 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "Metrics: GSR = successful grasps / grasp attempts; TCR = episodes that end with the target grasped /",
         "episodes; APC = pushes per episode; PSR = pushes after which P rose / pushes (the same GSP for every",
         f"method). tau = {results['tau']['value']:g}, chosen by the rule '{results['tau']['rule']}' on "
-        f"{results['tau']['validation_scenes']} validation scenes; the gated methods push at most "
-        f"{results.get('gated_max_pushes', results['max_pushes'])} times, heuristic and sac_no_gsp "
-        f"{results['max_pushes']} times. The",
+        f"{results['tau']['validation_scenes']} validation scenes. {_budget_sentence(results)} The",
         "paper's columns are its reported figures (its baseline is a height heuristic with a SAC trained without",
         "the GSP), not ours. heuristic_gsp and random_gsp push at the heuristic's or random points but stop like",
         "ours (P >= tau), so ours against them isolates the learnt push point from the gate.",

@@ -246,6 +246,18 @@ def test_replay_counts_what_the_pushes_moved(smoke_workdir, tmp_path, capsys):
     assert "leave out --sweep" in capsys.readouterr().err
 
 
+def test_report_names_the_budgets_of_the_methods_it_has():
+    r = {"max_pushes": 5, "gated_max_pushes": 8}
+    both = {**r, "methods": dict.fromkeys(["ours", "heuristic_gsp", "heuristic", "sac_no_gsp", "direct"])}
+    assert (
+        evaluate._budget_sentence(both) == "ours, heuristic_gsp push at most 8 times; heuristic and sac_no_gsp 5 times."
+    )
+    gated = {**r, "methods": dict.fromkeys(["ours", "random_gsp", "direct"])}
+    assert evaluate._budget_sentence(gated) == "ours, random_gsp push at most 8 times."
+    old = {"max_pushes": 5, "methods": dict.fromkeys(["ours", "heuristic"])}  # before gated_max_pushes
+    assert evaluate._budget_sentence(old) == "ours push at most 5 times; heuristic 5 times."
+
+
 def test_smoke_results_table(smoke_workdir):
     from jpg.recipe import load_recipe
 
