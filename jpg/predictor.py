@@ -232,11 +232,14 @@ class GraspPredictor:
         if not lead_rgb == lead_d == lead_m:
             raise ValueError(f"rgb, depth and mask must share their batch shape, got {lead_rgb}, {lead_d} and {lead_m}")
         d = np.asarray(depth)
-        if not np.all(np.isfinite(d)):
-            raise ValueError("depth must be finite (metres from the camera); it holds NaN or infinity")
         lo, hi = self.depth_range_m
-        if d.min() < lo - 1e-3 or d.max() > hi + 1e-3:
-            raise ValueError(f"depth must lie in the camera's range [{lo}, {hi}] m, got [{d.min():.4f}, {d.max():.4f}]")
+        # one pass for the range, which NaN (min and max propagate it) and infinity fail too;
+        # a separate isfinite pass cost 5 % of one observation's latency (python -m jpg.bench gsp)
+        d_min, d_max = d.min(), d.max()
+        if not (lo - 1e-3 <= d_min and d_max <= hi + 1e-3):
+            if not np.all(np.isfinite(d)):
+                raise ValueError("depth must be finite (metres from the camera); it holds NaN or infinity")
+            raise ValueError(f"depth must lie in the camera's range [{lo}, {hi}] m, got [{d_min:.4f}, {d_max:.4f}]")
         m = np.asarray(mask)
         if m.max() > 1:
             raise ValueError(f"mask must hold only 0 and 1, got values up to {m.max()}")

@@ -49,6 +49,12 @@ def test_the_observation_changes_the_prediction(predictor, obs):
     assert np.ptp(p) > 0  # not a constant
 
 
+def _one_pixel(d, value):
+    d = d.copy()
+    d[10, 20] = value
+    return d
+
+
 @pytest.mark.parametrize(
     "change, exc, words",
     [
@@ -57,7 +63,11 @@ def test_the_observation_changes_the_prediction(predictor, obs):
         (lambda r, d, m: (r[:32], d, m), ValueError, r"rgb must have shape \(64, 64, 3\)"),
         (lambda r, d, m: (r, d[None, None], m), ValueError, "depth must have shape"),
         (lambda r, d, m: (r, np.where(d > 0, np.nan, d).astype(np.float32), m), ValueError, "finite"),
+        (lambda r, d, m: (r, _one_pixel(d, np.nan), m), ValueError, "finite"),  # one pixel among good ones
+        (lambda r, d, m: (r, _one_pixel(d, np.inf), m), ValueError, "finite"),
+        (lambda r, d, m: (r, _one_pixel(d, -np.inf), m), ValueError, "finite"),
         (lambda r, d, m: (r, d + np.float32(5.0), m), ValueError, "camera's range"),
+        (lambda r, d, m: (r, _one_pixel(d, -0.5), m), ValueError, r"camera's range .* got \[-0.5000"),
         (lambda r, d, m: (r, d, m * 3), ValueError, "only 0 and 1"),
         (lambda r, d, m: (r[None], d[None], m[None][:, :, :]), None, None),
         (lambda r, d, m: (r[None].repeat(2, 0), d[None], m[None]), ValueError, "share their batch shape"),
