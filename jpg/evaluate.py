@@ -200,8 +200,8 @@ def tray_points(depth: np.ndarray, cam) -> tuple[np.ndarray, np.ndarray, np.ndar
 # ours_contact's corridor: half its width across the push (the closed jaw's broad side
 # leads), how far it starts behind the contact point (the fingertips come down just behind
 # it, and the fingers and wrist around them) and how far above the fingertips a pixel must
-# stand to be in the way. Chosen by replaying pushes of ours on validation scenes and
-# comparing the test with what the simulator moved (session note of 2026-12-16).
+# stand to be in the way. Chosen on replays of ours' pushes on validation scenes, the test
+# against what the simulator moved (python -m jpg.evaluate ... --replay measures it).
 CONTACT_HALF_WIDTH_M = 0.02
 CONTACT_BACK_M = 0.02
 CONTACT_MARGIN_M = 0.0
@@ -278,7 +278,8 @@ class Runner:
     def policy(self, method: str):
         """``(z, p, mask, key) -> push point`` of the trained policy ``method``: its mean action,
         or for ``ours_critic`` the best of ``eval.critic_candidates`` samples under its critic;
-        ``ours_resample``'s takes ``sample`` too (a sampled action when true)."""
+        ``ours_resample``'s takes ``sample`` too (a sampled action when true); ``ours_contact``'s
+        gives the mean action and ``eval.contact_candidates`` samples, (n + 1, 3)."""
         if method not in self._policies:
             run = self.workdir.sac(policy_run(method))
             pol, actor = policy_lib.load(run.policy)
@@ -862,10 +863,13 @@ def _budget_sentence(results: dict) -> str:
     others = [m for m in ALL_METHODS if m in ms and m not in GATED and m != "direct"]
     parts = []
     if gated:
-        parts.append(f"{', '.join(gated)} push at most {results.get('gated_max_pushes', results['max_pushes'])} times")
+        verb = "pushes" if len(gated) == 1 else "push"
+        parts.append(
+            f"{', '.join(gated)} {verb} at most {results.get('gated_max_pushes', results['max_pushes'])} times"
+        )
     if others:
         parts.append(f"{' and '.join(others)} {results['max_pushes']} times")
-    return f"{'; '.join(parts)}." if parts else ""
+    return f"{'; '.join(parts)}. " if parts else ""
 
 
 def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
@@ -877,7 +881,7 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "Metrics: GSR = successful grasps / grasp attempts; TCR = episodes that end with the target grasped /",
         "episodes; APC = pushes per episode; PSR = pushes after which P rose / pushes (the same GSP for every",
         f"method). tau = {results['tau']['value']:g}, chosen by the rule '{results['tau']['rule']}' on "
-        f"{results['tau']['validation_scenes']} validation scenes. {_budget_sentence(results)} The",
+        f"{results['tau']['validation_scenes']} validation scenes. {_budget_sentence(results)}The",
         "paper's columns are its reported figures (its baseline is a height heuristic with a SAC trained without",
         "the GSP), not ours. heuristic_gsp and random_gsp push at the heuristic's or random points but stop like",
         "ours (P >= tau), so ours against them isolates the learnt push point from the gate.",
@@ -951,7 +955,8 @@ def replay_pushes(workdir: Path, recipe: Recipe, result: dict, progress: bool = 
     """What the pushes of :func:`compare`'s episodes did: each run's cached episodes replayed
     in the env (the simulator is deterministic, so they are the same episodes), recording
     before every push whether :func:`push_touches` says it meets something, and after it
-    whether any block's centre moved by ``MOVED_M`` or more. Per run: pushes, the still
+    whether any block's centre moved by ``MOVED_M`` or more (a block turned in place counts
+    as not moved). Per run: pushes, the still
     ones (P moved by less than ``STILL_P``) and how many of those moved no block, the
     episodes that used up their budget, the pushes after which P differs from the episode's
     by more than 1e-5 (``p_differs``, 0 unless the replay is not the episode), and the
@@ -963,34 +968,40 @@ def replay_pushes(workdir: Path, recipe: Recipe, result: dict, progress: bool = 
     env = runner.env
     out = {}
     try:
-        for names in result["runs"].values():
-            jobs = [(n, s, tau, recipe.eval.pushes(n)) for n in names for s in range(first, last + 1)]
-            recs = run_jobs(workdir, recipe, jobs, progress=False)
-            for n in names:
-                eps = [recs[_key((n, s, tau, recipe.eval.pushes(n)))] for s in range(first, last + 1)]
-                counts = {"pushes": 0, "still": 0, "still_unmoved": 0, "episodes_out_of_pushes": 0, "p_differs": 0}
-                confusion = np.zeros((2, 2), int)
-                bar = progress_bar(eps, desc=f"replay {n}", unit="ep", progress=progress)
-                for rec in bar:
-                    env.rebuild()
-                    obs, info = env.reset(seed=rec["seed"])
-                    counts["episodes_out_of_pushes"] += rec["pushes"] == rec["max_pushes"] and rec["p"][-1] < tau
-                    for i, a in enumerate(rec["points"]):
-                        touches = push_touches(obs, info, env.cfg, np.asarray(a))
-                        w = env.world
-                        before = np.array([w.pose(b)[0] for b in w.blocks])
-                        obs, _, _, _, info = env.step({"primitive": 0, "point": np.asarray(a, np.float32)})
-                        _, p = runner.predictor.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
-                        counts["p_differs"] += abs(p - rec["p"][i + 1]) > 1e-5  # 0 unless the replay is not the episode
-                        after = np.array([w.pose(b)[0] for b in w.blocks])
-                        moved = len(after) != len(before) or float(np.abs(after - before).max()) >= MOVED_M
-                        still = abs(rec["p"][i + 1] - rec["p"][i]) < STILL_P
-                        counts["pushes"] += 1
-                        counts["still"] += still
-                        counts["still_unmoved"] += still and not moved
-                        confusion[int(touches), int(moved)] += 1
-                bar.close()
-                out[n] = {**counts, "touch_vs_moved": confusion.tolist()}
+        # a method without a trained policy has one name for every training seed: replay it once
+        names = list(dict.fromkeys(n for ns in result["runs"].values() for n in ns))
+        jobs = [(n, s, tau, recipe.eval.pushes(n)) for n in names for s in range(first, last + 1)]
+        recs = run_jobs(workdir, recipe, jobs, progress=False)
+        for n in names:
+            eps = [recs[_key((n, s, tau, recipe.eval.pushes(n)))] for s in range(first, last + 1)]
+            counts = {"pushes": 0, "still": 0, "still_unmoved": 0, "episodes_out_of_pushes": 0, "p_differs": 0}
+            confusion = np.zeros((2, 2), int)
+            bar = progress_bar(eps, desc=f"replay {n}", unit="ep", progress=progress)
+            for rec in bar:
+                env.rebuild()
+                obs, info = env.reset(seed=rec["seed"])
+                # as outcomes(): the budget used up, the target still there (and, if gated, P < tau)
+                counts["episodes_out_of_pushes"] += (
+                    not rec["out_of_workspace"]
+                    and rec["pushes"] == rec["max_pushes"]
+                    and (base_method(n) not in GATED or rec["p"][-1] < tau)
+                )
+                for i, a in enumerate(rec["points"]):
+                    touches = push_touches(obs, info, env.cfg, np.asarray(a))
+                    w = env.world
+                    before = np.array([w.pose(b)[0] for b in w.blocks])
+                    obs, _, _, _, info = env.step({"primitive": 0, "point": np.asarray(a, np.float32)})
+                    _, p = runner.predictor.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+                    counts["p_differs"] += abs(p - rec["p"][i + 1]) > 1e-5  # 0 unless the replay is not the episode
+                    after = np.array([w.pose(b)[0] for b in w.blocks])
+                    moved = len(after) != len(before) or float(np.abs(after - before).max()) >= MOVED_M
+                    still = abs(rec["p"][i + 1] - rec["p"][i]) < STILL_P
+                    counts["pushes"] += 1
+                    counts["still"] += still
+                    counts["still_unmoved"] += still and not moved
+                    confusion[int(touches), int(moved)] += 1
+            bar.close()
+            out[n] = {**counts, "touch_vs_moved": confusion.tolist()}
     finally:
         runner.close()
     return out
@@ -1165,7 +1176,11 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(compare_text(result))
     if args.replay:
-        result["replay"] = replay_pushes(wd.root, recipe, result, progress=not args.no_progress)
+        try:
+            result["replay"] = replay_pushes(wd.root, recipe, result, progress=not args.no_progress)
+        except (ConfigError, ValueError, FileNotFoundError, RuntimeError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
         print()
         print(replay_text(result["replay"]))
     if args.json:

@@ -233,8 +233,8 @@ class GraspPredictor:
             raise ValueError(f"rgb, depth and mask must share their batch shape, got {lead_rgb}, {lead_d} and {lead_m}")
         d = np.asarray(depth)
         lo, hi = self.depth_range_m
-        # one pass for the range, which NaN (min and max propagate it) and infinity fail too;
-        # a separate isfinite pass cost 5 % of one observation's latency (python -m jpg.bench gsp)
+        # the range test alone (a min and a max), which NaN (both propagate it) and infinity
+        # fail too; a separate isfinite pass cost 5 % of one observation's latency
         d_min, d_max = d.min(), d.max()
         if not (lo - 1e-3 <= d_min and d_max <= hi + 1e-3):
             if not np.all(np.isfinite(d)):

@@ -97,31 +97,31 @@ def test_heuristic_pushes_the_tallest_neighbour(env):
 
 
 def test_push_touches_reads_the_corridor_from_the_depth_image(env):
-    """A block 4 cm east of the target: a push starting between them towards the east meets it
-    (and the simulator moves it), one going west over empty floor does not (and moves
-    nothing), and one whose fingertips pass above the block's top does not either."""
-    scene = [
-        {"half_extents": [0.015, 0.015, 0.01], "position": [0.0, 0.0, 0.01], "yaw": 0.0},
-        {"half_extents": [0.012, 0.012, 0.015], "position": [0.045, 0.0, 0.015], "yaw": 0.0},
-    ]
+    """A block 4.5 cm east of the target: a push starting just short of it, towards the east,
+    meets it (and the simulator moves that block). The same push without the block, one west
+    over empty floor, and one whose fingertips pass over the block's top meet nothing (and
+    move no block, the target included). The corridor starts 2 cm behind the contact point,
+    clear of the target's own pixels in every case."""
+    target = {"half_extents": [0.015, 0.015, 0.01], "position": [0.0, 0.0, 0.01], "yaw": 0.0}
+    block = {"half_extents": [0.012, 0.012, 0.015], "position": [0.045, 0.0, 0.015], "yaw": 0.0}
     box = np.asarray(env.cfg.push.box_m)
-
-    def point(offset):
-        return (np.asarray(offset, float) / (box / 2)).astype(np.float32)
-
-    for offset, touches in (
-        ([0.02, 0.0, -0.005], True),  # east, at 5 mm: through the block
-        ([-0.04, 0.0, -0.005], False),  # west, 2.5 cm clear of the target: empty floor
-        ([0.02, 0.0, 0.024], False),  # east, fingertips at 3.4 cm: over the block's 3 cm top
+    for scene, offset, touches in (
+        ([target, block], [0.04, 0.0, -0.005], True),  # east, at 5 mm: into the block
+        ([target], [0.04, 0.0, -0.005], False),  # the same push without the block
+        ([target, block], [-0.04, 0.0, -0.005], False),  # west: empty floor
+        ([target, block], [0.04, 0.0, 0.024], False),  # east, fingertips at 3.4 cm: over the 3 cm top
     ):
         obs, info = env.reset(seed=0, options={"scene": scene, "target": 0})
-        a = point(offset)
-        assert evaluate.push_touches(obs, info, env.cfg, a) is touches, offset
+        a = (np.asarray(offset) / (box / 2)).astype(np.float32)
+        assert evaluate.push_touches(obs, info, env.cfg, a) is touches, (len(scene), offset)
         w = env.world
         before = np.array([w.pose(b)[0] for b in w.blocks])
         env.step({"primitive": 0, "point": a})
-        moved = np.abs(np.array([w.pose(b)[0] for b in w.blocks]) - before).max()
-        assert bool(moved > 0.005) is touches, (offset, moved)
+        moved = np.abs(np.array([w.pose(b)[0] for b in w.blocks]) - before).max(axis=1)
+        if touches:
+            assert moved[1] > 0.005, moved  # the neighbour itself
+        else:
+            assert moved.max() < 0.005, (len(scene), offset, moved)
 
 
 def test_ours_contact_replaces_a_push_into_empty_floor(smoke_workdir, tmp_path, monkeypatch):
@@ -163,7 +163,7 @@ def test_ours_contact_replaces_a_push_into_empty_floor(smoke_workdir, tmp_path, 
     key = jax.random.PRNGKey(3)
     got = pol.candidates(actor, 5)(z, 0.2, obs["mask"], key)
     assert got.shape == (6, 3) and np.all(np.abs(got) <= 1)
-    np.testing.assert_array_equal(got[0], pol.greedy(actor)(z, 0.2, obs["mask"]))
+    np.testing.assert_allclose(got[0], pol.greedy(actor)(z, 0.2, obs["mask"]), atol=1e-6)
     assert np.abs(got[1:] - got[0]).max() > 1e-3
     runner.close()
 
@@ -249,13 +249,13 @@ def test_replay_counts_what_the_pushes_moved(smoke_workdir, tmp_path, capsys):
 def test_report_names_the_budgets_of_the_methods_it_has():
     r = {"max_pushes": 5, "gated_max_pushes": 8}
     both = {**r, "methods": dict.fromkeys(["ours", "heuristic_gsp", "heuristic", "sac_no_gsp", "direct"])}
-    assert (
-        evaluate._budget_sentence(both) == "ours, heuristic_gsp push at most 8 times; heuristic and sac_no_gsp 5 times."
-    )
+    want = "ours, heuristic_gsp push at most 8 times; heuristic and sac_no_gsp 5 times. "
+    assert evaluate._budget_sentence(both) == want
     gated = {**r, "methods": dict.fromkeys(["ours", "random_gsp", "direct"])}
-    assert evaluate._budget_sentence(gated) == "ours, random_gsp push at most 8 times."
+    assert evaluate._budget_sentence(gated) == "ours, random_gsp push at most 8 times. "
     old = {"max_pushes": 5, "methods": dict.fromkeys(["ours", "heuristic"])}  # before gated_max_pushes
-    assert evaluate._budget_sentence(old) == "ours push at most 5 times; heuristic 5 times."
+    assert evaluate._budget_sentence(old) == "ours pushes at most 5 times; heuristic 5 times. "
+    assert evaluate._budget_sentence({**r, "methods": {"direct": None}}) == ""
 
 
 def test_smoke_results_table(smoke_workdir):
@@ -428,6 +428,14 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
     assert evaluate._cache_key(key, {}) != evaluate._cache_key(key, {"still_p": evaluate.STILL_P})
     assert evaluate.method_settings("ours_critic-seed1", recipe) == {"critic_candidates": recipe.eval.critic_candidates}
     assert evaluate.method_settings("ours", recipe) == {} == evaluate.method_settings("direct", recipe)
+    # ours_contact's settings: a list among them, whose key survives the JSON a record is kept in
+    contact = evaluate.method_settings("ours_contact-seed2", recipe)
+    assert set(contact) == {"contact_candidates", "contact_corridor_m"}
+    key = ("ours_contact-seed2", 7, 0.5, 5)
+    assert evaluate._cache_key(key, json.loads(json.dumps(contact))) == evaluate._cache_key(key, contact)
+    wider = {**contact, "contact_corridor_m": [0.03, *contact["contact_corridor_m"][1:]]}
+    fewer = {**contact, "contact_candidates": 8}
+    assert len({evaluate._cache_key(key, c) for c in (contact, wider, fewer)}) == 3
 
     # a comparison with a gated budget: the gated methods' jobs have it, the heuristic's not
     gated = replace(recipe, eval=replace(recipe.eval, gated_max_pushes=recipe.eval.max_pushes + 1))

@@ -55,6 +55,16 @@ def _one_pixel(d, value):
     return d
 
 
+def test_one_bad_depth_pixel_in_a_batch_is_refused(predictor, obs):
+    d = obs["depth"][:2].copy()
+    d[1, 5, 7] = np.nan  # the second observation only
+    with pytest.raises(ValueError, match="finite"):
+        predictor(obs["rgb"][:2], d, obs["mask"][:2])
+    d[1, 5, 7] = 2.0  # beyond the far plane
+    with pytest.raises(ValueError, match="camera's range"):
+        predictor(obs["rgb"][:2], d, obs["mask"][:2])
+
+
 @pytest.mark.parametrize(
     "change, exc, words",
     [
