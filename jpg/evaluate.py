@@ -212,10 +212,10 @@ def push_touches(obs: dict, info: dict, scene_cfg, point: np.ndarray) -> bool:
     the depth image shows: some pixel inside the corridor the closed gripper sweeps (from
     ``CONTACT_BACK_M`` behind the contact point to ``length_m`` past it,
     ``CONTACT_HALF_WIDTH_M`` to each side) stands more than ``CONTACT_MARGIN_M`` above the
-    fingertips' height. The push
-    geometry is the env's (``jpg.sim.world.push_direction``, the floor clearance). A push
-    for which this is false sweeps empty floor and moves nothing; the view cannot show what
-    hides under an overhang, so it is a test of the image, not of the scene."""
+    fingertips' height. The push geometry is the env's (``jpg.sim.world.push_direction``,
+    the floor clearance). A push for which this is false sweeps empty floor and moves
+    nothing; the view cannot show what hides under an overhang, so it is a test of the
+    image, not of the scene."""
     push = scene_cfg.push
     box = np.asarray(push.box_m, float)
     centre = np.asarray(info["target_position"], float)
