@@ -88,11 +88,7 @@ class Policy:
         """A jitted ``(z, p, mask, key=None) -> point (3,) float32 numpy``: the mean action, or
         with ``key`` an action sampled from the policy's squashed Gaussian."""
         fn = jax.jit(lambda actor, z, p, mask, key: self.act(actor, z, p, self.frame(mask), key)[1])
-
-        def act(z, p, mask, key=None):
-            return np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
-
-        return act
+        return _on_numpy(fn, actor)
 
     def greedy(self, actor):
         """A jitted ``(z, p, mask) -> point (3,) float32 numpy`` of the mean action (evaluation)."""
@@ -112,12 +108,7 @@ class Policy:
             q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (n + 1, obs.shape[0])), cand)
             return self.to_world(cand[jnp.argmax(q.min(axis=0))], self.frame(mask))
 
-        fn = jax.jit(choose)
-
-        def act(z, p, mask, key):
-            return np.asarray(fn(actor, critic, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
-
-        return act
+        return _on_numpy(jax.jit(choose), actor, critic)
 
     def _candidates(self, actor, obs, key, n: int) -> jax.Array:
         """(n + 1, 3) actions in the policy's frame: the mean one, then ``n`` sampled from the
@@ -126,7 +117,7 @@ class Policy:
         u = mean + jnp.exp(log_std) * jax.random.normal(key, (n, ACTION_DIM))
         return jnp.concatenate([jnp.tanh(mean)[None], jnp.tanh(u)])
 
-    def candidates(self, actor, n: int = 16):
+    def candidates(self, actor, n: int = 64):
         """A jitted ``(z, p, mask, key) -> points (n + 1, 3) float32 numpy`` in the env's
         frame: the mean action first, then ``n`` samples (what ``ours_contact`` picks from)."""
         if n < 1:
@@ -136,11 +127,7 @@ class Policy:
                 self._candidates(actor, self.features(z, p), key, n), self.frame(mask)
             )
         )
-
-        def act(z, p, mask, key):
-            return np.asarray(fn(actor, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
-
-        return act
+        return _on_numpy(fn, actor)
 
     def settings(self) -> dict:
         """What :func:`load` needs to rebuild the policy (JSON)."""
@@ -152,6 +139,16 @@ class Policy:
             "latent_mean": self.z_mean.tolist(),
             "latent_std": self.z_std.tolist(),
         }
+
+
+def _on_numpy(fn, *params):
+    """``fn(*params, z, p, mask, key)`` (jitted) as ``(z, p, mask, key=None) -> float32 numpy``:
+    the latent and P given as arrays or floats, the result brought back to the host."""
+
+    def act(z, p, mask, key=None):
+        return np.asarray(fn(*params, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
+
+    return act
 
 
 def pusher(workdir: str | Path, run: str = "ours"):
