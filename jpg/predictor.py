@@ -44,6 +44,14 @@ SMALL_BATCH_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_mult
 # throughput here, the same bits)
 BATCH_CHUNK = 32
 
+# One observation as the env gives it (numpy arrays of exactly the right dtypes and shapes, depth
+# within range, a 0/1 mask) is checked by identity tests and three bare ufunc reductions before
+# the compiled program; anything else takes the general checks (:meth:`GraspPredictor._check`),
+# which raise the errors. Right after the program (whose weights pass through the cache), every
+# Python and numpy call costs several times what it costs in a loop, so this path counts.
+_ND, _U8, _F32 = np.ndarray, np.dtype(np.uint8), np.dtype(np.float32)
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+
 _OWN = {"pid": None, "client": None}  # own_cpu_device()'s client, one per process
 _OWN_LOCK = threading.Lock()
 
@@ -140,6 +148,9 @@ class GraspPredictor:
         self.image_shape = tuple(image_shape)
         self.eye_height_m = float(eye_height_m)
         self.depth_range_m = tuple(depth_range_m)
+        h, w = self.image_shape
+        self._one_shapes = ((h, w, 3), (h, w))
+        self._one_range = (self.depth_range_m[0] - 1e-3, self.depth_range_m[1] + 1e-3)  # as _check's
         self._ae_params, self._gsp_params = ae_params, gsp_params
         ae_model = ae_lib.make_model(ae_cfg, self.image_shape)
         gsp_model = self._gsp_model = gsp_lib.make_model(gsp_cfg)
@@ -247,6 +258,22 @@ class GraspPredictor:
 
     def __call__(self, rgb, depth, mask):
         """P(success): a float for one observation, a (B,) numpy array for a batch."""
+        small = self._small
+        if small is not None and type(rgb) is _ND and type(depth) is _ND and type(mask) is _ND:
+            rgb_shape, hw = self._one_shapes
+            lo, hi = self._one_range
+            if (  # the general checks' conditions for one observation; NaN fails lo <= min
+                rgb.dtype is _U8
+                and depth.dtype is _F32
+                and mask.dtype is _U8
+                and rgb.shape == rgb_shape
+                and depth.shape == hw
+                and mask.shape == hw
+                and lo <= _MIN(depth, None)
+                and _MAX(depth, None) <= hi
+                and _MAX(mask, None) <= 1
+            ):
+                return float(np.asarray(small[0](rgb[None], depth[None], mask[None]))[0])
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]

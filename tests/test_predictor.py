@@ -85,12 +85,38 @@ def test_one_bad_depth_pixel_in_a_batch_is_refused(predictor, obs):
     ],
 )
 def test_bad_input_is_refused(predictor, obs, change, exc, words):
+    predictor(obs["rgb"][0], obs["depth"][0], obs["mask"][0])  # compiled: one observation may take the fast path
+    assert predictor._small is not None
     args = change(obs["rgb"][0], obs["depth"][0], obs["mask"][0])
     if exc is None:
         assert predictor(*args).shape == (1,)
         return
     with pytest.raises(exc, match=words):
         predictor(*args)
+
+
+def test_one_good_observation_skips_the_general_checks_with_the_same_p(predictor, obs, monkeypatch):
+    r, d, m = obs["rgb"], obs["depth"], obs["mask"]
+    first = predictor(r[0], d[0], m[0])  # the general path, which compiles the small-batch programs
+    general = [float(predictor(r[i : i + 1], d[i : i + 1], m[i : i + 1])[0]) for i in range(4)]
+
+    def fail(*args):
+        raise AssertionError("one good observation ran the general checks")
+
+    monkeypatch.setattr(type(predictor), "_check", fail)
+    assert [predictor(r[i], d[i], m[i]) for i in range(4)] == general
+    assert general[0] == first
+    # anything the fast path does not take goes to the general checks
+    for args in (
+        (r[0], d[0].astype(">f4"), m[0]),  # float32 in the other byte order
+        (r[0], np.ma.masked_array(d[0]), m[0]),  # good values in an ndarray subclass
+        (r[0], _one_pixel(d[0], np.nan), m[0]),
+        (r[0], _one_pixel(d[0], 2.0), m[0]),
+        (r[0], d[0], m[0] * 2),
+        (r[0][None], d[0][None], m[0][None]),
+    ):
+        with pytest.raises(AssertionError, match="general checks"):
+            predictor(*args)
 
 
 def test_missing_checkpoints(tmp_path):
