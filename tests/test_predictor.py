@@ -162,6 +162,21 @@ def test_exported_weights_predict_as_the_run_did(smoke_workdir, tmp_path, env):
     assert weights.main(["export", "--workdir", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
 
 
+def test_the_card_names_the_shipped_training_seed():
+    from jpg.weights import _shipped_seed
+
+    def seed(k, tcr):
+        return {
+            "training_seed": k,
+            "methods": {"ours": {"tcr": tcr}},
+            "paired": {"heuristic_gsp": {"diff": tcr - 0.8, "mcnemar_p": 0.04}},
+        }
+
+    (line, _) = _shipped_seed({"per_seed": [seed(0, 0.883), seed(1, 0.5)]})
+    assert "training seed 0's, one of the 2" in line and "88.3%" in line and "+8.3 points" in line and "p 0.04" in line
+    assert _shipped_seed({"per_seed": [seed(0, 0.883)]}) == []  # one seed: the table is its own
+
+
 def test_shipped_weights_load_without_a_path(env):
     import jpg
     from jpg import policy, weights

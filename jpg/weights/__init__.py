@@ -81,8 +81,25 @@ def card(wd: Workdir) -> str:
             "",
             paired_table(results),
             "",
+            *_shipped_seed(results),
         ]
     )
+
+
+def _shipped_seed(results: dict) -> list[str]:
+    """The card's lines on the one training seed whose policy ships (the table averages them)."""
+    per_seed = results.get("per_seed") or []
+    if len(per_seed) < 2:
+        return []
+    own = per_seed[0]  # the run's sac/ours: its first training seed
+    line = (
+        f"The shipped policy is training seed {own['training_seed']}'s, one of the {len(per_seed)} "
+        f"the table averages; on the same test scenes its own TCR was {own['methods']['ours']['tcr']:.1%}"
+    )
+    vs = own.get("paired", {}).get("heuristic_gsp")
+    if vs:
+        line += f", {100 * vs['diff']:+.1f} points against heuristic_gsp (McNemar p {vs['mcnemar_p']:.2g})"
+    return [line + ".", ""]
 
 
 def main(argv: list[str] | None = None) -> int:
