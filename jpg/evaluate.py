@@ -66,7 +66,7 @@ from jpg.config import ConfigError, from_dict
 from jpg.executor import Executor
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import ALL_METHODS, GATED, Recipe, base_method, check_seeds, policy_run, trained_policy
+from jpg.recipe import ALL_METHODS, GATED, TAU_RULES, Recipe, base_method, check_seeds, policy_run, trained_policy
 from jpg.sim.config import load_scene
 from jpg.sim.env import PushGraspEnv
 from jpg.sim.world import push_direction
@@ -465,12 +465,25 @@ def run_jobs(
 def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
     """The tau a rule picks from a validation sweep (``[{"tau", "tcr", "apc"}, ...]``):
     ``fixed``: ``fixed``; ``max_tcr``: the highest TCR, ties going to fewer pushes, then to
-    the lower tau."""
+    the lower tau; ``max_tcr_1se``: the fewest pushes (then the lower tau) among the taus
+    whose TCR is within one standard error of the highest, the binomial one of the highest
+    TCR over the sweep's ``episodes`` (validation scenes times training seeds). On 100
+    validation scenes the highest TCR among neighbouring taus is often a few episodes' luck
+    (README, the second paper run), while the pushes it costs are not."""
     if rule == "fixed" or not sweep:
         return fixed
     if rule == "max_tcr":
         return min(sweep, key=lambda q: (-q["tcr"], q["apc"], q["tau"]))["tau"]
-    raise ValueError(f"unknown tau rule {rule!r}; expected one of fixed, max_tcr")
+    if rule == "max_tcr_1se":
+        if any("episodes" not in q for q in sweep):
+            raise ValueError(
+                "tau rule 'max_tcr_1se' needs each sweep point's 'episodes' (a sweep from older code lacks it)"
+            )
+        best = max(sweep, key=lambda q: q["tcr"])
+        se = math.sqrt(best["tcr"] * (1.0 - best["tcr"]) / best["episodes"])
+        near = [q for q in sweep if q["tcr"] >= best["tcr"] - se - 1e-12]
+        return min(near, key=lambda q: (q["apc"], q["tau"]))["tau"]
+    raise ValueError(f"unknown tau rule {rule!r}; expected one of {', '.join(TAU_RULES)}")
 
 
 def attach_critics(workdir: Path, names: list[str]) -> None:
@@ -526,7 +539,13 @@ def _sweep(workdir: Path, recipe: Recipe, progress: bool, executor: Executor | N
         per = [metrics([recs[_key((r, s, t, cfg.pushes(r)))] for s in val_seeds]) for r in ours_runs]
         point = {k: float(np.mean([m[k] for m in per])) for k in ("tcr", "apc", "gsr")}
         sweep.append(
-            {"tau": t, **point, "ci": per[0]["ci"] if len(per) == 1 else None, "per_seed_tcr": [m["tcr"] for m in per]}
+            {
+                "tau": t,
+                **point,
+                "ci": per[0]["ci"] if len(per) == 1 else None,
+                "per_seed_tcr": [m["tcr"] for m in per],
+                "episodes": len(val_seeds) * len(ours_runs),
+            }
         )
     return sweep, recs
 
@@ -538,6 +557,9 @@ def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
         seeds = ", ".join(f"{t:.0%}" for t in q["per_seed_tcr"])
         lines.append(f"  tau {q['tau']:.2f}: TCR {q['tcr']:.1%} [{seeds}]  GSR {q['gsr']:.1%}  APC {q['apc']:.2f}")
     lines.append(f"tau_rule {rule} picks tau = {choose_tau(sweep, rule, fixed):g}")
+    others = [r for r in TAU_RULES if r not in (rule, "fixed") and all("episodes" in q for q in sweep)]
+    if others:
+        lines.append("  (" + "; ".join(f"{r} would pick {choose_tau(sweep, r, fixed):g}" for r in others) + ")")
     return "\n".join(lines)
 
 

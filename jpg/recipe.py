@@ -42,7 +42,7 @@ METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "di
 VARIANTS = {"ours_critic": "ours", "ours_resample": "ours", "ours_contact": "ours"}
 ALL_METHODS = ("ours", "ours_critic", "ours_resample", "ours_contact", *METHODS[1:])  # a table's columns, in order
 GATED = ("ours", "ours_critic", "ours_resample", "ours_contact", "heuristic_gsp", "random_gsp")  # stop once P >= tau
-TAU_RULES = ("fixed", "max_tcr")
+TAU_RULES = ("fixed", "max_tcr", "max_tcr_1se")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 
 
@@ -108,7 +108,9 @@ class EvalConfig:
     Tau is chosen on ``validation_scenes`` scenes of the validation block by ``tau_rule``:
     ``fixed`` keeps ``tau_threshold``; ``max_tcr`` takes the tau of ``sweep_taus`` (and
     ``tau_threshold``) with the highest task completion on them, ties going to fewer
-    pushes, then to the lower tau. Table I then runs once on ``num_scenes`` test scenes.
+    pushes, then to the lower tau; ``max_tcr_1se`` the fewest pushes among the taus within
+    one standard error of that highest TCR (:func:`jpg.evaluate.choose_tau`). Table I then
+    runs once on ``num_scenes`` test scenes.
 
     ``max_pushes`` is the push count of the baselines that do not stop (``heuristic``,
     ``sac_no_gsp``: the paper's five); ``gated_max_pushes`` is the budget of the methods that

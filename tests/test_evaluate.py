@@ -206,6 +206,23 @@ def test_tau_rule_and_paired_statistics():
     ]
     assert evaluate.choose_tau(sweep, "max_tcr", 0.5) == 0.8  # the tie at 0.8 goes to fewer pushes
     assert evaluate.choose_tau(sweep, "fixed", 0.5) == 0.5
+    # max_tcr_1se: the fewest pushes within one binomial standard error of the highest TCR
+    flat = [
+        {"tau": 0.7, "tcr": 0.854, "apc": 1.47, "episodes": 900},
+        {"tau": 0.8, "tcr": 0.861, "apc": 1.83, "episodes": 900},
+        {"tau": 0.9, "tcr": 0.859, "apc": 2.37, "episodes": 900},
+        {"tau": 0.6, "tcr": 0.821, "apc": 1.25, "episodes": 900},
+    ]
+    assert evaluate.choose_tau(flat, "max_tcr", 0.5) == 0.8
+    assert evaluate.choose_tau(flat, "max_tcr_1se", 0.5) == 0.7  # se 0.0115: 0.854 is within, 0.821 is not
+    tight = [dict(q, episodes=90_000) for q in flat]  # se 0.0012: only the highest is within
+    assert evaluate.choose_tau(tight, "max_tcr_1se", 0.5) == 0.8
+    with pytest.raises(ValueError, match="needs each sweep point's 'episodes'"):
+        evaluate.choose_tau(sweep, "max_tcr_1se", 0.5)
+    with pytest.raises(ValueError, match="expected one of fixed, max_tcr, max_tcr_1se"):
+        evaluate.choose_tau(sweep, "best", 0.5)
+    text = evaluate.sweep_text([dict(q, gsr=q["tcr"], per_seed_tcr=[q["tcr"]]) for q in flat], "max_tcr", 0.5)
+    assert "tau_rule max_tcr picks tau = 0.8" in text and "max_tcr_1se would pick 0.7" in text
     # exact McNemar: 10 discordant pairs, all one way: p = 2 / 2^10
     assert evaluate.mcnemar_exact(10, 0) == pytest.approx(2 / 1024)
     assert evaluate.mcnemar_exact(3, 3) == 1.0 and evaluate.mcnemar_exact(0, 0) == 1.0
