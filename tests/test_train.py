@@ -9,6 +9,7 @@ import pytest
 
 from jpg import ckpt, train
 from jpg.config import ConfigError
+from jpg.recipe import RECIPES_DIR
 
 
 def test_smoke_recipe_produces_every_output(smoke_workdir):
@@ -249,3 +250,19 @@ def test_a_key_added_since_a_stage_finished_counts_as_its_default(tmp_path):
     train.run(old, work, stages=(), progress=False)  # the same run: accepted
     with pytest.raises(ConfigError, match=r"finished stage 'sac' used another \[sac\]"):
         train.run(replace(old, sac=replace(old.sac, overlap_env=True)), work, stages=(), progress=False)
+
+
+RECIPES = sorted(RECIPES_DIR.glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", RECIPES, ids=[p.stem for p in RECIPES])
+def test_every_committed_recipe_loads_and_passes_its_checks(path):
+    """Each train/*.toml parses into the dataclasses and passes every cross-section rule
+    (disjoint seed blocks among them: jpg.recipe.check, tested on bad recipes elsewhere),
+    and its name is its file's."""
+    recipe = train.load_recipe(path)
+    assert recipe.name == path.stem
+
+
+def test_the_recipes_are_found():
+    assert {"smoke", "default", "paper", "paper_1se"} <= {p.stem for p in RECIPES}
