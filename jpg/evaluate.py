@@ -466,10 +466,14 @@ def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
     """The tau a rule picks from a validation sweep (``[{"tau", "tcr", "apc"}, ...]``):
     ``fixed``: ``fixed``; ``max_tcr``: the highest TCR, ties going to fewer pushes, then to
     the lower tau; ``max_tcr_1se``: the fewest pushes (then the lower tau) among the taus
-    whose TCR is within one standard error of the highest, the binomial one of the highest
-    TCR over the sweep's ``episodes`` (validation scenes times training seeds). On 100
-    validation scenes the highest TCR among neighbouring taus is often a few episodes' luck
-    (README, the second paper run), while the pushes it costs are not."""
+    whose TCR is within one standard error of the highest. That error is a heuristic: the
+    binomial one of the highest TCR over the sweep's ``episodes`` (validation scenes times
+    training seeds, pooled as if independent), with two successes and two failures added
+    (Agresti-Coull) so that it stays positive at a TCR of 0 or 1. Neighbouring taus run the
+    same scenes with the same policy, so their difference is less noisy than that; the rule
+    leans to fewer pushes. On 100 validation scenes the highest TCR among neighbouring taus
+    is often a few episodes' luck (README, the second paper run), while the pushes it costs
+    are not."""
     if rule == "fixed" or not sweep:
         return fixed
     if rule == "max_tcr":
@@ -480,7 +484,9 @@ def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
                 "tau rule 'max_tcr_1se' needs each sweep point's 'episodes' (a sweep from older code lacks it)"
             )
         best = max(sweep, key=lambda q: q["tcr"])
-        se = math.sqrt(best["tcr"] * (1.0 - best["tcr"]) / best["episodes"])
+        n = best["episodes"]
+        p = (best["tcr"] * n + 2.0) / (n + 4.0)
+        se = math.sqrt(p * (1.0 - p) / n)
         near = [q for q in sweep if q["tcr"] >= best["tcr"] - se - 1e-12]
         return min(near, key=lambda q: (q["apc"], q["tau"]))["tau"]
     raise ValueError(f"unknown tau rule {rule!r}; expected one of {', '.join(TAU_RULES)}")
@@ -518,8 +524,9 @@ T_975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228)
 
 def validation_sweep(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> list:
     """``ours`` on the validation scenes at every tau of ``eval.sweep_taus`` (and
-    ``eval.tau_threshold``): ``[{"tau", "tcr", "apc", "gsr", "ci", "per_seed_tcr"}]``, the
-    figures averaged over the training seeds' policies. Tau is chosen on it; the test
+    ``eval.tau_threshold``): ``[{"tau", "tcr", "apc", "gsr", "ci", "per_seed_tcr",
+    "episodes"}]``, the figures averaged over the training seeds' policies (``episodes``:
+    scenes times seeds). Tau is chosen on it; the test
     scenes are not touched."""
     return _sweep(workdir, recipe, progress, executor)[0]
 
@@ -557,7 +564,8 @@ def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
         seeds = ", ".join(f"{t:.0%}" for t in q["per_seed_tcr"])
         lines.append(f"  tau {q['tau']:.2f}: TCR {q['tcr']:.1%} [{seeds}]  GSR {q['gsr']:.1%}  APC {q['apc']:.2f}")
     lines.append(f"tau_rule {rule} picks tau = {choose_tau(sweep, rule, fixed):g}")
-    others = [r for r in TAU_RULES if r not in (rule, "fixed") and all("episodes" in q for q in sweep)]
+    has_episodes = all("episodes" in q for q in sweep)
+    others = [r for r in TAU_RULES if r not in (rule, "fixed") and (r != "max_tcr_1se" or has_episodes)]
     if others:
         lines.append("  (" + "; ".join(f"{r} would pick {choose_tau(sweep, r, fixed):g}" for r in others) + ")")
     return "\n".join(lines)

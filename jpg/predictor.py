@@ -45,7 +45,7 @@ SMALL_BATCH_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_mult
 BATCH_CHUNK = 32
 
 # One observation as the env gives it (numpy arrays of exactly the right dtypes and shapes, depth
-# within range, a 0/1 mask) is checked by identity tests and three bare ufunc reductions before
+# within range, a 0/1 mask) is checked by type, dtype and shape tests and three bare ufunc reductions before
 # the compiled program; anything else takes the general checks (:meth:`GraspPredictor._check`),
 # which raise the errors. Right after the program (whose weights pass through the cache), every
 # Python and numpy call costs several times what it costs in a loop, so this path counts.
@@ -145,9 +145,9 @@ class GraspPredictor:
     ):
         self.ae_cfg, self.gsp_cfg = ae_cfg, gsp_cfg
         self.calibration = calibration or {"method": "none"}  # jpg.calibration.fit's map, applied to every P
-        self.image_shape = tuple(image_shape)
+        self._image_shape = tuple(image_shape)
         self.eye_height_m = float(eye_height_m)
-        self.depth_range_m = tuple(depth_range_m)
+        self._depth_range_m = tuple(depth_range_m)
         h, w = self.image_shape
         self._one_shapes = ((h, w, 3), (h, w))
         self._one_range = (self.depth_range_m[0] - 1e-3, self.depth_range_m[1] + 1e-3)  # as _check's
@@ -204,6 +204,16 @@ class GraspPredictor:
                 small = jax.jit(predict, compiler_options=SMALL_BATCH_OPTIONS, **on)
                 self._small = (small, jax.jit(latent, **on), jax.jit(prob_of, **on))
         return self._small
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of the images the autoencoder was trained on (fixed: the programs are compiled for it)."""
+        return self._image_shape
+
+    @property
+    def depth_range_m(self) -> tuple[float, float]:
+        """The camera's depth range in metres that inputs must lie in (fixed, as ``image_shape``)."""
+        return self._depth_range_m
 
     @property
     def ae_params(self):
@@ -263,9 +273,9 @@ class GraspPredictor:
             rgb_shape, hw = self._one_shapes
             lo, hi = self._one_range
             if (  # the general checks' conditions for one observation; NaN fails lo <= min
-                rgb.dtype is _U8
-                and depth.dtype is _F32
-                and mask.dtype is _U8
+                rgb.dtype == _U8  # dtype objects compare by value (an unpickled array's is another object)
+                and depth.dtype == _F32
+                and mask.dtype == _U8
                 and rgb.shape == rgb_shape
                 and depth.shape == hw
                 and mask.shape == hw

@@ -214,7 +214,11 @@ def test_tau_rule_and_paired_statistics():
         {"tau": 0.6, "tcr": 0.821, "apc": 1.25, "episodes": 900},
     ]
     assert evaluate.choose_tau(flat, "max_tcr", 0.5) == 0.8
-    assert evaluate.choose_tau(flat, "max_tcr_1se", 0.5) == 0.7  # se 0.0115: 0.854 is within, 0.821 is not
+    assert evaluate.choose_tau(flat, "max_tcr_1se", 0.5) == 0.7  # se 0.0116: 0.854 is within, 0.821 is not
+    # at a TCR of 1 the error stays positive: one episode in 100 below is within, three are not
+    top = {"tau": 0.9, "tcr": 1.0, "apc": 2.0, "episodes": 100}
+    assert evaluate.choose_tau([top, {"tau": 0.7, "tcr": 0.99, "apc": 1.0, "episodes": 100}], "max_tcr_1se", 0.5) == 0.7
+    assert evaluate.choose_tau([top, {"tau": 0.7, "tcr": 0.97, "apc": 1.0, "episodes": 100}], "max_tcr_1se", 0.5) == 0.9
     tight = [dict(q, episodes=90_000) for q in flat]  # se 0.0012: only the highest is within
     assert evaluate.choose_tau(tight, "max_tcr_1se", 0.5) == 0.8
     with pytest.raises(ValueError, match="needs each sweep point's 'episodes'"):
@@ -223,6 +227,12 @@ def test_tau_rule_and_paired_statistics():
         evaluate.choose_tau(sweep, "best", 0.5)
     text = evaluate.sweep_text([dict(q, gsr=q["tcr"], per_seed_tcr=[q["tcr"]]) for q in flat], "max_tcr", 0.5)
     assert "tau_rule max_tcr picks tau = 0.8" in text and "max_tcr_1se would pick 0.7" in text
+    # a sweep without episode counts (older code) still names max_tcr's pick under another rule
+    bare = [
+        {"tau": q["tau"], "tcr": q["tcr"], "apc": q["apc"], "gsr": q["tcr"], "per_seed_tcr": [q["tcr"]]} for q in flat
+    ]
+    text = evaluate.sweep_text(bare, "fixed", 0.5)
+    assert "picks tau = 0.5" in text and "max_tcr would pick 0.8" in text and "max_tcr_1se" not in text
     # exact McNemar: 10 discordant pairs, all one way: p = 2 / 2^10
     assert evaluate.mcnemar_exact(10, 0) == pytest.approx(2 / 1024)
     assert evaluate.mcnemar_exact(3, 3) == 1.0 and evaluate.mcnemar_exact(0, 0) == 1.0

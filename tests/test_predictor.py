@@ -1,4 +1,5 @@
 import os
+import pickle
 from pathlib import Path
 
 import jax
@@ -95,10 +96,20 @@ def test_bad_input_is_refused(predictor, obs, change, exc, words):
         predictor(*args)
 
 
-def test_one_good_observation_skips_the_general_checks_with_the_same_p(predictor, obs, monkeypatch):
+@pytest.mark.parametrize("own_client", [True, False])
+def test_one_good_observation_skips_the_general_checks_with_the_same_p(smoke_workdir, obs, monkeypatch, own_client):
+    predictor = jpg.load_gsp(smoke_workdir, own_client=own_client)  # fresh: nothing compiled yet
     r, d, m = obs["rgb"], obs["depth"], obs["mask"]
+    assert predictor._small is None
     first = predictor(r[0], d[0], m[0])  # the general path, which compiles the small-batch programs
+    assert predictor._small is not None
     general = [float(predictor(r[i : i + 1], d[i : i + 1], m[i : i + 1])[0]) for i in range(4)]
+    lo, hi = predictor.depth_range_m
+    edge = d[1].copy()
+    edge[0, 0], edge[0, 1] = lo - 1e-3 / 2, hi + 1e-3 / 2  # inside the tolerance on both sides
+    unpickled = pickle.loads(pickle.dumps(d[2]))  # its dtype is another object, equal by value
+    odd = [(r[3], np.asfortranarray(d[3]), m[3]), (r[1], edge, m[1]), (r[2], unpickled, m[2])]
+    odd_general = [float(predictor(a[None], b[None], c[None])[0]) for a, b, c in odd]
 
     def fail(*args):
         raise AssertionError("one good observation ran the general checks")
@@ -106,6 +117,7 @@ def test_one_good_observation_skips_the_general_checks_with_the_same_p(predictor
     monkeypatch.setattr(type(predictor), "_check", fail)
     assert [predictor(r[i], d[i], m[i]) for i in range(4)] == general
     assert general[0] == first
+    assert [predictor(*args) for args in odd] == odd_general  # non-contiguous, at the edges, unpickled
     # anything the fast path does not take goes to the general checks
     for args in (
         (r[0], d[0].astype(">f4"), m[0]),  # float32 in the other byte order
@@ -175,6 +187,7 @@ def test_the_card_names_the_shipped_training_seed():
     (line, _) = _shipped_seed({"per_seed": [seed(0, 0.883), seed(1, 0.5)]})
     assert "training seed 0's, one of the 2" in line and "88.3%" in line and "+8.3 points" in line and "p 0.04" in line
     assert _shipped_seed({"per_seed": [seed(0, 0.883)]}) == []  # one seed: the table is its own
+    assert _shipped_seed({"per_seed": [{"training_seed": 0, "methods": {}}, seed(1, 0.5)]}) == []  # no ours
 
 
 def test_shipped_weights_load_without_a_path(env):

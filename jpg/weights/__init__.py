@@ -92,6 +92,8 @@ def _shipped_seed(results: dict) -> list[str]:
     if len(per_seed) < 2:
         return []
     own = per_seed[0]  # the run's sac/ours: its first training seed
+    if "ours" not in own.get("methods", {}):
+        return []  # a run whose eval left ours out
     line = (
         f"The shipped policy is training seed {own['training_seed']}'s, one of the {len(per_seed)} "
         f"the table averages; on the same test scenes its own TCR was {own['methods']['ours']['tcr']:.1%}"
