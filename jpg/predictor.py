@@ -149,8 +149,9 @@ class GraspPredictor:
         self.eye_height_m = float(eye_height_m)
         self._depth_range_m = tuple(depth_range_m)
         h, w = self.image_shape
-        self._one_shapes = ((h, w, 3), (h, w))
-        self._one_range = (self.depth_range_m[0] - 1e-3, self.depth_range_m[1] + 1e-3)  # as _check's
+        # what one observation must be, for _check and the fast path in __call__ alike
+        self._shapes = ((h, w, 3), (h, w))  # rgb's; depth's and mask's
+        self._depth_bounds = (self.depth_range_m[0] - 1e-3, self.depth_range_m[1] + 1e-3)  # 1 mm of slack
         self._ae_params, self._gsp_params = ae_params, gsp_params
         ae_model = ae_lib.make_model(ae_cfg, self.image_shape)
         gsp_model = self._gsp_model = gsp_lib.make_model(gsp_cfg)
@@ -235,11 +236,11 @@ class GraspPredictor:
 
     # ------------------------------------------------------------ checks
     def _check(self, rgb, depth, mask) -> tuple[tuple[int, ...], bool]:
-        h, w = self.image_shape
+        rgb_shape, hw = self._shapes
         for name, arr, dtype, tail in (
-            ("rgb", rgb, np.uint8, (h, w, 3)),
-            ("depth", depth, np.float32, (h, w)),
-            ("mask", mask, np.uint8, (h, w)),
+            ("rgb", rgb, np.uint8, rgb_shape),
+            ("depth", depth, np.float32, hw),
+            ("mask", mask, np.uint8, hw),
         ):
             if not isinstance(arr, (np.ndarray, jax.Array)):
                 raise TypeError(f"{name} must be a numpy array, got {type(arr).__name__}")
@@ -254,10 +255,11 @@ class GraspPredictor:
             raise ValueError(f"rgb, depth and mask must share their batch shape, got {lead_rgb}, {lead_d} and {lead_m}")
         d = np.asarray(depth)
         lo, hi = self.depth_range_m
+        lo_ok, hi_ok = self._depth_bounds
         # the range test alone (a min and a max), which NaN (both propagate it) and infinity
         # fail too; a separate isfinite pass cost 5 % of one observation's latency
         d_min, d_max = d.min(), d.max()
-        if not (lo - 1e-3 <= d_min and d_max <= hi + 1e-3):
+        if not (lo_ok <= d_min and d_max <= hi_ok):
             if not np.all(np.isfinite(d)):
                 raise ValueError("depth must be finite (metres from the camera); it holds NaN or infinity")
             raise ValueError(f"depth must lie in the camera's range [{lo}, {hi}] m, got [{d_min:.4f}, {d_max:.4f}]")
@@ -270,8 +272,8 @@ class GraspPredictor:
         """P(success): a float for one observation, a (B,) numpy array for a batch."""
         small = self._small
         if small is not None and type(rgb) is _ND and type(depth) is _ND and type(mask) is _ND:
-            rgb_shape, hw = self._one_shapes
-            lo, hi = self._one_range
+            rgb_shape, hw = self._shapes
+            lo, hi = self._depth_bounds
             if (  # the general checks' conditions for one observation; NaN fails lo <= min
                 rgb.dtype == _U8  # dtype objects compare by value (an unpickled array's is another object)
                 and depth.dtype == _F32
