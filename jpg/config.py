@@ -12,6 +12,10 @@ Ranges and choices are declared next to the field::
 
 A dataclass may define ``_check(self) -> str | None`` for checks that span several
 fields; the returned message becomes a ``ConfigError``.
+
+A file may start from another: ``base = "other.toml"`` at its top, then only what
+differs (:func:`read_toml`). ``train/seeds3_long.toml``, for one, is ``seeds3.toml`` with
+one key changed.
 """
 
 from __future__ import annotations
@@ -174,16 +178,56 @@ def from_dict(cls: type[T], data: dict, source: str | None = None) -> T:
     return _build(cls, data, "", source)
 
 
-def load_toml(cls: type[T], path: str | Path) -> T:
-    """Read the TOML file ``path`` into the validated dataclass ``cls``."""
+BASE_KEY = "base"  # a file's top-level key naming the file it starts from (read_toml)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    """``base`` updated by ``over``: tables key by key, at every depth; any other value replaces."""
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def read_toml(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
+    """The plain data of the TOML file ``path``, its ``base`` resolved.
+
+    A file may start with ``base = "other.toml"`` (relative to its own folder): it then
+    holds only what differs from that file. Each of its tables updates the base's table of
+    the same name key by key, at every depth, and any other value (a number, a string, a
+    list) replaces the base's. A base may name a base of its own; a cycle is an error.
+    """
     path = Path(path)
     if not path.is_file():
+        if _chain:
+            raise ConfigError(f"{_chain[-1]}: '{BASE_KEY}' names {path}, which does not exist")
         raise ConfigError(f"config file {path} does not exist")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    return from_dict(cls, data, source=str(path))
+    if BASE_KEY not in data:
+        return data
+    base = data.pop(BASE_KEY)
+    if not isinstance(base, str) or not base:
+        raise ConfigError(f"{path}: '{BASE_KEY}' must be the path of another TOML file, got {base!r}")
+    chain = (*_chain, path.resolve())
+    base_path = (path.parent / base).resolve()
+    if base_path in chain:
+        names = " -> ".join(str(p) for p in (*chain, base_path))
+        raise ConfigError(
+            f"{path}: '{BASE_KEY}' makes a cycle: {names}; expected a chain that ends in a file without one"
+        )
+    return _merge(read_toml(base_path, chain), data)
+
+
+def load_toml(cls: type[T], path: str | Path) -> T:
+    """Read the TOML file ``path`` (its ``base`` resolved, :func:`read_toml`) into the
+    validated dataclass ``cls``."""
+    return from_dict(cls, read_toml(path), source=str(path))
 
 
 def to_dict(obj: Any) -> Any:

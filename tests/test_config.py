@@ -2,7 +2,7 @@ from dataclasses import dataclass, field
 
 import pytest
 
-from jpg.config import ConfigError, bounds, choices, config_hash, from_dict, load_toml
+from jpg.config import ConfigError, bounds, choices, config_hash, from_dict, load_toml, read_toml
 
 
 @dataclass(frozen=True)
@@ -59,6 +59,38 @@ def test_load_toml_names_the_file(tmp_path):
         load_toml(Outer, p)
     with pytest.raises(ConfigError, match="does not exist"):
         load_toml(Outer, tmp_path / "missing.toml")
+
+
+def test_a_base_file_is_updated_table_by_table(tmp_path):
+    (tmp_path / "a.toml").write_text("x = 2.0\npair = [0.1, 0.2]\n[inner]\nn = 4\nmode = 'b'\n")
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    # relative to the file's own folder; a table merges key by key, a list replaces
+    (sub / "b.toml").write_text("base = '../a.toml'\npair = [0.3, 0.4]\n[inner]\nn = 7\n")
+    assert load_toml(Outer, sub / "b.toml") == Outer(x=2.0, pair=(0.3, 0.4), inner=Inner(n=7, mode="b"))
+    (tmp_path / "c.toml").write_text("base = 'sub/b.toml'\nx = 5\n")  # a base's base
+    assert load_toml(Outer, tmp_path / "c.toml") == Outer(x=5.0, pair=(0.3, 0.4), inner=Inner(n=7, mode="b"))
+    assert "base" not in read_toml(tmp_path / "c.toml")
+    # a key the base does not know is still refused, naming the file that has it
+    (tmp_path / "d.toml").write_text("base = 'a.toml'\n[inner]\nbogus = 1\n")
+    with pytest.raises(ConfigError, match=r"d\.toml.*'inner\.bogus'.*not a known key"):
+        load_toml(Outer, tmp_path / "d.toml")
+
+
+def test_a_bad_base_is_refused(tmp_path):
+    (tmp_path / "a.toml").write_text("base = 'missing.toml'\n")
+    with pytest.raises(ConfigError, match=r"a\.toml: 'base' names .*missing\.toml, which does not exist"):
+        load_toml(Outer, tmp_path / "a.toml")
+    (tmp_path / "b.toml").write_text("base = 3\n")
+    with pytest.raises(ConfigError, match=r"b\.toml: 'base' must be the path of another TOML file, got 3"):
+        load_toml(Outer, tmp_path / "b.toml")
+    (tmp_path / "c.toml").write_text("base = 'd.toml'\n")
+    (tmp_path / "d.toml").write_text("base = 'c.toml'\n")
+    with pytest.raises(ConfigError, match=r"'base' makes a cycle: .*c\.toml -> .*d\.toml -> .*c\.toml"):
+        load_toml(Outer, tmp_path / "c.toml")
+    (tmp_path / "e.toml").write_text("base = 'e.toml'\n")
+    with pytest.raises(ConfigError, match="cycle"):
+        load_toml(Outer, tmp_path / "e.toml")
 
 
 def test_hash_is_stable_and_content_sensitive():

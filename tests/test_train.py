@@ -2,6 +2,7 @@ import json
 import re
 import shutil
 import time
+from dataclasses import replace
 
 import jax
 import numpy as np
@@ -266,3 +267,16 @@ def test_every_committed_recipe_loads_and_passes_its_checks(path):
 
 def test_the_recipes_are_found():
     assert {"smoke", "default", "paper", "paper_1se"} <= {p.stem for p in RECIPES}
+
+
+def test_a_variant_recipe_is_its_base_with_its_own_keys():
+    """train/seeds3.toml names train/default.toml as its base and three keys of its own; the
+    rest, at every depth, is the default's (jpg.config.read_toml)."""
+    default = train.load_recipe(RECIPES_DIR / "default.toml")
+    seeds3 = train.load_recipe(RECIPES_DIR / "seeds3.toml")
+    assert seeds3 == replace(
+        default, name="seeds3", training_seeds=(0, 1, 2), eval=replace(default.eval, validation_scenes=200)
+    )
+    still = train.load_recipe(RECIPES_DIR / "seeds3_still.toml")  # seeds3_skip09's, itself seeds3's
+    assert (still.sac.skip_threshold, still.sac.still_reward) == (0.9, -1.0)
+    assert replace(still, name="seeds3", sac=seeds3.sac) == seeds3
