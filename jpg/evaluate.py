@@ -20,6 +20,10 @@ method runs once on the test scenes with that tau. Methods (each episode starts 
   to the first of ``eval.contact_candidates`` samples of the policy that meets something
   (a key from the scene seed and the push's index; none: the mean). The record's
   ``contact`` lists each push's choice: 0 the mean, i the i-th sample, -1 none met anything.
+* ``ours_or_heuristic`` (a variant a recipe may add): ours' stop, pushing at its mean
+  action or at the height heuristic's point, whichever its critic values more
+  (:meth:`jpg.policy.Policy.judge`; ties to the mean). The record's ``heuristic`` lists
+  each push's choice (true: the heuristic's point).
 * ``heuristic_gsp``, ``random_gsp`` (ablations, gated exactly like ours): the height
   heuristic's push point, or a uniform random one, while P < tau; then grasp. Ours
   against them tells the learnt push point from the gate.
@@ -279,7 +283,9 @@ class Runner:
         """``(z, p, mask, key) -> push point`` of the trained policy ``method``: its mean action,
         or for ``ours_critic`` the best of ``eval.critic_candidates`` samples under its critic;
         ``ours_resample``'s takes ``sample`` too (a sampled action when true); ``ours_contact``'s
-        gives the mean action and ``eval.contact_candidates`` samples, (n + 1, 3)."""
+        gives the mean action and ``eval.contact_candidates`` samples, (n + 1, 3);
+        ``ours_or_heuristic``'s ``(z, p, mask, point) -> (mean point, q (2,))``, the critic's
+        value of the mean action and of ``point``."""
         if method not in self._policies:
             run = self.workdir.sac(policy_run(method))
             pol, actor = policy_lib.load(run.policy)
@@ -288,6 +294,9 @@ class Runner:
                 self._policies[method] = pol.best_of(actor, critic, self.recipe.eval.critic_candidates)
             elif base_method(method) == "ours_contact":
                 self._policies[method] = pol.candidates(actor, self.recipe.eval.contact_candidates)
+            elif base_method(method) == "ours_or_heuristic":
+                greedy, q = pol.greedy(actor), pol.judge(actor, policy_lib.load_critic(run.policy))
+                self._policies[method] = lambda z, p, mask, point: (greedy(z, p, mask), q(z, p, mask, point))
             elif base_method(method) == "ours_resample":
                 point = pol.point(actor)  # the mean action, or with a key a sample
                 self._policies[method] = lambda z, p, mask, key, sample: point(z, p, mask, key if sample else None)
@@ -307,6 +316,7 @@ class Runner:
         stop_at_tau = base in GATED
         n_push = 0 if base == "direct" else max_pushes
         contact = []  # ours_contact's choices
+        chose_heuristic = []  # ours_or_heuristic's
         rng = np.random.default_rng([seed, 11])  # random_gsp's points: the same for a scene, whatever runs it
         while len(points) < n_push and not (stop_at_tau and p >= tau):
             if frames:
@@ -320,6 +330,11 @@ class Runner:
                 if base == "ours_resample":
                     still = len(ps) >= 2 and abs(ps[-1] - ps[-2]) < STILL_P
                     a = self.policy(method)(z, p, obs["mask"], key, still)
+                elif base == "ours_or_heuristic":
+                    h = heuristic_point(obs, info, env.cfg, self.recipe.eval.heuristic_below_top_m)
+                    mean, q = self.policy(method)(z, p, obs["mask"], h)
+                    chose_heuristic.append(bool(q[1] > q[0]))
+                    a = h if chose_heuristic[-1] else mean
                 elif base == "ours_contact":
                     cands = self.policy(method)(z, p, obs["mask"], key)
                     pick = next((i for i, c in enumerate(cands) if push_touches(obs, info, env.cfg, c)), -1)
@@ -358,6 +373,8 @@ class Runner:
         }
         if base == "ours_contact":
             rec["contact"] = contact
+        if base == "ours_or_heuristic":
+            rec["heuristic"] = chose_heuristic
         if frames:
             rec["frames"] = shots
         return rec
@@ -399,6 +416,7 @@ SETTINGS = {
     "ours_contact": ("contact_candidates", "contact_corridor_m"),
     "heuristic": ("heuristic_below_top_m",),
     "heuristic_gsp": ("heuristic_below_top_m",),
+    "ours_or_heuristic": ("heuristic_below_top_m",),
 }
 
 
@@ -493,10 +511,11 @@ def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
 
 
 def attach_critics(workdir: Path, names: list[str]) -> None:
-    """ours_critic's runs need their critic in the policy checkpoint the workers get: copy it
-    from the training checkpoint of a run saved with its actor only (:func:`jpg.policy.attach_critic`)."""
+    """ours_critic's and ours_or_heuristic's runs need their critic in the policy checkpoint the
+    workers get: copy it from the training checkpoint of a run saved with its actor only
+    (:func:`jpg.policy.attach_critic`)."""
     wd = Workdir(workdir)
-    for run in dict.fromkeys(policy_run(n) for n in names if base_method(n) == "ours_critic"):
+    for run in dict.fromkeys(policy_run(n) for n in names if base_method(n) in ("ours_critic", "ours_or_heuristic")):
         if policy_lib.attach_critic(wd.sac(run).policy, wd.sac(run).ckpt):
             print(f"[eval] copied the critic of {run} into {wd.sac(run).policy}")
 

@@ -13,7 +13,8 @@ through a :class:`Policy`:
 
 :meth:`Policy.best_of` acts on the critic instead: it scores ``n`` actions sampled from
 the actor's distribution (and its mean) by the smaller of the two Q-values and pushes at
-the best (the ``ours_critic`` method of :mod:`jpg.evaluate`).
+the best (the ``ours_critic`` method of :mod:`jpg.evaluate`); :meth:`Policy.judge` scores
+the mean action beside points given in the env's frame (``ours_or_heuristic``).
 
 :func:`save` writes the inference parameters (the actor, and the critic when given) with
 the settings above in the checkpoint's metadata; :func:`load` rebuilds the policy from
@@ -109,6 +110,36 @@ class Policy:
             return self.to_world(cand[jnp.argmax(q.min(axis=0))], self.frame(mask))
 
         return _on_numpy(jax.jit(choose), actor, critic)
+
+    def from_world(self, a_world: jax.Array, theta: jax.Array) -> jax.Array:
+        """A point in the env's box coordinates (..., 3) to the policy's frame: the inverse of
+        :meth:`to_world`, clipped into the policy's [-1, 1]^3 (a corner of the world's box lies
+        outside the turned one)."""
+        c, s = jnp.cos(theta), jnp.sin(theta)
+        x, y = a_world[..., 0], a_world[..., 1]
+        return jnp.clip(jnp.stack([x * c - y * s, x * s + y * c, a_world[..., 2]], axis=-1), -1.0, 1.0)
+
+    def judge(self, actor, critic):
+        """A jitted ``(z, p, mask, points (k, 3)) -> q (k + 1,) float32 numpy``: ``min(Q1, Q2)``
+        at this observation of the mean action and of ``points`` (given in the env's frame,
+        each taken to the policy's by :meth:`from_world`). The ``ours_or_heuristic`` method
+        of :mod:`jpg.evaluate` pushes at the higher of the mean action and the height
+        heuristic's point."""
+
+        def run(actor, critic, z, p, mask, points):
+            obs = self.features(z, p)
+            mean = self.agent.act(actor, obs, None)
+            cand = jnp.concatenate([mean[None], self.from_world(points, self.frame(mask))])
+            q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (len(cand), obs.shape[0])), cand)
+            return q.min(axis=0)
+
+        fn = jax.jit(run)
+
+        def q(z, p, mask, points):
+            pts = jnp.asarray(points, jnp.float32).reshape(-1, ACTION_DIM)
+            return np.asarray(fn(actor, critic, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, pts), np.float32)
+
+        return q
 
     def _candidates(self, actor, obs, key, n: int) -> jax.Array:
         """(n + 1, 3) actions in the policy's frame: the mean one, then ``n`` sampled from the

@@ -38,10 +38,11 @@ METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "di
 # sampled actions under ours' critic, jpg.policy.Policy.best_of; ours_resample: ours, but a
 # sample of its policy instead of the mean after a push that left P where it was; ours_contact:
 # ours, but a sample that the depth image says meets something in place of a mean action that
-# would sweep empty floor), and the policy it uses
-VARIANTS = {"ours_critic": "ours", "ours_resample": "ours", "ours_contact": "ours"}
-ALL_METHODS = ("ours", "ours_critic", "ours_resample", "ours_contact", *METHODS[1:])  # a table's columns, in order
-GATED = ("ours", "ours_critic", "ours_resample", "ours_contact", "heuristic_gsp", "random_gsp")  # stop once P >= tau
+# would sweep empty floor; ours_or_heuristic: ours' mean action or the height heuristic's point,
+# whichever ours' critic values more), and the policy it uses
+VARIANTS = {"ours_critic": "ours", "ours_resample": "ours", "ours_contact": "ours", "ours_or_heuristic": "ours"}
+ALL_METHODS = ("ours", *VARIANTS, *METHODS[1:])  # a table's columns, in order
+GATED = ("ours", *VARIANTS, "heuristic_gsp", "random_gsp")  # stop once P >= tau
 TAU_RULES = ("fixed", "max_tcr", "max_tcr_1se")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 

@@ -124,6 +124,58 @@ def test_push_touches_reads_the_corridor_from_the_depth_image(env):
             assert moved.max() < 0.005, (len(scene), offset, moved)
 
 
+def test_ours_or_heuristic_pushes_where_the_critic_says(smoke_workdir, tmp_path, monkeypatch):
+    """ours_or_heuristic pushes at the heuristic's point when the critic values it above the
+    mean action, else (ties included) at the mean, and records each choice; the real policy
+    scores the heuristic's point with the run's critic."""
+    from jpg.config import from_dict
+    from jpg.recipe import Recipe
+
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval"))
+    recipe = from_dict(Recipe, json.loads((work / "recipe.json").read_text()))
+    runner = evaluate.Runner(work, recipe)
+    seed = recipe.seeds.validation[0]
+    obs, info = runner.env.reset(seed=seed)
+    h = evaluate.heuristic_point(obs, info, runner.env.cfg, recipe.eval.heuristic_below_top_m)
+    mean = np.array([0.1, -0.2, -0.9], np.float32)
+    assert not np.allclose(h, mean)
+    for q, want_h in (([0.0, 1.0], True), ([1.0, 0.0], False), ([0.5, 0.5], False)):
+        seen, pushed = [], []
+
+        def pol(z, p, mask, point, q=q, seen=seen):
+            seen.append(np.array(point))
+            return mean, np.array(q, np.float32)
+
+        runner._policies["ours_or_heuristic"] = pol
+
+        def step(action, step=runner.env.step, pushed=pushed):
+            pushed.append(action["point"])
+            return step(action)
+
+        monkeypatch.setattr(runner.env, "step", step)
+        rec = runner.episode("ours_or_heuristic", seed, tau=1.01, max_pushes=1)
+        monkeypatch.undo()
+        assert rec["heuristic"] == [want_h]
+        np.testing.assert_array_equal(seen[0], h)  # the critic judged the heuristic's point of this scene
+        np.testing.assert_array_equal(pushed[0], h if want_h else mean)
+    # the real policy: the run's greedy action, and the critic's values of it and of the point
+    del runner._policies["ours_or_heuristic"]
+    evaluate.attach_critics(work, ["ours_or_heuristic"])
+    z, p = runner.predictor.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+    got_mean, got_q = runner.policy("ours_or_heuristic")(z, p, obs["mask"], h)
+    pol, actor = policy_lib.load(work / "ckpt" / "policy" / "ours")
+    np.testing.assert_array_equal(got_mean, pol.greedy(actor)(z, p, obs["mask"]))  # ours' own push
+    critic = policy_lib.load_critic(work / "ckpt" / "policy" / "ours")
+    np.testing.assert_array_equal(got_q, pol.judge(actor, critic)(z, p, obs["mask"], h))
+    assert got_q.shape == (2,) and np.all(np.isfinite(got_q))
+    rec = runner.episode("ours_or_heuristic", seed, tau=1.01, max_pushes=2)
+    assert len(rec["heuristic"]) == rec["pushes"] == 2
+    assert evaluate.method_settings("ours_or_heuristic", recipe) == {
+        "heuristic_below_top_m": recipe.eval.heuristic_below_top_m
+    }
+
+
 def test_ours_contact_replaces_a_push_into_empty_floor(smoke_workdir, tmp_path, monkeypatch):
     """ours_contact pushes at the mean action when it meets something, else at the first
     sample that does (recorded in ``contact``), and at the mean when none does."""

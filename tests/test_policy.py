@@ -1,4 +1,4 @@
-"""The push policy's checkpoint (actor, critic) and acting on the critic (ours_critic)."""
+"""The push policy's checkpoint (actor, critic) and acting on the critic (ours_critic, ours_or_heuristic)."""
 
 import json
 import shutil
@@ -46,6 +46,35 @@ def test_best_of_picks_the_candidate_the_critic_scores_highest():
     assert _q(pol, state.critic, z, 0.3, one) >= _q(pol, state.critic, z, 0.3, mean)
     with pytest.raises(ValueError, match="n >= 1"):
         pol.best_of(state.actor, state.critic, n=0)
+
+
+def test_from_world_inverts_to_world_and_judge_scores_in_the_policys_frame():
+    # a turned frame (the target action frame of an aligned autoencoder)
+    pol = policy_lib.Policy.create(SACConfig(hidden=(32, 32)), True, "target", True, np.zeros(8), np.ones(8))
+    state = pol.agent.init(jax.random.PRNGKey(1))
+    rng = np.random.default_rng(0)
+    a = rng.uniform(-0.7, 0.7, (50, 3)).astype(np.float32)  # inside the turned box: no clipping either way
+    for theta in (0.0, 0.4, -1.2, 2.9):
+        back = pol.from_world(pol.to_world(jnp.asarray(a), jnp.float32(theta)), jnp.float32(theta))
+        np.testing.assert_allclose(np.asarray(back), a, atol=1e-6)
+    corner = pol.from_world(jnp.asarray([[1.0, 1.0, 1.0]]), jnp.float32(np.pi / 4))
+    assert np.all(np.abs(np.asarray(corner)) <= 1.0)  # a corner of the world's box, clipped into the policy's
+    # judge: the critic's min(Q1, Q2) of the mean action, then of each point in the policy's frame
+    z = np.linspace(-1, 1, 8).astype(np.float32)
+    mask = np.zeros((16, 16), bool)
+    for i in range(3, 13):  # a long diagonal target: a frame turned away from the world's
+        mask[i, i - 1 : i + 2] = True
+    theta = pol.frame(jnp.asarray(mask))
+    assert abs(float(theta)) > 0.1
+    pts = rng.uniform(-0.6, 0.6, (3, 3)).astype(np.float32)
+    q = pol.judge(state.actor, state.critic)(z, 0.3, mask, pts)
+    assert q.shape == (4,) and q.dtype == np.float32
+    mean = pol.agent.act(state.actor, pol.features(jnp.asarray(z), jnp.float32(0.3)), None)
+    assert q[0] == pytest.approx(_q(pol, state.critic, z, 0.3, mean), abs=1e-5)
+    for i, w in enumerate(pts):
+        in_frame = pol.from_world(jnp.asarray(w), theta)
+        assert q[i + 1] == pytest.approx(_q(pol, state.critic, z, 0.3, in_frame), abs=1e-5)
+        assert q[i + 1] != pytest.approx(_q(pol, state.critic, z, 0.3, w), abs=1e-5)  # not the world's frame
 
 
 def test_critic_saved_loaded_and_attached_from_a_training_checkpoint(tmp_path):
