@@ -192,42 +192,55 @@ def _merge(base: dict, over: dict) -> dict:
     return out
 
 
-def read_toml(path: str | Path, _chain: tuple[Path, ...] = ()) -> dict:
+def read_toml(path: str | Path) -> dict:
     """The plain data of the TOML file ``path``, its ``base`` resolved.
 
     A file may start with ``base = "other.toml"`` (relative to its own folder): it then
     holds only what differs from that file. Each of its tables updates the base's table of
     the same name key by key, at every depth, and any other value (a number, a string, a
     list) replaces the base's. A base may name a base of its own; a cycle is an error.
+    A variant cannot unset a key its base sets (TOML has no null): it can only give another
+    value.
     """
-    path = Path(path)
+    return _read(Path(path), ())[0]
+
+
+def _read(path: Path, chain: tuple[Path, ...]) -> tuple[dict, list[Path]]:
+    """``(data, files)``: :func:`read_toml`'s data, and the files it came from, ``path`` first."""
     if not path.is_file():
-        if _chain:
-            raise ConfigError(f"{_chain[-1]}: '{BASE_KEY}' names {path}, which does not exist")
         raise ConfigError(f"config file {path} does not exist")
     try:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
     if BASE_KEY not in data:
-        return data
+        return data, [path]
     base = data.pop(BASE_KEY)
     if not isinstance(base, str) or not base:
         raise ConfigError(f"{path}: '{BASE_KEY}' must be the path of another TOML file, got {base!r}")
-    chain = (*_chain, path.resolve())
+    chain = (*chain, path.resolve())
     base_path = (path.parent / base).resolve()
+    if not base_path.is_file():
+        raise ConfigError(
+            f"{path}: '{BASE_KEY}' is {base!r}, but {base_path} does not exist; expected the path of another "
+            "TOML file, relative to this file's folder"
+        )
     if base_path in chain:
         names = " -> ".join(str(p) for p in (*chain, base_path))
         raise ConfigError(
             f"{path}: '{BASE_KEY}' makes a cycle: {names}; expected a chain that ends in a file without one"
         )
-    return _merge(read_toml(base_path, chain), data)
+    base_data, files = _read(base_path, chain)
+    return _merge(base_data, data), [path, *files]
 
 
 def load_toml(cls: type[T], path: str | Path) -> T:
     """Read the TOML file ``path`` (its ``base`` resolved, :func:`read_toml`) into the
-    validated dataclass ``cls``."""
-    return from_dict(cls, read_toml(path), source=str(path))
+    validated dataclass ``cls``. An error in a file with a base names the chain of files, any
+    of which may hold the bad key."""
+    data, files = _read(Path(path), ())
+    source = str(path) if len(files) == 1 else f"{path} (with its base {' -> '.join(str(f) for f in files[1:])})"
+    return from_dict(cls, data, source=source)
 
 
 def to_dict(obj: Any) -> Any:

@@ -140,8 +140,12 @@ def outcomes(episodes: list[dict]) -> dict:
     early; gated methods only), ``pushes_used_up`` (the grasp came after every push, or at
     once for ``direct``), ``out_of_workspace`` (no grasp); ``*_success``: of those, the
     grasps that lifted the target. Tells a failed gate (a confident grasp that missed)
-    from a pusher that never got P up."""
+    from a pusher that never got P up. For ``ours_or_heuristic``, also ``heuristic_chosen`` of
+    ``pushes_judged``: the pushes at the heuristic's point."""
     out = dict.fromkeys(OUTCOMES, 0)
+    chosen = [c for e in episodes for c in e.get("heuristic", ())]  # ours_or_heuristic's choices
+    if chosen:
+        out["heuristic_chosen"], out["pushes_judged"] = sum(chosen), len(chosen)
     for e in episodes:
         if e["out_of_workspace"]:
             out["out_of_workspace"] += 1
@@ -1089,6 +1093,11 @@ def compare_text(result: dict) -> str:
                 f"  {'':14s} P >= tau: {v['stopped_success']} / {v['stopped']} lifted; pushes used up: "
                 f"{v['pushes_used_up_success']} / {v['pushes_used_up']}; target out: {v['out_of_workspace']}; "
                 f"per push: dP {v['mean_dp']:+.3f}, height {v['push_height']:+.2f}"
+                + (
+                    f"; the heuristic's point: {v['heuristic_chosen']} of {v['pushes_judged']} pushes"
+                    if "heuristic_chosen" in v
+                    else ""
+                )
             )
         for m, d in t["paired"].items():
             lines.append(

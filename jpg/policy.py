@@ -124,7 +124,8 @@ class Policy:
         at this observation of the mean action and of ``points`` (given in the env's frame,
         each taken to the policy's by :meth:`from_world`). The ``ours_or_heuristic`` method
         of :mod:`jpg.evaluate` pushes at the higher of the mean action and the height
-        heuristic's point."""
+        heuristic's point. A point outside the turned box is judged at its clipped image,
+        the nearest point the policy could have chosen; the env still gets the point itself."""
 
         def run(actor, critic, z, p, mask, points):
             obs = self.features(z, p)

@@ -42,7 +42,7 @@ METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "di
 # whichever ours' critic values more), and the policy it uses
 VARIANTS = {"ours_critic": "ours", "ours_resample": "ours", "ours_contact": "ours", "ours_or_heuristic": "ours"}
 ALL_METHODS = ("ours", *VARIANTS, *METHODS[1:])  # a table's columns, in order
-GATED = ("ours", *VARIANTS, "heuristic_gsp", "random_gsp")  # stop once P >= tau
+GATED = ("ours", *(v for v, p in VARIANTS.items() if p == "ours"), "heuristic_gsp", "random_gsp")  # stop once P >= tau
 TAU_RULES = ("fixed", "max_tcr", "max_tcr_1se")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 

@@ -71,15 +71,21 @@ def test_a_base_file_is_updated_table_by_table(tmp_path):
     (tmp_path / "c.toml").write_text("base = 'sub/b.toml'\nx = 5\n")  # a base's base
     assert load_toml(Outer, tmp_path / "c.toml") == Outer(x=5.0, pair=(0.3, 0.4), inner=Inner(n=7, mode="b"))
     assert "base" not in read_toml(tmp_path / "c.toml")
-    # a key the base does not know is still refused, naming the file that has it
-    (tmp_path / "d.toml").write_text("base = 'a.toml'\n[inner]\nbogus = 1\n")
-    with pytest.raises(ConfigError, match=r"d\.toml.*'inner\.bogus'.*not a known key"):
+    # an unknown key is still refused, and the error names the file and its bases, where it may lie
+    (tmp_path / "bad_base.toml").write_text("[inner]\nbogus = 1\n")
+    (tmp_path / "d.toml").write_text("base = 'bad_base.toml'\nx = 3\n")
+    with pytest.raises(
+        ConfigError, match=r"d\.toml \(with its base .*bad_base\.toml\): 'inner\.bogus'.*not a known key"
+    ):
         load_toml(Outer, tmp_path / "d.toml")
+    (tmp_path / "e.toml").write_text("[inner]\nn = 'four'\n")
+    with pytest.raises(ConfigError, match=r"e\.toml: 'inner\.n'"):  # no base: the file alone
+        load_toml(Outer, tmp_path / "e.toml")
 
 
 def test_a_bad_base_is_refused(tmp_path):
     (tmp_path / "a.toml").write_text("base = 'missing.toml'\n")
-    with pytest.raises(ConfigError, match=r"a\.toml: 'base' names .*missing\.toml, which does not exist"):
+    with pytest.raises(ConfigError, match=r"a\.toml: 'base' is 'missing\.toml', but .*missing\.toml does not exist"):
         load_toml(Outer, tmp_path / "a.toml")
     (tmp_path / "b.toml").write_text("base = 3\n")
     with pytest.raises(ConfigError, match=r"b\.toml: 'base' must be the path of another TOML file, got 3"):

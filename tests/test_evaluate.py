@@ -171,6 +171,11 @@ def test_ours_or_heuristic_pushes_where_the_critic_says(smoke_workdir, tmp_path,
     assert got_q.shape == (2,) and np.all(np.isfinite(got_q))
     rec = runner.episode("ours_or_heuristic", seed, tau=1.01, max_pushes=2)
     assert len(rec["heuristic"]) == rec["pushes"] == 2
+    two = [dict(rec, heuristic=[True, False]), dict(rec, heuristic=[True, True])]
+    got = evaluate.outcomes(two)
+    assert (got["heuristic_chosen"], got["pushes_judged"]) == (3, 4)  # compare prints these
+    plain = {k: v for k, v in rec.items() if k != "heuristic"}  # another method's record
+    assert "heuristic_chosen" not in evaluate.outcomes([plain])
     assert evaluate.method_settings("ours_or_heuristic", recipe) == {
         "heuristic_below_top_m": recipe.eval.heuristic_below_top_m
     }

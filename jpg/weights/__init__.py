@@ -67,7 +67,7 @@ def card(wd: Workdir) -> str:
             "- `ae/`: the autoencoder's encoder (RGB-D + target mask, 64 x 64, to a 128-d latent);",
             "- `gsp/`: the grasp-success predictor with its calibration (`jpg.load_gsp()` loads both);",
             "- `policy/ours/`: our push policy's actor (`jpg.policy.load(jpg.weights.POLICY)`), and its critic "
-            "when the run kept it (`jpg.policy.load_critic`, for `ours_critic`).",
+            "when the run kept it (`jpg.policy.load_critic`, for `ours_critic` and `ours_or_heuristic`).",
             "",
             f"GSP on the test split ({gsp['sizes']['test']} attempts): accuracy {t['accuracy']:.3f}, "
             f"F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f} ({cal.get('method', 'no')} calibration "
