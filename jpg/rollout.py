@@ -2,7 +2,9 @@
 ``jax.experimental.io_callback(..., ordered=True)``.
 
 One **tick** of the scan does, inside one jit: pick the action (random for the first
-``learning_starts`` pushes, then a sample of the policy), call the host (the PyBullet
+``learning_starts`` pushes, then a sample of the policy; with ``heuristic_share``, that
+share of the pushes goes to the height heuristic's point instead, decided by the tick's
+key, and the transition stores the action that point is in the policy's frame), call the host (the PyBullet
 env) with what to do, encode the returned observation with the frozen autoencoder,
 compute P with the frozen GSP, compute the reward, write the transition into the replay
 buffer and run the SAC update(s). What the host does depends on the tick's *mode*,
@@ -77,6 +79,7 @@ from jax.experimental import io_callback
 from jpg import ckpt, plots, replay
 from jpg import policy as policy_lib
 from jpg.config import bounds, choices, to_dict
+from jpg.heuristic import heuristic_point
 from jpg.policy import Policy
 from jpg.predictor import without_target_is_zero
 from jpg.progress import bar as progress_bar
@@ -119,6 +122,11 @@ class SACStageConfig:
     # updates on the jitted side), on the buffer before that push's transition, which they
     # would otherwise include; false: one after the other, as runs made before it was added
     overlap_env: bool = False
+    # this share of the pushes (decided by the tick's key, from the first push on) goes to the
+    # height heuristic's point (jpg.heuristic.heuristic_point) instead of the policy's: pushes
+    # off the policy that SAC learns from like its own. The point is taken into the policy's
+    # frame and clipped to its box, and the env pushes there. 0: the policy alone, as before
+    heuristic_share: float = field(default=0.0, metadata=bounds(0.0, 1.0))
     agent: SACConfig = field(default_factory=SACConfig)
 
     def _check(self) -> str | None:
@@ -161,9 +169,22 @@ class HostReply(NamedTuple):
     mask: jax.Array  # (H, W) uint8
     left_workspace: jax.Array  # bool: the push sent the target out of the workspace
     grasp_success: jax.Array  # bool: the grasp made in this tick (PUSH with grasp_after) succeeded
+    action: jax.Array  # (3,) float32: a heuristic push's action in the policy's frame (else zeros)
 
 
 # ------------------------------------------------------------------ host side
+def heuristic_action(obs: dict, info: dict, scene_cfg, theta: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(action, point)``, float32: the height heuristic's point taken into the policy's
+    frame (turned by ``theta``, :meth:`jpg.policy.Policy.frame`) and clipped to its box, and
+    the point in the env's frame that action pushes at (:func:`jpg.view.aligned_to_world`).
+    The two agree with :meth:`jpg.policy.Policy.from_world` and ``to_world``."""
+    h = heuristic_point(obs, info, scene_cfg)
+    c, s = np.cos(theta), np.sin(theta)
+    a = np.clip([h[0] * c - h[1] * s, h[0] * s + h[1] * c, h[2]], -1.0, 1.0).astype(np.float32)
+    point = np.clip([a[0] * c + a[1] * s, -a[0] * s + a[1] * c, a[2]], -1.0, 1.0).astype(np.float32)
+    return a, point
+
+
 class PushHost:
     """The env side of the loop; called by ``io_callback`` once per tick.
 
@@ -195,10 +216,14 @@ class PushHost:
             jax.ShapeDtypeStruct((cam.height, cam.width), jnp.uint8),
             jax.ShapeDtypeStruct((), jnp.bool_),
             jax.ShapeDtypeStruct((), jnp.bool_),
+            jax.ShapeDtypeStruct((3,), jnp.float32),
         )
+        self.heuristic_pushes = 0  # pushes made at the heuristic's point (heuristic_share)
+        self._obs: dict | None = None  # the env's latest observation and info, for the heuristic
+        self._info: dict | None = None
 
     # --- the callbacks
-    def start(self, mode, action, grasp_after, stats: EpisodeStats) -> np.ndarray:
+    def start(self, mode, action, grasp_after, stats: EpisodeStats, heuristic=False, theta=0.0) -> np.ndarray:
         """Begin this tick's env work (:meth:`__call__`) in the host's env thread and return
         at once, so that the jitted side computes meanwhile; :meth:`finish` collects it."""
         if self._pending is not None:
@@ -207,7 +232,8 @@ class PushHost:
             self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jpg-env")
         args = [np.array(a, copy=True) for a in (mode, action, grasp_after)]  # the callback's buffers are XLA's
         stats = EpisodeStats(*(np.array(v, copy=True) for v in stats))
-        self._pending = self._thread.submit(self.__call__, *args, stats)
+        more = [np.array(a, copy=True) for a in (heuristic, theta)]
+        self._pending = self._thread.submit(self.__call__, *args, stats, *more)
         return np.int32(0)
 
     def finish(self, ready, _after) -> HostReply:
@@ -218,16 +244,23 @@ class PushHost:
             raise RuntimeError("PushHost.finish called without start")
         return pending.result()
 
-    def __call__(self, mode, action, grasp_after, stats: EpisodeStats) -> HostReply:
-        """PUSH: push at ``action`` (then grasp at once if ``grasp_after`` and the target
-        is still in the workspace); END: finish the episode (grasp unless done) and reset;
-        SKIP/START: reset."""
+    def __call__(self, mode, action, grasp_after, stats: EpisodeStats, heuristic=False, theta=0.0) -> HostReply:
+        """PUSH: push at ``action`` (in the env's frame), or with ``heuristic`` at the height
+        heuristic's point, taken into the policy's frame (turned by ``theta``) and clipped
+        there, whose action the reply carries; then grasp at once if ``grasp_after`` and the
+        target is still in the workspace. END: finish the episode (grasp unless done) and
+        reset; SKIP/START: reset."""
         mode = int(mode)
         left, success = False, False
+        used = np.zeros(3, np.float32)
         t0 = time.perf_counter()
         if mode == PUSH:
             point = np.asarray(action, np.float32)
+            if bool(heuristic):
+                used, point = heuristic_action(self._obs, self._info, self.env.cfg, float(theta))
+                self.heuristic_pushes += 1
             obs, _, _, _, info = self.env.step({"primitive": 0, "point": point})
+            self._obs, self._info = obs, info
             if info.get("push_refused"):
                 raise RuntimeError("the rollout asked for more pushes than the env allows (max_pushes)")
             self.actions.append(point.tolist())
@@ -242,7 +275,7 @@ class PushHost:
                 self.skipped += 1
             obs = self._reset()
         self.env_seconds += time.perf_counter() - t0
-        return HostReply(obs["rgb"], obs["depth"], obs["mask"], np.bool_(left), np.bool_(success))
+        return HostReply(obs["rgb"], obs["depth"], obs["mask"], np.bool_(left), np.bool_(success), used)
 
     def _do_grasp(self) -> bool:
         _, _, _, _, info = self.env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
@@ -254,7 +287,8 @@ class PushHost:
         self.actions = []
         self._in_ws = True
         self._grasp = None
-        obs, _ = self.env.reset(seed=self.seed)
+        obs, info = self.env.reset(seed=self.seed)
+        self._obs, self._info = obs, info
         return obs
 
     def _finish(self, stats: EpisodeStats) -> None:
@@ -288,11 +322,13 @@ class PushHost:
             "grasp": self._grasp,
             "skipped": self.skipped,
             "num_episodes": self.num_episodes,
+            "heuristic_pushes": self.heuristic_pushes,
         }
 
     def restore(self, s: dict) -> None:
         """Rebuild the env as it was when ``state()`` was taken (reset + replay the pushes)."""
         self.skipped, self.num_episodes = int(s["skipped"]), int(s["num_episodes"])
+        self.heuristic_pushes = int(s.get("heuristic_pushes", 0))  # checkpoints from before it was kept: none
         self.seed, self.actions = s["seed"], []
         if self.seed is not None:
             obs, info = self.env.reset(seed=int(self.seed))
@@ -301,6 +337,7 @@ class PushHost:
                 obs, _, _, _, info = self.env.step({"primitive": 0, "point": np.asarray(a, np.float32)})
                 self.actions.append(list(a))
                 self._in_ws = bool(info["target_in_workspace"])
+            self._obs, self._info = obs, info
         self._grasp = s["grasp"]  # made already: its outcome is all the episode still needs
         self.next_seed = int(s["next_seed"])
 
@@ -368,6 +405,10 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         random_a = jax.random.uniform(k_rand, (agent.action_dim,), minval=-1.0, maxval=1.0)
         policy_a, _ = policy.act(c.sac.actor, c.z, c.p, c.theta, k_act)
         a = jnp.where(c.env_steps < sac_cfg.learning_starts, random_a, policy_a)
+        if cfg.heuristic_share > 0:  # a key of its own, so that runs without it keep their draws
+            use_h = is_push & (jax.random.uniform(jax.random.fold_in(key, 1)) < cfg.heuristic_share)
+        else:
+            use_h = jnp.bool_(False)
         pushes2 = c.pushes + 1
         trunc = pushes2 >= cfg.max_pushes
         # the latent reward's grasp bonus: grasp in the same tick as the last push, so that
@@ -387,11 +428,12 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
             )
 
         if cfg.overlap_env:  # the updates run while the host's thread works the env
-            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, ordered=True)
+            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, use_h, c.theta, ordered=True)
             sac_state, metrics = learn_from(c.buf, jax.random.fold_in(k_upd, ready))
             reply = io_callback(host.finish, host.shapes, ready, metrics["alpha"], ordered=True)
         else:
-            reply = io_callback(host, host.shapes, c.mode, world_a, grasp_after, stats, ordered=True)
+            reply = io_callback(host, host.shapes, c.mode, world_a, grasp_after, stats, use_h, c.theta, ordered=True)
+        a = jnp.where(use_h, reply.action, a)  # a heuristic push is stored as the action it was
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
         out = reply.left_workspace
@@ -583,6 +625,7 @@ def summarise(episodes: list[dict], host: PushHost, seconds: float, cfg: SACStag
         "grasp_success": mean("grasp_success", episodes),
         "grasp_success_last_fifth": mean("grasp_success", last),
         "mean_pushes_last_fifth": mean("pushes", last),
+        "heuristic_pushes": host.heuristic_pushes,
     }
 
 

@@ -33,9 +33,9 @@ def _run(cfg, predictor, out, **kw):
         env.close()
 
 
-@pytest.mark.parametrize("overlap", [False, True])
-def test_resume_equals_uninterrupted(tmp_path, predictor, overlap):
-    cfg = _cfg(overlap_env=overlap)
+@pytest.mark.parametrize("overlap, share", [(False, 0.0), (True, 0.0), (False, 0.5)])
+def test_resume_equals_uninterrupted(tmp_path, predictor, overlap, share):
+    cfg = _cfg(overlap_env=overlap, heuristic_share=share)
     full = _run(cfg, predictor, tmp_path / "full")
     part = _run(cfg, predictor, tmp_path / "part", stop_after_chunks=2)
     assert int(part.carry.env_steps) < cfg.total_steps  # it really stopped early
@@ -47,6 +47,41 @@ def test_resume_equals_uninterrupted(tmp_path, predictor, overlap):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     lines = (tmp_path / "part" / "episodes.jsonl").read_text().splitlines()
     assert [json.loads(x) for x in lines] == full.episodes
+
+
+def test_heuristic_share_pushes_at_the_heuristics_point_and_stores_its_action(tmp_path, predictor):
+    """With heuristic_share = 1 every push goes to the height heuristic's point, taken into
+    the policy's frame: replaying the run's first episode by hand gives the same actions in
+    the buffer and the same pushes; with 0.5, some pushes are the policy's."""
+    import jax.numpy as jnp
+
+    from jpg.heuristic import heuristic_point
+
+    cfg = _cfg(heuristic_share=1.0, total_steps=6)
+    res = _run(cfg, predictor, tmp_path / "all")
+    n = int(res.carry.env_steps)
+    assert res.host.heuristic_pushes == n >= 6
+    summary = json.loads((tmp_path / "all" / "summary.json").read_text())
+    assert summary["heuristic_pushes"] == n
+    actions = np.asarray(res.carry.buf.data["action"])[:n]
+    policy = rollout.make_policy(cfg, predictor.ae_cfg.latent_dim, predictor.ae_cfg.align_to_target)
+    env = PushGraspEnv()
+    try:
+        obs, info = env.reset(seed=res.episodes[0]["seed"])
+        for k in range(res.episodes[0]["pushes"]):
+            theta = float(policy.frame(jnp.asarray(obs["mask"])))
+            h = heuristic_point(obs, info, env.cfg)
+            want = np.asarray(policy.from_world(jnp.asarray(h), theta))
+            np.testing.assert_allclose(actions[k], want, atol=1e-6)  # stored in the policy's frame
+            a, point = rollout.heuristic_action(obs, info, env.cfg, theta)
+            np.testing.assert_allclose(point, np.asarray(policy.to_world(jnp.asarray(a), theta)), atol=1e-6)
+            obs, _, _, _, info = env.step({"primitive": 0, "point": point})
+    finally:
+        env.close()
+    half = _run(_cfg(heuristic_share=0.5), predictor, tmp_path / "half")
+    assert 0 < half.host.heuristic_pushes < int(half.carry.env_steps)
+    none = _run(_cfg(), predictor, tmp_path / "none")
+    assert none.host.heuristic_pushes == 0
 
 
 def test_episode_logic_with_unreachable_threshold(tmp_path, predictor):
