@@ -939,6 +939,11 @@ def compare(
     for m in methods:
         if base_method(m) not in ALL_METHODS:
             raise ValueError(f"unknown method {m!r}; expected one of {', '.join(ALL_METHODS)}")
+        if m != base_method(m):
+            raise ValueError(
+                f"method {m!r} names a training seed; expected the method alone ({base_method(m)!r}), "
+                "which runs once per training seed of the recipe"
+            )
     if scenes is not None and scenes < 1:
         raise ValueError(f"--scenes must be at least 1, got {scenes}")
     first, last = recipe.seeds.validation

@@ -265,6 +265,8 @@ def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
 
     assert evaluate.main(["--workdir", str(work), "--methods", "ours,oracle", "--no-progress"]) == 2
     assert "unknown method 'oracle'" in capsys.readouterr().err
+    assert evaluate.main(["--workdir", str(work), "--methods", "ours,ours_critic-seed1", "--no-progress"]) == 2
+    assert "'ours_critic-seed1' names a training seed" in capsys.readouterr().err
     assert evaluate.main([*argv, "--scenes", "0"]) == 2
     assert "--scenes must be at least 1" in capsys.readouterr().err
     assert evaluate.main(["--workdir", str(tmp_path / "none")]) == 2
