@@ -80,8 +80,6 @@ def test_heuristic_share_pushes_at_the_heuristics_point_and_stores_its_action(tm
         env.close()
     half = _run(_cfg(heuristic_share=0.5), predictor, tmp_path / "half")
     assert 0 < half.host.heuristic_pushes < int(half.carry.env_steps)
-    none = _run(_cfg(), predictor, tmp_path / "none")
-    assert none.host.heuristic_pushes == 0
 
 
 def test_episode_logic_with_unreachable_threshold(tmp_path, predictor):
@@ -91,6 +89,7 @@ def test_episode_logic_with_unreachable_threshold(tmp_path, predictor):
     eps = res.episodes
     assert len(eps) >= 2
     assert res.host.skipped == 0
+    assert res.host.heuristic_pushes == 0  # heuristic_share 0: the policy's pushes only
     for e in eps:
         if not e["out_of_workspace"]:
             assert e["pushes"] == 3 and e["grasped"]
