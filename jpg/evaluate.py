@@ -68,7 +68,7 @@ from jpg import plots
 from jpg import policy as policy_lib
 from jpg.config import ConfigError, from_dict
 from jpg.executor import Executor
-from jpg.heuristic import heuristic_point, tray_points  # noqa: F401 (part of this module's interface)
+from jpg.heuristic import heuristic_point, tray_points
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
 from jpg.recipe import ALL_METHODS, GATED, TAU_RULES, Recipe, base_method, check_seeds, policy_run, trained_policy

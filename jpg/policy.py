@@ -106,18 +106,19 @@ class Policy:
         def choose(actor, critic, z, p, mask, key):
             obs = self.features(z, p)
             cand = self._candidates(actor, obs, key, n)
-            q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (n + 1, obs.shape[0])), cand)
-            return self.to_world(cand[jnp.argmax(q.min(axis=0))], self.frame(mask))
+            return self.to_world(cand[jnp.argmax(self._min_q(critic, obs, cand))], self.frame(mask))
 
         return _on_numpy(jax.jit(choose), actor, critic)
 
     def from_world(self, a_world: jax.Array, theta: jax.Array) -> jax.Array:
         """A point in the env's box coordinates (..., 3) to the policy's frame: the inverse of
-        :meth:`to_world`, clipped into the policy's [-1, 1]^3 (a corner of the world's box lies
-        outside the turned one)."""
-        c, s = jnp.cos(theta), jnp.sin(theta)
-        x, y = a_world[..., 0], a_world[..., 1]
-        return jnp.clip(jnp.stack([x * c - y * s, x * s + y * c, a_world[..., 2]], axis=-1), -1.0, 1.0)
+        :meth:`to_world`, clipped into the policy's [-1, 1]^3 (:func:`jpg.view.world_to_aligned`)."""
+        return view.world_to_aligned(a_world, theta)
+
+    def _min_q(self, critic, obs: jax.Array, cand: jax.Array) -> jax.Array:
+        """``min(Q1, Q2)`` (n,) of the actions ``cand`` (n, 3) at the observation ``obs``."""
+        q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (len(cand), obs.shape[0])), cand)
+        return q.min(axis=0)
 
     def judge(self, actor, critic):
         """A jitted ``(z, p, mask, points (k, 3)) -> q (k + 1,) float32 numpy``: ``min(Q1, Q2)``
@@ -131,8 +132,7 @@ class Policy:
             obs = self.features(z, p)
             mean = self.agent.act(actor, obs, None)
             cand = jnp.concatenate([mean[None], self.from_world(points, self.frame(mask))])
-            q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (len(cand), obs.shape[0])), cand)
-            return q.min(axis=0)
+            return self._min_q(critic, obs, cand)
 
         fn = jax.jit(run)
 

@@ -76,7 +76,7 @@ import numpy as np
 from flax import struct
 from jax.experimental import io_callback
 
-from jpg import ckpt, plots, replay
+from jpg import ckpt, plots, replay, view
 from jpg import policy as policy_lib
 from jpg.config import bounds, choices, to_dict
 from jpg.heuristic import heuristic_point
@@ -175,14 +175,11 @@ class HostReply(NamedTuple):
 # ------------------------------------------------------------------ host side
 def heuristic_action(obs: dict, info: dict, scene_cfg, theta: float) -> tuple[np.ndarray, np.ndarray]:
     """``(action, point)``, float32: the height heuristic's point taken into the policy's
-    frame (turned by ``theta``, :meth:`jpg.policy.Policy.frame`) and clipped to its box, and
-    the point in the env's frame that action pushes at (:func:`jpg.view.aligned_to_world`).
-    The two agree with :meth:`jpg.policy.Policy.from_world` and ``to_world``."""
-    h = heuristic_point(obs, info, scene_cfg)
-    c, s = np.cos(theta), np.sin(theta)
-    a = np.clip([h[0] * c - h[1] * s, h[0] * s + h[1] * c, h[2]], -1.0, 1.0).astype(np.float32)
-    point = np.clip([a[0] * c + a[1] * s, -a[0] * s + a[1] * c, a[2]], -1.0, 1.0).astype(np.float32)
-    return a, point
+    frame (turned by ``theta``, :meth:`jpg.policy.Policy.frame`) and clipped to its box
+    (:func:`jpg.view.world_to_aligned`), and the point in the env's frame that action pushes
+    at (:func:`jpg.view.aligned_to_world`), both in numpy: the env's thread calls no JAX."""
+    a = view.world_to_aligned(heuristic_point(obs, info, scene_cfg), theta).astype(np.float32)
+    return a, view.aligned_to_world(a, theta).astype(np.float32)
 
 
 class PushHost:

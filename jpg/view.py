@@ -56,12 +56,25 @@ def aligned_to_world(a: jax.Array, theta: jax.Array) -> jax.Array:
 
     The image's columns run along world +x and its rows down world y, so the aligned
     view's column axis is world (cos, -sin) and its up axis world (sin, cos). The turned
-    square is clipped back into [-1, 1].
+    square is clipped back into [-1, 1]. A numpy ``a`` is turned with numpy (the env's side
+    of the training loop, which must not call JAX), anything else with JAX.
     """
-    c, s = jnp.cos(theta), jnp.sin(theta)
+    xp = np if isinstance(a, np.ndarray) else jnp
+    c, s = xp.cos(theta), xp.sin(theta)
     x = a[..., 0] * c + a[..., 1] * s
     y = -a[..., 0] * s + a[..., 1] * c
-    return jnp.clip(jnp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
+    return xp.clip(xp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
+
+
+def world_to_aligned(a: jax.Array, theta: jax.Array) -> jax.Array:
+    """The inverse of :func:`aligned_to_world`: a point (..., 3) in the world's box
+    coordinates to the aligned view's frame, clipped into [-1, 1] (a corner of the world's
+    box lies outside the turned one). numpy in, numpy out, as there."""
+    xp = np if isinstance(a, np.ndarray) else jnp
+    c, s = xp.cos(theta), xp.sin(theta)
+    x = a[..., 0] * c - a[..., 1] * s
+    y = a[..., 0] * s + a[..., 1] * c
+    return xp.clip(xp.stack([x, y, a[..., 2]], axis=-1), -1.0, 1.0)
 
 
 def align_on_mask(x: jax.Array, zoom: float = 1.0, pixels: tuple | None = None) -> jax.Array:
