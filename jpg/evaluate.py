@@ -72,7 +72,7 @@ from jpg.heuristic import heuristic_point, tray_points
 from jpg.predictor import load_gsp
 from jpg.progress import bar as progress_bar
 from jpg.recipe import ALL_METHODS, GATED, TAU_RULES, Recipe, base_method, check_seeds, policy_run, trained_policy
-from jpg.sim.config import load_scene
+from jpg.sim.config import load_scene, resolve_scene
 from jpg.sim.env import PushGraspEnv
 from jpg.sim.world import push_direction
 from jpg.workdir import Workdir
@@ -404,6 +404,12 @@ def _cache_key(job: tuple, settings: dict) -> str:
     return _key(job) + "".join(f"|{k}={settings[k]!r}" for k in SETTINGS.get(base_method(job[0]), ()) if k in settings)
 
 
+def _absolute_scene(recipe: Recipe) -> Recipe:
+    """``recipe`` with its scene file resolved here, at the driver (a path relative to this
+    folder would name nothing in a worker that runs in another one)."""
+    return replace(recipe, collect=replace(recipe.collect, scene=str(resolve_scene(recipe.collect.scene))))
+
+
 def run_jobs(
     workdir: Path, recipe: Recipe, jobs: list[tuple], progress: bool = True, executor: Executor | None = None
 ) -> dict[str, dict]:
@@ -428,12 +434,13 @@ def run_jobs(
         total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
     )
     if todo:
-        models = executor_lib.pack(wd.root, [wd.ae, wd.gsp, wd.policies])
+        models = executor_lib.pack(wd.root, [wd.ae, wd.gsp])  # every method needs them
+        models |= executor_lib.pack(wd.root, [wd.policies], missing_ok=True)  # the methods that push by a policy
         own = executor is None
         executor = Executor(recipe.run) if own else executor
         try:
             with open(cache_path, "a") as f:
-                for job, rec in zip(todo, executor.map(_job, todo, _init_worker, (models, recipe))):
+                for job, rec in zip(todo, executor.map(_job, todo, _init_worker, (models, _absolute_scene(recipe)))):
                     f.write(json.dumps(rec) + "\n")
                     f.flush()
                     done[keys[job]] = rec

@@ -16,6 +16,11 @@ one machine.
   dies is run again (``max_retries``), so a killed worker loses no finished result.
   Ray is an optional dependency: ``pip install -e ".[ray]"``.
 
+On both, a worker whose ``init`` raises ends the map with a :class:`WorkerError` holding the
+worker's exception and traceback (every worker would fail alike: nothing is retried), and so
+do workers that die mid-item more often than the retry budget (``LOCAL_RETRIES``,
+``RAY_TASK_RETRIES``) allows. A process pool left alone replaces a dead worker for ever.
+
 Both give the same results for the same items: every item's work is deterministic and
 its outcome does not depend on which worker ran it.
 """
@@ -25,14 +30,19 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import socket
+import traceback
 import uuid
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from jpg.config import ConfigError, bounds, choices
+from jpg.workdir import absolute
 
 RAY_TASK_RETRIES = 3
+LOCAL_RETRIES = 3  # a local pool whose worker died is rebuilt this many times in one map
 CONNECT_TIMEOUT_S = 3.0
 
 
@@ -57,29 +67,60 @@ def _host_port(address: str) -> tuple[str, int] | None:
     return (host, int(port)) if host and port.isdigit() and 0 < int(port) < 65536 else None
 
 
+class WorkerError(RuntimeError):
+    """A worker process could not start (its ``init`` raised; the message holds the worker's
+    exception and traceback), or workers died more often than the retry budget allows."""
+
+
+def _init_failed(exc: BaseException) -> WorkerError:
+    tb = "".join(traceback.format_exception(exc)).rstrip()
+    return WorkerError(f"a worker process could not start: {type(exc).__name__}: {exc}\n\nin the worker:\n{tb}")
+
+
 # ------------------------------------------------------------------ worker side
 _READY: set = set()  # the (init, init_args) this worker process has run
 
 
 def _run_item(token, init, init_args, fn, item):
     if init is not None and token not in _READY:  # once per map call in each worker process
-        init(*init_args)
+        try:
+            init(*init_args)
+        except Exception as e:  # an error, not a retry: every worker would fail the same way
+            raise _init_failed(e) from None
         _READY.add(token)
     return fn(item)
 
 
 _POOL_FN = None
+_POOL_INIT_ERROR: WorkerError | None = None
 
 
 def _pool_init(init, init_args, fn) -> None:
-    global _POOL_FN
+    """A local worker's initializer. It never raises: a process pool replaces a worker whose
+    initializer died, for ever, so the error is kept and raised by the worker's first item,
+    which carries it to the driver."""
+    global _POOL_FN, _POOL_INIT_ERROR
     _POOL_FN = fn
     if init is not None:
-        init(*init_args)
+        try:
+            init(*init_args)
+        except Exception as e:
+            _POOL_INIT_ERROR = _init_failed(e)
 
 
 def _pool_call(item):
+    if _POOL_INIT_ERROR is not None:
+        raise _POOL_INIT_ERROR
     return _POOL_FN(item)
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Shut ``pool`` down without waiting for its running items (an error or Ctrl-C ends the
+    map: the driver should not wait minutes for a SAC run whose result nobody reads)."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+        if proc.is_alive():
+            proc.terminate()
 
 
 # ------------------------------------------------------------------ the executor
@@ -163,9 +204,56 @@ class Executor:
         if self.cfg.executor == "ray":
             yield from self._map_ray(fn, items, init, init_args, ordered)
             return
+        yield from self._map_local(fn, items, init, init_args, ordered)
+
+    def _map_local(self, fn, items, init, init_args, ordered) -> Iterator:
+        """A spawn process pool. A worker that dies mid-item (killed, out of memory, a crash in
+        C) breaks the pool: a new one runs the unfinished items, at most ``LOCAL_RETRIES``
+        times, and then the map raises :class:`WorkerError`. Finished items are kept."""
         ctx = mp.get_context("spawn")  # fork after JAX has started can deadlock
-        with ctx.Pool(self.workers(len(items)), _pool_init, (init, init_args, fn)) as pool:
-            yield from (pool.imap if ordered else pool.imap_unordered)(_pool_call, items)
+        todo = list(range(len(items)))
+        done: dict[int, object] = {}
+        next_out, breaks = 0, 0
+        while todo:
+            pool = ProcessPoolExecutor(
+                self.workers(len(todo)), mp_context=ctx, initializer=_pool_init, initargs=(init, init_args, fn)
+            )
+            try:
+                futures = {pool.submit(_pool_call, items[i]): i for i in todo}
+                finished: set[int] = set()
+                try:
+                    for fut in as_completed(futures):
+                        i = futures[fut]
+                        value = fut.result()  # an item's own error (or a WorkerError) ends the map here
+                        finished.add(i)
+                        if not ordered:
+                            yield value
+                            continue
+                        done[i] = value
+                        while next_out in done:
+                            yield done.pop(next_out)
+                            next_out += 1
+                except BrokenProcessPool:
+                    breaks += 1
+                    for fut, i in futures.items():  # what finished before the pool broke is kept
+                        if i not in finished and fut.done() and not fut.cancelled() and fut.exception() is None:
+                            finished.add(i)
+                            if ordered:
+                                done[i] = fut.result()
+                            else:
+                                yield fut.result()
+                    while next_out in done:
+                        yield done.pop(next_out)
+                        next_out += 1
+                    if breaks > LOCAL_RETRIES:
+                        raise WorkerError(
+                            f"a worker process died {breaks} times (the budget is {LOCAL_RETRIES} retries); "
+                            f"{len(todo) - len(finished)} of {len(items)} items unfinished"
+                        ) from None
+                    print(f"[executor] a worker process died; {len(todo) - len(finished)} items run again", flush=True)
+                todo = [i for i in todo if i not in finished]
+            finally:
+                _stop_pool(pool)
 
     def _map_ray(self, fn, items, init, init_args, ordered) -> Iterator:
         ray = self.ray()
@@ -186,7 +274,12 @@ class Executor:
                 ready, pending = ray.wait(pending, num_returns=1)
                 for ref in ready:
                     i = refs.pop(ref)
-                    value = ray.get(ref)
+                    try:
+                        value = ray.get(ref)
+                    except (ray.exceptions.WorkerCrashedError, ray.exceptions.NodeDiedError) as e:
+                        raise WorkerError(
+                            f"a Ray worker died more often than the budget of {RAY_TASK_RETRIES} retries allows: {e}"
+                        ) from None
                     if not ordered:
                         yield value
                         continue
@@ -200,19 +293,30 @@ class Executor:
 
 
 # ------------------------------------------------------------------ files that travel
-def pack(root: str | Path, folders: list[str | Path]) -> dict[str, bytes]:
-    """``{path relative to root: bytes}`` of every file under ``folders`` (relative to
-    ``root``, or absolute inside it), for workers that do not share the driver's filesystem."""
-    root = Path(root)
+def pack(root: str | Path, folders: list[str | Path], missing_ok: bool = False) -> dict[str, bytes]:
+    """``{path relative to root: bytes}`` of every file under ``folders``, for workers that do
+    not share the driver's filesystem (or run in another folder). A folder is absolute and
+    inside ``root``, or relative to ``root`` (not to the current folder). A folder that does not
+    exist is a ``FileNotFoundError`` unless ``missing_ok``: a bundle that silently lacks the
+    models would only fail later, in every worker."""
+    root = absolute(root)
     out = {}
     for folder in folders:
         folder = Path(folder)
-        folder = folder.relative_to(root) if folder.is_absolute() else folder
+        if folder.is_absolute():
+            folder = absolute(folder)
+            if not folder.is_relative_to(root):
+                raise ValueError(f"pack: {folder} is not inside {root}")
+            folder = folder.relative_to(root)
         base = root / folder
+        if not base.exists():
+            if missing_ok:
+                continue
+            raise FileNotFoundError(f"pack: {base} does not exist (nothing to send to the workers)")
         if base.is_file():
             out[str(Path(folder))] = base.read_bytes()
             continue
-        for p in sorted(base.rglob("*")) if base.is_dir() else []:
+        for p in sorted(base.rglob("*")):
             if p.is_file() and not p.name.startswith("."):
                 out[str(p.relative_to(root))] = p.read_bytes()
     return out

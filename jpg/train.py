@@ -33,12 +33,12 @@ from jpg import executor as executor_lib
 from jpg import gsp as gsp_lib
 from jpg import workdir as layout
 from jpg.config import ConfigError, from_dict, to_dict
-from jpg.executor import Executor, RunConfig
+from jpg.executor import Executor, RunConfig, WorkerError
 from jpg.predictor import load_autoencoder, load_gsp
 from jpg.progress import bar as progress_bar
 from jpg.recipe import Recipe, load_recipe
 from jpg.recipe import check as check_recipe
-from jpg.sim.config import load_scene
+from jpg.sim.config import load_scene, resolve_scene
 from jpg.sim.env import PushGraspEnv
 from jpg.workdir import Workdir
 
@@ -173,7 +173,7 @@ def _train_policy(job: tuple) -> dict:
             env.close()
         out = {"summary": json.loads(run.summary.read_text()) | {"wall_seconds": res.seconds}}
         if workdir is None:
-            out["files"] = executor_lib.pack(wd.root, _sac_folders(wd, name))
+            out["files"] = executor_lib.pack(wd.root, _sac_folders(wd, name), missing_ok=True)
         return out
 
 
@@ -193,10 +193,15 @@ def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
         shared = ex.shares_filesystem
         jobs = []
         for i, run in enumerate(specs):
-            files = None if shared else executor_lib.pack(wd.root, [wd.ae, wd.gsp, *_sac_folders(wd, run.name)])
+            files = None
+            if not shared:  # the models, and what an interrupted run of this policy saved
+                files = executor_lib.pack(wd.root, [wd.ae, wd.gsp])
+                files |= executor_lib.pack(wd.root, _sac_folders(wd, run.name), missing_ok=True)
             local_bar = progress and ex.kind == "local"
             where = str(wd.root) if shared else None
-            jobs.append((recipe.collect.scene, run.cfg, run.name, where, files, mean, std, local_bar, i))
+            jobs.append(
+                (str(resolve_scene(recipe.collect.scene)), run.cfg, run.name, where, files, mean, std, local_bar, i)
+            )
         out = {}
         bar = progress_bar(total=len(jobs), desc="sac: runs", unit="run", progress=progress and ex.kind != "local")
         for run, res in zip(specs, ex.map(_train_policy, jobs)):
@@ -445,6 +450,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConnectionError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except WorkerError as e:  # a worker that cannot start, or workers that keep dying: the stage stopped
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     if wd.results.is_file() and "eval" in reports:
         results = json.loads(wd.results.read_text())
         print("\nTable I (this run; 95% intervals) beside the paper's reported figures:\n")

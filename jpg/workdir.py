@@ -29,8 +29,28 @@ folders hold ``<step>/state.pkl`` + ``metadata.json`` (:mod:`jpg.ckpt`).
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
+
+
+def absolute(path: str | Path) -> Path:
+    """``path`` made absolute against the current folder, once, where a run's folder is named:
+    a relative path that crossed to a worker process (another current folder, another machine)
+    or was stored would name another place there. ``..`` is folded; symbolic links are kept."""
+    return Path(os.path.abspath(Path(path).expanduser()))
+
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]  # the checkout: where train/, envs/ and runs/ are
+
+
+def from_env(var: str = "JPG_WORKDIR", default: str = "runs/default") -> Path:
+    """The workdir named by the environment variable ``var`` (else ``default``), for the
+    notebooks. A relative path is taken from the project's root, where the README runs
+    ``python -m jpg.train`` (its ``runs/<recipe name>``), not from the kernel's folder
+    (``notebooks/``, under Jupyter)."""
+    path = Path(os.environ.get(var) or default).expanduser()
+    return absolute(path if path.is_absolute() else PROJECT_ROOT / path)
 
 
 @dataclass(frozen=True)
@@ -40,6 +60,10 @@ class SACRun:
     root: Path
     ckpt: Path
     policy: Path
+
+    def __post_init__(self):  # absolute, as a Workdir's (a worker may run in another folder)
+        for name in ("root", "ckpt", "policy"):
+            object.__setattr__(self, name, absolute(getattr(self, name)))
 
     @classmethod
     def under(cls, root: str | Path) -> SACRun:
@@ -58,12 +82,13 @@ class SACRun:
 
 @dataclass(frozen=True)
 class Workdir:
-    """Every path of a run under ``root`` (the module docstring is the layout)."""
+    """Every path of a run under ``root`` (the module docstring is the layout). ``root`` is
+    made absolute here (:func:`absolute`), so every path below it is too."""
 
     root: Path
 
     def __init__(self, root: str | Path):
-        object.__setattr__(self, "root", Path(root))
+        object.__setattr__(self, "root", absolute(root))
 
     # ---------------------------------------------------------------- the run
     @property

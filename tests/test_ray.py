@@ -114,3 +114,24 @@ def test_an_unreachable_address_fails_in_seconds_naming_it(tmp_path, capsys):
 def test_bad_run_section(section, words):
     with pytest.raises(ConfigError, match=words):
         from_dict(RunConfig, section, source="r.toml")
+
+
+def test_a_worker_that_cannot_start_ends_the_map_with_its_error(ray_executor):
+    """The eval workers' initializer on an empty model bundle (what a relative workdir packed
+    on 2c54bda): the map stops at once with the worker's error, as on the local pool."""
+    from jpg.executor import WorkerError
+
+    recipe = load_recipe("train/smoke.toml")
+    t0 = time.perf_counter()
+    with pytest.raises(WorkerError, match="could not start: FileNotFoundError: no ae checkpoint"):
+        list(ray_executor.map(evaluate._job, [("direct", 4000000, 0.9, 2)] * 4, evaluate._init_worker, ({}, recipe)))
+    assert time.perf_counter() - t0 < 60
+
+
+def test_workers_that_keep_dying_end_the_map_after_the_budget(ray_executor):
+    import os
+
+    from jpg.executor import RAY_TASK_RETRIES, WorkerError
+
+    with pytest.raises(WorkerError, match=f"budget of {RAY_TASK_RETRIES} retries"):
+        list(ray_executor.map(os._exit, [3]))  # each try kills the worker process that runs it

@@ -280,3 +280,42 @@ def test_a_variant_recipe_is_its_base_with_its_own_keys():
     still = train.load_recipe(RECIPES_DIR / "seeds3_still.toml")  # seeds3_skip09's, itself seeds3's
     assert (still.sac.skip_threshold, still.sac.still_reward) == (0.9, -1.0)
     assert replace(still, name="seeds3", sac=seeds3.sac) == seeds3
+
+
+@pytest.mark.slow
+def test_the_readme_command_as_written_finishes(tmp_path):
+    """`python -m jpg.train --recipe train/smoke.toml` with no --workdir, from a fresh folder
+    holding a copy of the recipes and scenes: the default, relative workdir runs/smoke must
+    reach the end (on 2c54bda the eval stage's workers got empty models and it hung)."""
+    import subprocess
+    import sys
+
+    root = RECIPES_DIR.parent
+    shutil.copytree(root / "train", tmp_path / "train")
+    shutil.copytree(root / "envs", tmp_path / "envs")
+    proc = subprocess.run(
+        [sys.executable, "-m", "jpg.train", "--recipe", "train/smoke.toml", "--no-progress"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads((tmp_path / "runs" / "smoke" / "eval" / "results.json").read_text())
+    assert results["methods"]["ours"]["episodes"] > 0
+
+
+def test_an_eval_worker_that_cannot_start_stops_the_command_with_its_error(smoke_workdir, tmp_path, capsys):
+    """The eval stage's workers load the models the driver sends: a tampered GSP checkpoint
+    makes every worker's initializer raise. The command must stop in seconds with the
+    worker's error and a non-zero status (on 2c54bda the pool replaced the dead workers for ever)."""
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("eval", "eval.json", "report.md"))
+    (state,) = (work / "ckpt" / "gsp").glob("*/state.pkl")
+    state.write_bytes(state.read_bytes()[:-1] + b"\x00")  # one byte changed: its sha256 no longer matches
+    t0 = time.perf_counter()
+    rc = train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "eval", "--no-progress"])
+    assert rc == 1 and time.perf_counter() - t0 < 120
+    err = capsys.readouterr().err
+    assert "a worker process could not start" in err and "CheckpointError" in err and "sha256" in err
+    assert not (work / "stages" / "eval.json").exists()

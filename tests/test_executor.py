@@ -1,0 +1,75 @@
+"""The local executor: a worker that cannot start, or keeps dying, ends the map with its error
+(a process pool left alone replaces such a worker for ever); one death loses nothing."""
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from jpg.executor import LOCAL_RETRIES, Executor, RunConfig, WorkerError, pack, unpack
+
+
+def _square(x):
+    return x * x
+
+
+def _init_raises(path):
+    raise FileNotFoundError(f"no ae checkpoint under {path}")
+
+
+def _die_once(item):
+    flag, x = item
+    if flag is not None and not os.path.exists(flag):
+        Path(flag).touch()
+        os._exit(3)  # as a kill or a crash in C would: no exception, the process is gone
+    return x * x
+
+
+def _always_die(x):
+    os._exit(3)
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_an_initializer_that_raises_ends_the_map_with_its_error(workers):
+    t0 = time.perf_counter()
+    with pytest.raises(WorkerError) as e, Executor(RunConfig(workers=workers)) as ex:
+        list(ex.map(_square, list(range(6)), _init_raises, ("/nowhere/ae",)))
+    assert time.perf_counter() - t0 < 60  # seconds of spawning, not a pool replacing workers for ever
+    msg = str(e.value)
+    assert "could not start" in msg and "FileNotFoundError: no ae checkpoint under /nowhere/ae" in msg
+    assert "_init_raises" in msg  # the worker's traceback comes with it
+
+
+@pytest.mark.parametrize("ordered", [True, False])
+def test_a_worker_that_dies_once_loses_nothing(tmp_path, ordered):
+    items = [(str(tmp_path / "died") if i == 2 else None, i) for i in range(5)]
+    with Executor(RunConfig(workers=2)) as ex:
+        out = list(ex.map(_die_once, items, ordered=ordered))
+    assert (tmp_path / "died").exists()  # it did die
+    assert (out if ordered else sorted(out)) == [i * i for i in range(5)]
+
+
+def test_workers_that_keep_dying_end_the_map_after_the_budget():
+    with pytest.raises(WorkerError, match=f"died {LOCAL_RETRIES + 1} times"), Executor(RunConfig(workers=1)) as ex:
+        list(ex.map(_always_die, [1, 2]))
+
+
+def test_pack_takes_relative_and_absolute_folders_alike(tmp_path, monkeypatch):
+    (tmp_path / "w" / "ckpt" / "ae" / "3").mkdir(parents=True)
+    (tmp_path / "w" / "ckpt" / "ae" / "3" / "state.pkl").write_bytes(b"x")
+    monkeypatch.chdir(tmp_path)
+    want = {"ckpt/ae/3/state.pkl": b"x"}
+    # a folder is absolute, or relative to root; the old bug's form (a relative workdir's own
+    # path, joined to root a second time) is an error, not an empty bundle
+    with pytest.raises(FileNotFoundError, match="w/w/ckpt/ae does not exist"):
+        pack("w", [Path("w") / "ckpt" / "ae"])
+    assert pack("w", ["ckpt/ae"]) == want
+    assert pack("w", [tmp_path / "w" / "ckpt" / "ae"]) == want
+    assert pack(tmp_path / "w", [Path("ckpt/ae")]) == want
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        pack("w", ["ckpt/gsp"])
+    assert pack("w", ["ckpt/gsp"], missing_ok=True) == {}
+    with pytest.raises(ValueError, match="not inside"):
+        pack("w", [tmp_path])
+    assert (unpack(want, tmp_path / "u") / "ckpt/ae/3/state.pkl").read_bytes() == b"x"
