@@ -5,10 +5,12 @@ Layout::
     DIR/<step>/state.pkl       the tree as plain data (see "Payload" below)
     DIR/<step>/metadata.json   {"step", "sha256" of state.pkl, "format", "time", "user": ...}
 
-A save writes into a temporary sibling ``DIR/.tmp-<step>-<pid>``, fsyncs both files
-and the folder, then renames it into place: a crash at any point leaves either the
-old checkpoint or the new one, never half of one. Leftovers of a crashed save are
-removed by the next save; only the newest ``keep`` steps are kept.
+A save writes into a temporary sibling ``DIR/.tmp-<step>-<random>-<pid>``, fsyncs both
+files and the folder, then renames it into place (over an existing step: an atomic
+exchange on Linux): a crash at any point leaves either the old checkpoint or the new one,
+never half of one. Leftovers of a crashed save are removed by the next save when their
+process is dead. The step just saved is the newest: higher steps are stale and removed,
+and only the newest ``keep`` steps are kept.
 
 Payload (format ``jpg-ckpt-2``): a pickle (protocol 4) of nothing but dicts with str
 keys, lists, str, int, float, bool and None, where each numpy array is the 4-tuple
@@ -34,6 +36,7 @@ checks every leaf's path, shape and dtype and names the first that differs.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import io
 import json
@@ -41,12 +44,15 @@ import math
 import os
 import pickle
 import pickletools
+import re
 import shutil
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from jpg import files
 
 FORMAT = "jpg-ckpt-2"
 OLD_FORMATS = ("jpg-ckpt-1",)
@@ -93,7 +99,10 @@ class CheckpointError(RuntimeError):
 
 def _show(x: Any, limit: int = 120) -> str:
     """``x`` for an error message: printable and short, whatever a hostile file put in it."""
-    s = x if isinstance(x, str) and x.isprintable() else ascii(x)
+    try:
+        s = x if isinstance(x, str) and x.isprintable() else ascii(x)
+    except ValueError:  # an int of more digits than Python converts (sys.get_int_max_str_digits)
+        s = f"<{type(x).__name__} too large to show>"
     return s if len(s) <= limit else s[:limit] + "..."
 
 
@@ -101,11 +110,15 @@ def _where(path: tuple) -> str:
     return _show("/" + "/".join(str(p) for p in path), 200)
 
 
-class _DataOnlyUnpickler(pickle.Unpickler):
+class _DataOnlyUnpickler(pickle._Unpickler):
     """An unpickler that builds plain data only: every global and persistent id is refused.
 
     Extension codes (EXT1/2/4) are refused too: the registered ones resolve through
-    :meth:`find_class`, unregistered ones are an error already."""
+    :meth:`find_class`, unregistered ones are an error already. It is pickle's Python
+    unpickler, so that a dict's keys are checked before they are inserted: int keys that all
+    hash alike would cost quadratic time to insert (40,000 of them, 12.6 s on 2c54bda)."""
+
+    dispatch = dict(pickle._Unpickler.dispatch)
 
     def find_class(self, module: str, name: str):
         raise CheckpointError(
@@ -115,6 +128,27 @@ class _DataOnlyUnpickler(pickle.Unpickler):
 
     def persistent_load(self, pid):
         raise CheckpointError(f"refusing to load persistent id {_show(pid)}: a checkpoint holds only data")
+
+    def _keys_are_str(self, keys) -> None:
+        for k in keys:
+            if type(k) is not str:
+                raise CheckpointError(f"{STATE}: a key is {type(k).__name__}, not str (refused before insertion)")
+
+    def load_setitem(self):
+        value = self.stack.pop()
+        key = self.stack.pop()
+        self._keys_are_str((key,))
+        self.stack[-1][key] = value
+
+    def load_setitems(self):
+        items = self.pop_mark()
+        self._keys_are_str(items[0::2])
+        d = self.stack[-1]
+        for i in range(0, len(items), 2):
+            d[items[i]] = items[i + 1]
+
+    dispatch[pickle.SETITEM[0]] = load_setitem
+    dispatch[pickle.SETITEMS[0]] = load_setitems
 
 
 def _scan(payload: bytes) -> None:
@@ -155,7 +189,7 @@ def _load(payload: bytes) -> Any:
     except Exception as e:
         raise CheckpointError(f"{STATE} cannot be unpickled: {_show(str(e), 300)}") from None
     try:
-        return _decode(data, (), set())
+        return _decode(data, (), set(), [len(payload)])
     except RecursionError:
         raise CheckpointError(f"{STATE} nests too deeply") from None
 
@@ -213,8 +247,11 @@ def _encode(x: Any) -> Any:
     return x
 
 
-def _decode(x: Any, path: tuple, seen: set) -> Any:
-    """The inverse of :func:`_encode`, for a payload that may be hostile."""
+def _decode(x: Any, path: tuple, seen: set, budget: list[int]) -> Any:
+    """The inverse of :func:`_encode`, for a payload that may be hostile. ``budget[0]``: the
+    array bytes it may still copy out. Their total may not exceed the payload's size, which
+    bounds the memory a small file can ask for: one ``bytes`` object named by many arrays
+    through the pickle memo would otherwise be copied once per name (a 1 MB file cost 1 GiB)."""
     t = type(x)
     if t is dict or t is list or t is tuple:
         if len(path) >= _MAX_DEPTH:
@@ -227,18 +264,18 @@ def _decode(x: Any, path: tuple, seen: set) -> Any:
         for k, v in x.items():
             if type(k) is not str:
                 raise CheckpointError(f"at {_where(path)} a key is {type(k).__name__}, not str")
-            out[k] = _decode(v, (*path, k), seen)
+            out[k] = _decode(v, (*path, k), seen, budget)
         return out
     if t is list:
-        return [_decode(v, (*path, i), seen) for i, v in enumerate(x)]
+        return [_decode(v, (*path, i), seen, budget) for i, v in enumerate(x)]
     if t is tuple:
-        return _decode_array(x, path)
+        return _decode_array(x, path, budget)
     if x is None or t is bool or t is int or t is float or t is str:
         return x
     raise CheckpointError(f"leaf {_where(path)} is {t.__name__}, not checkpoint data")
 
 
-def _decode_array(x: tuple, path: tuple) -> np.ndarray:
+def _decode_array(x: tuple, path: tuple, budget: list[int]) -> np.ndarray:
     where = _where(path)
     if len(x) != 4 or x[0] != _ARRAY:
         raise CheckpointError(f"leaf {where} is a tuple but not an encoded array")
@@ -257,6 +294,12 @@ def _decode_array(x: tuple, path: tuple) -> np.ndarray:
     need = math.prod(shape) * dtype.itemsize
     if len(raw) != need:
         raise CheckpointError(f"leaf {where} holds {len(raw)} bytes, but shape {tuple(shape)} of {name} needs {need}")
+    budget[0] -= len(raw)
+    if budget[0] < 0:
+        raise CheckpointError(
+            f"leaf {where}: the arrays' bytes add up to more than {STATE} holds (one bytes object named "
+            "by several arrays, which save never writes)"
+        )
     if name == "bool" and raw and int(np.frombuffer(raw, np.uint8).max()) > 1:
         raise CheckpointError(f"leaf {where} is a bool array with bytes other than 0 and 1")
     try:
@@ -266,12 +309,7 @@ def _decode_array(x: tuple, path: tuple) -> np.ndarray:
 
 
 # -------------------------------------------------------------------- writing
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+_fsync_dir = files.fsync_dir
 
 
 def _write(path: Path, data: bytes) -> None:
@@ -281,16 +319,34 @@ def _write(path: Path, data: bytes) -> None:
         os.fsync(f.fileno())
 
 
+_STEP = re.compile(r"[0-9]+")  # a step folder's name: ASCII digits only ("²".isdigit() is true)
+
+
 def steps(directory: str | Path) -> list[int]:
-    """The complete checkpoints' steps in ``directory``, ascending."""
+    """The complete checkpoints' steps in ``directory``, ascending. An overwrite that a kill
+    cut between its two renames (the platform without an atomic exchange) is finished here."""
     d = Path(directory)
     if not d.is_dir():
         return []
+    _recover(d)
     out = []
     for p in d.iterdir():
-        if p.is_dir() and p.name.isdigit() and (p / STATE).is_file() and (p / METADATA).is_file():
+        if _STEP.fullmatch(p.name) and p.is_dir() and (p / STATE).is_file() and (p / METADATA).is_file():
             out.append(int(p.name))
     return sorted(out)
+
+
+def _recover(d: Path) -> None:
+    """An old checkpoint moved aside (``.tmp-old-<step>-<pid>-*``) whose step folder is gone
+    goes back to its place: the overwrite that moved it died before the new one landed."""
+    for old in d.glob(".tmp-old-*"):
+        m = re.fullmatch(r"\.tmp-old-([0-9]+)-.+", old.name)
+        pid = files.owner(old)
+        if m and not (d / m.group(1)).exists() and (pid is None or pid == os.getpid() or not files.pid_alive(pid)):
+            try:
+                os.replace(old, d / m.group(1))
+            except OSError:
+                pass
 
 
 def latest_step(directory: str | Path) -> int | None:
@@ -299,11 +355,50 @@ def latest_step(directory: str | Path) -> int | None:
     return s[-1] if s else None
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the
+    platform or the filesystem has no such call."""
+    global _RENAMEAT2
+    if _RENAMEAT2 is None:
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            _RENAMEAT2 = libc.renameat2
+        except (OSError, AttributeError):
+            _RENAMEAT2 = False
+    if _RENAMEAT2 is False:
+        return False
+    import ctypes
+
+    at_fdcwd, rename_exchange = -100, 2
+    if _RENAMEAT2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a))
+
+
+_RENAMEAT2 = None
+
+
+def _remove(path: Path) -> None:
+    if path.is_symlink() or path.is_file():
+        path.unlink(missing_ok=True)
+    else:
+        shutil.rmtree(path, ignore_errors=True)
+
+
 def save(directory: str | Path, step: int, tree: Any, metadata: dict | None = None, keep: int = 3) -> Path:
     """Save ``tree`` as checkpoint ``step`` of ``directory``; return its folder.
 
     ``metadata`` (JSON-serialisable) is stored beside it and returned by :func:`metadata`.
-    Only the newest ``keep`` checkpoints are kept.
+    The step just written is the newest: steps above it (stale, from a run that got further
+    before it was restarted) are removed, and of the rest only the newest ``keep`` are kept.
+    Overwriting a step swaps the folders in one rename where the platform can (Linux), so
+    there is no moment without a checkpoint of that step. Only temporary folders of this
+    process or of dead ones are cleaned up, never another live process's.
     """
     if isinstance(step, bool) or not isinstance(step, (int, np.integer)) or step < 0:
         raise ValueError(f"step must be a non-negative integer, got {step!r}")
@@ -312,8 +407,8 @@ def save(directory: str | Path, step: int, tree: Any, metadata: dict | None = No
     step = int(step)
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
-    for stale in d.glob(".tmp-*"):  # a crashed save's leftovers
-        shutil.rmtree(stale, ignore_errors=True)
+    _recover(d)
+    files.remove_stale(d, ".tmp-*")  # a crashed save's leftovers (a dead process's, or ours)
     payload = pickle.dumps(_encode(to_plain(tree)), protocol=4)
     meta = {
         "format": FORMAT,
@@ -324,33 +419,116 @@ def save(directory: str | Path, step: int, tree: Any, metadata: dict | None = No
         "user": metadata or {},
     }
     blob = json.dumps(meta, indent=1).encode()  # fails here, before any file, if not JSON
-    tmp = d / f".tmp-{step}-{os.getpid()}"
+    tag = files.tmp_tag()
+    tmp = d / f".tmp-{step}-{tag}"
     tmp.mkdir()
     _write(tmp / STATE, payload)
     _write(tmp / METADATA, blob)
     _fsync_dir(tmp)
     final = d / str(step)
-    if final.exists():  # overwrite: move the old one aside first, so one always exists
-        old = d / f".tmp-old-{step}-{os.getpid()}"
-        os.replace(final, old)
-        os.replace(tmp, final)
-        shutil.rmtree(old, ignore_errors=True)
+    if final.is_symlink() or final.is_file():
+        final.unlink()
+    if final.exists():
+        if _exchange(tmp, final):  # tmp now holds the old checkpoint
+            shutil.rmtree(tmp, ignore_errors=True)
+        else:  # move the old one aside first; a kill in between is undone by _recover
+            old = d / f".tmp-old-{step}-{tag}"
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, final)
     _fsync_dir(d)
-    for s in steps(d)[:-keep]:
-        shutil.rmtree(d / str(s), ignore_errors=True)
+    for p in d.iterdir():  # stale steps above this one, whether complete or not, and symlinks
+        if _STEP.fullmatch(p.name) and int(p.name) > step:
+            _remove(p)
+    have = steps(d)  # ascending, ending with this step
+    for s in have[: max(0, len(have) - keep)]:
+        _remove(d / str(s))
+    _fsync_dir(d)
     return final
 
 
 # -------------------------------------------------------------------- reading
+MAX_METADATA_BYTES = 1 << 20  # a metadata.json is a few kB; a larger one is refused unread
+
+
 def metadata(directory: str | Path, step: int | None = None) -> dict:
-    """The metadata of checkpoint ``step`` (default: the latest)."""
-    folder = _folder(directory, step)
+    """The metadata of checkpoint ``step`` (default: the latest), once it is proven to
+    describe its ``state.pkl``: the file's size equals the recorded ``bytes`` (compared
+    before reading it) and its sha256 the recorded one. No field of a metadata file is used
+    before that. A malformed one is a :class:`CheckpointError`."""
+    return _verified(_folder(directory, step))[0]
+
+
+def _verified(folder: Path) -> tuple[dict, bytes]:
+    """``(metadata, payload)`` of a checkpoint folder, checked as :func:`metadata` says."""
+    path = folder / METADATA
     try:
-        return json.loads((folder / METADATA).read_text())
-    except (OSError, json.JSONDecodeError) as e:
+        size = path.stat().st_size
+        if size > MAX_METADATA_BYTES:
+            raise CheckpointError(f"checkpoint {folder}: {METADATA} is {size} bytes, more than {MAX_METADATA_BYTES}")
+        meta = json.loads(path.read_bytes().decode("utf-8"))
+    except CheckpointError:
+        raise
+    except OSError as e:
         raise CheckpointError(f"checkpoint {folder}: unreadable {METADATA}: {e}") from None
+    except UnicodeDecodeError:
+        raise CheckpointError(f"checkpoint {folder}: {METADATA} is not UTF-8 text") from None
+    except RecursionError:
+        raise CheckpointError(f"checkpoint {folder}: {METADATA} nests too deeply") from None
+    except ValueError as e:  # bad JSON, or an int of more digits than Python converts
+        raise CheckpointError(f"checkpoint {folder}: {METADATA} is not valid JSON: {_show(str(e))}") from None
+    if type(meta) is not dict:
+        raise CheckpointError(f"checkpoint {folder}: {METADATA} holds {type(meta).__name__}, not an object")
+    fmt = meta.get("format")
+    if fmt in OLD_FORMATS:
+        raise CheckpointError(
+            f"checkpoint {folder} is in the old format {fmt!r}, which is no longer loaded: its payload pickles "
+            "numpy arrays, and a crafted one can forge object pointers. Retrain: rerun the stage that wrote it "
+            f"in a new workdir (or delete {folder.parent} and rerun it)"
+        )
+    if fmt != FORMAT:
+        raise CheckpointError(f"checkpoint {folder}: unknown format {_show(ascii(fmt))}, expected {FORMAT!r}")
+    n, digest = meta.get("bytes"), meta.get("sha256")
+    if type(n) is not int or n < 0 or type(digest) is not str or not re.fullmatch(r"[0-9a-f]{64}", digest):
+        raise CheckpointError(f"checkpoint {folder}: {METADATA} lacks a valid 'bytes' and 'sha256' of {STATE}")
+    if type(meta.get("step")) is not int or str(meta["step"]) != folder.name:
+        raise CheckpointError(f"checkpoint {folder}: {METADATA}'s step {_show(meta.get('step'))} is not its folder's")
+    if type(meta.get("user", {})) is not dict:
+        raise CheckpointError(f"checkpoint {folder}: {METADATA}'s 'user' is not an object")
+    state = folder / STATE
+    try:
+        actual = state.stat().st_size
+        if actual != n:
+            raise CheckpointError(
+                f"checkpoint {folder}: {STATE} is {actual} bytes, its {METADATA} says {n} (damaged or tampered)"
+            )
+        payload = state.read_bytes()
+    except OSError as e:
+        raise CheckpointError(f"checkpoint {folder}: unreadable {STATE}: {e}") from None
+    if hashlib.sha256(payload).hexdigest() != digest:
+        raise CheckpointError(
+            f"checkpoint {folder}: {STATE} does not match the sha256 in {METADATA} (damaged or tampered)"
+        )
+    meta.setdefault("user", {})
+    return meta, payload
+
+
+def is_number(x: Any, lo: float = -math.inf, hi: float = math.inf) -> bool:
+    """A finite int or float (never a bool) in [lo, hi]: for checking metadata fields."""
+    return type(x) in (int, float) and math.isfinite(x) and lo <= x <= hi
+
+
+def is_numbers(x: Any, n: int | None = None, lo: float = -math.inf, hi: float = math.inf, most: int = 1 << 16) -> bool:
+    """A list of :func:`is_number` values (``n`` of them, when given; at most ``most``)."""
+    return type(x) is list and (n is None or len(x) == n) and len(x) <= most and all(is_number(v, lo, hi) for v in x)
+
+
+def require(ok: bool, directory: str | Path, key: str, expected: str, value: Any) -> None:
+    """A :class:`CheckpointError` naming a metadata field unless ``ok``."""
+    if not ok:
+        raise CheckpointError(f"checkpoint {directory}: metadata field {key!r} is {_show(value)}; expected {expected}")
 
 
 def _folder(directory: str | Path, step: int | None) -> Path:
@@ -383,21 +561,7 @@ def restore(directory: str | Path, step: int | None = None, template: Any = None
     shape and dtype match.
     """
     folder = _folder(directory, step)
-    meta = metadata(directory, int(folder.name))
-    fmt = meta.get("format") if isinstance(meta, dict) else None
-    if fmt in OLD_FORMATS:
-        raise CheckpointError(
-            f"checkpoint {folder} is in the old format {fmt!r}, which is no longer loaded: its payload pickles "
-            "numpy arrays, and a crafted one can forge object pointers. Retrain: rerun the stage that wrote it "
-            f"in a new workdir (or delete {folder.parent} and rerun it)"
-        )
-    if fmt != FORMAT:
-        raise CheckpointError(f"checkpoint {folder}: unknown format {_show(ascii(fmt))}, expected {FORMAT!r}")
-    payload = (folder / STATE).read_bytes()
-    if hashlib.sha256(payload).hexdigest() != meta.get("sha256"):
-        raise CheckpointError(
-            f"checkpoint {folder}: {STATE} does not match the sha256 in {METADATA} (damaged or tampered)"
-        )
+    _, payload = _verified(folder)
     try:
         state = _load(payload)
     except CheckpointError as e:

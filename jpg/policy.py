@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jpg import ckpt, view
-from jpg.config import from_dict, to_dict
+from jpg.config import ConfigError, from_dict, to_dict
 from jpg.predictor import load_gsp
 from jpg.sac import SAC, SACConfig
 from jpg.workdir import Workdir
@@ -215,10 +215,32 @@ def save(directory: str | Path, policy: Policy, actor, step: int, extra: dict | 
     return ckpt.save(directory, step, tree, meta, keep=1)
 
 
+def _check_meta(meta: dict, folder) -> None:
+    """Every field of a policy checkpoint's metadata that loading uses, before it is used."""
+    s = meta.get("policy")
+    ckpt.require(type(s) is dict, folder, "policy", "the policy's settings (an object)", s)
+    ckpt.require(type(s.get("agent")) is dict, folder, "policy.agent", "the SAC settings (an object)", s.get("agent"))
+    for key in ("uses_p", "aligned"):
+        ckpt.require(type(s.get(key)) is bool, folder, f"policy.{key}", "true or false", s.get(key))
+    frame = s.get("action_frame")
+    ckpt.require(frame in ("target", "world"), folder, "policy.action_frame", "'target' or 'world'", frame)
+    mean, std = s.get("latent_mean"), s.get("latent_std")
+    ckpt.require(ckpt.is_numbers(mean, None, most=4096) and mean, folder, "policy.latent_mean", "numbers", mean)
+    ckpt.require(
+        ckpt.is_numbers(std, len(mean), 1e-12), folder, "policy.latent_std", f"{len(mean)} positive numbers", std
+    )
+    has = meta.get("has_critic", False)
+    ckpt.require(type(has) is bool, folder, "has_critic", "true or false", has)
+
+
 def _restore(directory: str | Path) -> tuple[Policy, dict]:
     """``(policy, {"actor": ..., ["critic": ...]})`` of the latest checkpoint in ``directory``."""
     meta = ckpt.metadata(directory)["user"]
-    policy = from_settings(meta["policy"], source=str(directory))
+    _check_meta(meta, directory)
+    try:
+        policy = from_settings(meta["policy"], source=str(directory))
+    except ConfigError as e:
+        raise ckpt.CheckpointError(f"checkpoint {directory}: metadata field 'policy': {e}") from None
     agent = policy.agent
     obs = jnp.zeros((1, agent.obs_dim))
     template = {"actor": ckpt.shape_template(agent.actor_net.init, jax.random.PRNGKey(0), obs)["params"]}

@@ -27,7 +27,7 @@ from jpg import autoencoder as ae_lib
 from jpg import calibration as calibration_lib
 from jpg import ckpt
 from jpg import gsp as gsp_lib
-from jpg.config import from_dict
+from jpg.config import ConfigError, from_dict
 from jpg.workdir import Workdir
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights"
@@ -321,10 +321,52 @@ class GraspPredictor:
         return np.asarray(p if mask is None else without_target_is_zero(p, jnp.asarray(mask)))
 
 
+MAX_IMAGE_SIDE = 1024
+
+
+def _check_ae_meta(meta: dict, folder) -> None:
+    """Every field of an autoencoder checkpoint's metadata that loading uses, before it is used
+    (``image_shape`` sizes the template: 4096 x 4096 cost 244 MiB before the check on 2c54bda)."""
+    shape, eye, far = meta.get("image_shape"), meta.get("eye_height_m"), meta.get("depth_range_m")
+    ckpt.require(type(meta.get("ae")) is dict, folder, "ae", "the autoencoder's settings (an object)", meta.get("ae"))
+    ckpt.require(
+        type(shape) is list and len(shape) == 2 and all(type(n) is int and 8 <= n <= MAX_IMAGE_SIDE for n in shape),
+        folder,
+        "image_shape",
+        f"[height, width], ints in [8, {MAX_IMAGE_SIDE}]",
+        shape,
+    )
+    ckpt.require(ckpt.is_number(eye, 0.01, 10.0), folder, "eye_height_m", "a number in [0.01, 10] m", eye)
+    ckpt.require(
+        ckpt.is_numbers(far, 2, 0.0, 10.0) and far[0] < far[1],
+        folder,
+        "depth_range_m",
+        "[near, far] m, near < far",
+        far,
+    )
+    ckpt.require(
+        type(meta.get("encoder_only", False)) is bool, folder, "encoder_only", "true or false", meta.get("encoder_only")
+    )
+
+
+def _check_calibration(cal, folder) -> None:
+    ok = cal is None or (type(cal) is dict and cal.get("method") in ("none", "temperature", "isotonic"))
+    if ok and cal is not None and cal["method"] == "temperature":
+        ok = ckpt.is_number(cal.get("temperature"), 1e-3, 1e3)
+    if ok and cal is not None and cal["method"] == "isotonic":
+        x, y = cal.get("x"), cal.get("y")
+        ok = ckpt.is_numbers(x, None, 0.0, 1.0) and ckpt.is_numbers(y, len(x), 0.0, 1.0) and len(x) >= 1
+    ckpt.require(ok, folder, "calibration", "null or a jpg.calibration.fit result", cal)
+
+
 def load_autoencoder(ae_dir: str | Path):
     """The trained autoencoder of ``ae_dir``: (AEConfig, params, metadata)."""
     meta = ckpt.metadata(ae_dir)["user"]
-    cfg = from_dict(ae_lib.AEConfig, meta["ae"], source=str(ae_dir))
+    _check_ae_meta(meta, ae_dir)
+    try:
+        cfg = from_dict(ae_lib.AEConfig, meta["ae"], source=str(ae_dir))
+    except ConfigError as e:
+        raise ckpt.CheckpointError(f"checkpoint {ae_dir}: metadata field 'ae': {e}") from None
     shape = tuple(meta["image_shape"])
     x = jnp.zeros((1, *shape, ae_lib.IN_CHANNELS))
     template = ckpt.shape_template(ae_lib.make_model(cfg, shape).init, jax.random.key(0), x)
@@ -351,7 +393,14 @@ def load_gsp(path: str | Path | None = None, own_client: bool = True) -> GraspPr
             raise FileNotFoundError(f"no {stage} checkpoint under {d}: run `python -m jpg.train` (stage {stage}) first")
     ae_cfg, ae_params, ae_meta = load_autoencoder(ae_dir)
     gsp_meta = ckpt.metadata(gsp_dir)["user"]
-    gsp_cfg = from_dict(gsp_lib.GSPConfig, gsp_meta["gsp"], source=str(gsp_dir))
+    _check_calibration(gsp_meta.get("calibration"), gsp_dir)
+    ckpt.require(
+        type(gsp_meta.get("gsp")) is dict, gsp_dir, "gsp", "the GSP's settings (an object)", gsp_meta.get("gsp")
+    )
+    try:
+        gsp_cfg = from_dict(gsp_lib.GSPConfig, gsp_meta["gsp"], source=str(gsp_dir))
+    except ConfigError as e:
+        raise ckpt.CheckpointError(f"checkpoint {gsp_dir}: metadata field 'gsp': {e}") from None
     image_shape = tuple(ae_meta["image_shape"])
     gsp_model = gsp_lib.make_model(gsp_cfg)
     gsp_template = ckpt.shape_template(gsp_model.init, jax.random.key(0), jnp.zeros((1, ae_cfg.latent_dim)))["params"]

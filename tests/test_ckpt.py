@@ -496,3 +496,279 @@ def test_save_refuses_dtypes_restore_would_not_load(tmp_path, leaf):
     with pytest.raises(TypeError, match="cannot hold"):
         ckpt.save(tmp_path, 1, {"w": leaf})
     assert ckpt.latest_step(tmp_path) is None
+
+
+# ------------------------------------------------------------------ saves that keep what they wrote
+def test_the_step_just_written_is_never_pruned(tmp_path):
+    """A re-run that saves a lower step than a stale one (gsp: step = best epoch + 1) keeps its
+    own: on 2c54bda step 4 was deleted and restore returned step 10's tree."""
+    ckpt.save(tmp_path, 10, make_tree(seed=10))
+    ckpt.save(tmp_path, 4, make_tree(seed=4), keep=1)
+    assert ckpt.steps(tmp_path) == [4]
+    assert trees_equal(ckpt.restore(tmp_path, template=make_tree()), make_tree(seed=4))
+    ckpt.save(tmp_path, 6, make_tree(seed=6), keep=2)
+    ckpt.save(tmp_path, 7, make_tree(seed=7), keep=2)
+    assert ckpt.steps(tmp_path) == [6, 7]
+    ckpt.save(tmp_path, 5, make_tree(seed=5), keep=2)  # 6 and 7 are stale now
+    assert ckpt.steps(tmp_path) == [5]
+
+
+def test_a_symlinked_higher_step_is_removed_not_followed(tmp_path):
+    elsewhere = ckpt.save(tmp_path / "other", 30, make_tree(seed=30))
+    (tmp_path / "ck").mkdir()
+    (tmp_path / "ck" / "30").symlink_to(elsewhere, target_is_directory=True)
+    ckpt.save(tmp_path / "ck", 3, make_tree(seed=3), keep=1)
+    assert ckpt.steps(tmp_path / "ck") == [3] and not (tmp_path / "ck" / "30").is_symlink()
+    assert ckpt.steps(tmp_path / "other") == [30]  # the link's target is untouched
+
+
+def test_step_folders_are_ascii_digits_only(tmp_path):
+    ckpt.save(tmp_path, 2, make_tree(seed=2))
+    for name in ("²", "١٢"):  # str.isdigit accepts both; int() of the first raises
+        (tmp_path / name).mkdir()
+        for f in ("state.pkl", "metadata.json"):
+            (tmp_path / name / f).write_bytes((tmp_path / "2" / f).read_bytes())
+    assert ckpt.steps(tmp_path) == [2] and ckpt.latest_step(tmp_path) == 2
+
+
+def test_overwriting_a_step_swaps_in_one_rename(tmp_path):
+    ckpt.save(tmp_path, 3, make_tree(seed=1))
+    assert ckpt._exchange(tmp_path / "3", tmp_path / "3") in (True, False)  # callable here
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    (a / "x").touch()
+    assert ckpt._exchange(a, b), "Linux has renameat2(RENAME_EXCHANGE)"
+    assert (b / "x").exists() and not (a / "x").exists()
+    ckpt.save(tmp_path, 3, make_tree(seed=2))
+    assert trees_equal(ckpt.restore(tmp_path, template=make_tree()), make_tree(seed=2))
+    assert not list(tmp_path.glob(".tmp-*"))
+
+
+def test_a_kill_between_the_fallbacks_two_renames_loses_no_checkpoint(tmp_path):
+    """Where there is no atomic exchange, an overwrite moves the old step aside, then the new
+    one in: killed in between, the old one comes back (on 2c54bda latest_step was None, and the
+    next save left only its own step)."""
+    old = make_tree(seed=1)
+    ckpt.save(tmp_path, 30, old)
+    script = textwrap.dedent(
+        f"""
+        import os
+        import numpy as np
+        from jpg import ckpt
+        ckpt._exchange = lambda a, b: False
+        real, n = os.replace, []
+        def dying(a, b):
+            real(a, b)
+            n.append(1)
+            if len(n) == 1:  # the old step moved aside, the new one not yet in: killed
+                os._exit(9)
+        ckpt.os.replace = dying
+        ckpt.save({str(tmp_path)!r}, 30, {{"w": np.ones(3)}})
+        """
+    )
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, timeout=120)
+    assert proc.returncode == 9, proc.stderr.decode()
+    assert ckpt.latest_step(tmp_path) == 30
+    assert trees_equal(ckpt.restore(tmp_path, template=old), old)
+    ckpt.save(tmp_path, 31, make_tree(seed=31), keep=2)
+    assert ckpt.steps(tmp_path) == [30, 31] and not list(tmp_path.glob(".tmp-*"))
+
+
+def test_a_save_leaves_another_live_processs_temporary_folder_alone(tmp_path):
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+        theirs = tmp_path / f".tmp-5-abcdef12-{live.pid}"
+        stale = tmp_path / f".tmp-5-abcdef12-{int(dead.stdout)}"
+        theirs.mkdir(parents=True), stale.mkdir()
+        ckpt.save(tmp_path, 6, make_tree(seed=6))
+        assert theirs.is_dir(), "another live process's save in progress was deleted"
+        assert not stale.exists(), "a dead process's leftover was kept"
+    finally:
+        live.kill()
+
+
+# ------------------------------------------------------------------ bounded decoding (child processes)
+_BOUNDED_CHILD = textwrap.dedent(
+    """
+    import resource, sys, time
+    from jpg import ckpt
+    folder = sys.argv[1]
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    t = time.perf_counter()
+    try:
+        exec(sys.argv[2])
+    except ckpt.CheckpointError as e:
+        what, why = "REFUSED", str(e)
+    else:
+        what, why = "LOADED", ""
+    grew = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    print(what, round(time.perf_counter() - t, 3), round(grew, 1), why)
+    """
+)
+
+
+def _bounded(folder, code="ckpt.restore(folder)", setup=""):
+    proc = subprocess.run(
+        [sys.executable, "-c", setup + _BOUNDED_CHILD, str(folder), code], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    what, seconds, mib, *why = proc.stdout.split(maxsplit=3)
+    return what, float(seconds), float(mib), " ".join(why)
+
+
+def _shared_bytes_payload(n_arrays: int, size: int) -> bytes:
+    """Like a real save, but every array's data is the same bytes object (pickle memoizes it)."""
+    raw = b"\x00" * size
+    tree = {f"k{i}": (ckpt._ARRAY, "uint8", [size], raw) for i in range(n_arrays)}
+    return pickle.dumps(tree, protocol=4)
+
+
+def test_one_bytes_object_named_many_times_is_refused_without_the_copies(tmp_path):
+    """1 MB naming one 100 kB bytes object from 10,000 arrays asks for 1 GB of copies (2c54bda
+    grew 1,053 MiB before refusing a swapped policy payload); refused with little memory."""
+    payload = _shared_bytes_payload(10_000, 100_000)
+    assert len(payload) < 1_200_000
+    folder = ckpt.save(tmp_path / "ck", 1, {"w": np.zeros(2, np.float32)})
+    _plant(folder, payload)
+    what, seconds, mib, why = _bounded(tmp_path / "ck")
+    assert what == "REFUSED" and seconds < 2 and mib < 100, (what, seconds, mib, why)
+    assert "add up to more than" in why
+
+
+def test_int_keys_that_hash_alike_are_refused_before_insertion(tmp_path):
+    """40,000 int keys all hashing alike (519 kB) took 12.6 s on 2c54bda; refused in ms now."""
+    step = (1 << 61) - 1  # hash(k * step) == 0 for every k: one bucket
+    keys = [k * step for k in range(1, 40_001)]
+    body = io.BytesIO()
+    body.write(b"\x80\x04}(")
+    for k in keys:
+        raw = k.to_bytes((k.bit_length() + 8) // 8, "little", signed=True)
+        body.write(b"\x8a" + bytes([len(raw)]) + raw + b"K\x00")  # LONG1 key, BININT1 0
+    body.write(b"u.")
+    payload = body.getvalue()
+    assert len(payload) > 400_000
+    folder = ckpt.save(tmp_path / "ck", 1, {"w": np.zeros(2, np.float32)})
+    _plant(folder, payload)
+    what, seconds, mib, why = _bounded(tmp_path / "ck")
+    assert what == "REFUSED" and seconds < 2, (what, seconds, mib, why)
+    assert "a key is int" in why
+
+
+def test_a_10_mb_checkpoint_loads_within_the_targets(tmp_path):
+    ckpt.save(tmp_path / "ck", 1, {"w": np.arange(2_500_000, dtype=np.float32)})  # 10 MB
+    what, seconds, mib, why = _bounded(tmp_path / "ck")
+    assert what == "LOADED" and seconds < 2 and mib < 100 + 10, (what, seconds, mib, why)
+
+
+def test_the_size_is_compared_before_the_payload_is_read(tmp_path, monkeypatch):
+    folder = ckpt.save(tmp_path, 1, {"w": np.zeros(4, np.float32)})
+    with open(folder / "state.pkl", "ab") as f:
+        f.write(b"\x00" * 1000)
+    reads = []
+    real = ckpt.Path.read_bytes
+    monkeypatch.setattr(ckpt.Path, "read_bytes", lambda p: reads.append(p.name) or real(p))
+    with pytest.raises(CheckpointError, match="is 1.* bytes, its metadata.json says"):
+        ckpt.restore(tmp_path)
+    assert "state.pkl" not in reads
+
+
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda m: m["user"].update(image_shape=[4096, 4096]), "image_shape"),
+        (lambda m: m["user"].update(image_shape="64x64"), "image_shape"),
+        (lambda m: m["user"].update(eye_height_m="high"), "eye_height_m"),
+        (lambda m: m["user"].update(eye_height_m=float("nan")), "eye_height_m"),
+        (lambda m: m["user"].update(depth_range_m=[0.6]), "depth_range_m"),
+        (lambda m: m["user"].update(depth_range_m=[0.9, 0.1]), "depth_range_m"),
+        (lambda m: m["user"].pop("ae"), "'ae'"),
+        (lambda m: m["user"].update(ae={"latent_dim": "big"}), "'ae'"),
+    ],
+)
+def test_every_autoencoder_metadata_field_is_checked(tmp_path, edit, words):
+    """A bad field is a CheckpointError before anything is sized by it (4096 x 4096 cost
+    244 MiB before a refusal on 2c54bda; the others escaped as TypeError, KeyError, ...)."""
+    import shutil
+
+    from jpg.predictor import SHIPPED_WEIGHTS, load_autoencoder
+
+    shutil.copytree(SHIPPED_WEIGHTS / "ae", tmp_path / "ae")
+    (meta_file,) = (tmp_path / "ae").glob("*/metadata.json")
+    meta = json.loads(meta_file.read_text())
+    edit(meta)
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=words):
+        load_autoencoder(tmp_path / "ae")
+
+
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda m: m["user"].update(calibration={"method": "temperature", "temperature": -1}), "calibration"),
+        (lambda m: m["user"].update(calibration={"method": "magic"}), "calibration"),
+        (lambda m: m["user"].update(calibration={"method": "isotonic", "x": [0.1], "y": "up"}), "calibration"),
+        (lambda m: m["user"].update(gsp=[1, 2]), "'gsp'"),
+    ],
+)
+def test_every_gsp_metadata_field_is_checked(tmp_path, edit, words):
+    import shutil
+
+    from jpg.predictor import SHIPPED_WEIGHTS, load_gsp
+
+    for part in ("ae", "gsp"):
+        shutil.copytree(SHIPPED_WEIGHTS / part, tmp_path / part)
+    (meta_file,) = (tmp_path / "gsp").glob("*/metadata.json")
+    meta = json.loads(meta_file.read_text())
+    edit(meta)
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=words):
+        load_gsp(tmp_path)
+
+
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda u: u["policy"].update(action_frame="sideways"), "action_frame"),
+        (lambda u: u["policy"].update(latent_mean="zeros"), "latent_mean"),
+        (lambda u: u["policy"].update(latent_std=[0.0] * len(u["policy"]["latent_mean"])), "latent_std"),
+        (lambda u: u["policy"].update(uses_p="yes"), "uses_p"),
+        (lambda u: u["policy"].pop("agent"), "policy.agent"),
+        (lambda u: u.update(has_critic="maybe"), "has_critic"),
+    ],
+)
+def test_every_policy_metadata_field_is_checked(tmp_path, edit, words):
+    import shutil
+
+    from jpg import policy
+    from jpg.weights import POLICY
+
+    shutil.copytree(POLICY, tmp_path / "p")
+    (meta_file,) = (tmp_path / "p").glob("*/metadata.json")
+    meta = json.loads(meta_file.read_text())
+    edit(meta["user"])
+    meta_file.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=words):
+        policy.load(tmp_path / "p")
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        (b"[" * 100_000 + b"]" * 100_000, "nests too deeply|not valid JSON"),
+        (b'{"format": "\xff\xfe"}', "not UTF-8"),
+        (b'{"format": "jpg-ckpt-2", "step": 1' + b"1" * 5000 + b"}", "not valid JSON"),
+        (b"[1, 2]", "not an object"),
+    ],
+)
+def test_a_malformed_metadata_file_is_a_checkpoint_error(tmp_path, text, words):
+    folder = ckpt.save(tmp_path, 1, {"w": np.zeros(2, np.float32)})
+    (folder / "metadata.json").write_bytes(text)
+    with pytest.raises(CheckpointError, match=words):
+        ckpt.metadata(tmp_path)
+
+
+def test_an_int_of_5000_digits_in_a_shape_is_a_checkpoint_error(tmp_path):
+    payload = pickle.dumps({"w": (ckpt._ARRAY, "uint8", [10**5000], b"")}, protocol=4)
+    with pytest.raises(CheckpointError, match="shape"):
+        ckpt._load(payload)
