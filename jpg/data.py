@@ -35,7 +35,6 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-import os
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -44,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 import jpg
+from jpg import files as files_lib
 from jpg.config import bounds, config_hash, to_dict
 from jpg.executor import Executor, pack, unpack
 from jpg.progress import bar as progress_bar
@@ -140,12 +140,7 @@ def _sha256(path: Path) -> str:
 
 
 def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    files_lib.write_bytes(path, data)
 
 
 def shard_bytes(records: list[dict]) -> bytes:
@@ -281,8 +276,7 @@ def collect(
     """
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    for stale in directory.glob(".shard_*.tmp-*"):  # left by a collection that was stopped
-        stale.unlink()
+    files_lib.remove_stale(directory, ".*.tmp-*")  # left by a collection that was stopped (not a live one's)
     scene_path = str(resolve_scene(cfg.scene))
     scene_cfg = scene_cfg or load_scene(scene_path)
     files, policy = policy_files(cfg)
@@ -328,6 +322,8 @@ def collect(
         else:
             print(f"warning: shard {path} is missing, truncated or corrupt; collecting it again")
     n_shards = -(-cfg.num_attempts // cfg.shard_size)
+    for k in [k for k in done if k >= n_shards]:  # a smaller num_attempts: the shards past it go
+        (directory / done.pop(k)["file"]).unlink(missing_ok=True)
     todo = []
     for k in range(n_shards):
         start = k * cfg.shard_size

@@ -53,6 +53,7 @@ only under the settings its method ran with (:data:`SETTINGS`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -64,6 +65,7 @@ import jax
 import numpy as np
 
 from jpg import executor as executor_lib
+from jpg import files as files_lib
 from jpg import plots
 from jpg import policy as policy_lib
 from jpg.config import ConfigError, from_dict
@@ -926,7 +928,7 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "",
     ]
     path = Workdir(workdir).report
-    path.write_text("\n".join(lines))
+    files_lib.write_bytes(path, "\n".join(lines).encode())
     return path
 
 
@@ -1155,6 +1157,22 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--no-progress", action="store_true")
     args = parser.parse_args(argv)
+    locks = contextlib.ExitStack()  # one process per workdir: this one and --against's
+    try:
+        for root in dict.fromkeys(
+            [Workdir(args.workdir).root, *([Workdir(args.against).root] if args.against else [])]
+        ):
+            if root.is_dir():
+                locks.enter_context(files_lib.WorkdirLock(root, "python -m jpg.evaluate"))
+    except files_lib.BusyError as e:
+        locks.close()
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    with locks:
+        return _main(args)
+
+
+def _main(args) -> int:
     wd = Workdir(args.workdir)
     try:
         if (args.against or args.plot) and not args.sweep:

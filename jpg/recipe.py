@@ -18,6 +18,7 @@ workdir, it reads the seeds each finished SAC run really used.
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -192,6 +193,11 @@ def load_recipe(path: str | Path) -> Recipe:
 def check(recipe: Recipe, workdir: str | Path | None = None, source: str | None = None) -> None:
     """Every cross-section rule; a :class:`~jpg.config.ConfigError` names the first broken one."""
     where = f"{source}: " if source else ""
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", recipe.name) or ".." in recipe.name:
+        raise ConfigError(
+            f"{where}'name' is {recipe.name!r}; expected a plain name (letters, digits, '_', '-', '.'; "
+            "no '..' or '/'): it names the default workdir runs/<name>"
+        )
     scene_path = resolve_scene(recipe.collect.scene)
     if not Path(scene_path).is_file():
         raise ConfigError(f"{where}'collect.scene' names {recipe.collect.scene}, which does not exist")

@@ -77,6 +77,7 @@ from flax import struct
 from jax.experimental import io_callback
 
 from jpg import ckpt, plots, replay, view
+from jpg import files as files_lib
 from jpg import policy as policy_lib
 from jpg.config import bounds, choices, to_dict
 from jpg.heuristic import heuristic_point
@@ -587,15 +588,15 @@ def train(
         )
     episodes = read_episodes(run.episodes)
     summary = summarise(episodes, host, seconds, cfg)
-    run.summary.write_text(json.dumps(summary, indent=1))
+    files_lib.write_json(run.summary, summary)
     return RunResult(episodes, carry, host, time.perf_counter() - t_start, chunks_done * cfg.chunk_ticks)
 
 
 def _truncate_lines(path: Path, n: int) -> None:
     if not path.exists():
         return
-    lines = path.read_text().splitlines(keepends=True)[:n]
-    path.write_text("".join(lines))
+    lines = path.read_text().splitlines()[:n]
+    files_lib.write_lines(path, lines)
 
 
 def read_episodes(path: str | Path) -> list[dict]:

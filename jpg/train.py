@@ -30,6 +30,7 @@ import numpy as np
 from jpg import autoencoder as ae_lib
 from jpg import calibration, ckpt, data, evaluate, metrics, rollout
 from jpg import executor as executor_lib
+from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg import workdir as layout
 from jpg.config import ConfigError, from_dict, to_dict
@@ -56,11 +57,8 @@ __all__ = ["STAGES", "Recipe", "load_recipe", "main", "run", "to_dict"]
 
 # ------------------------------------------------------------------ stages
 def _write_json(path: Path, obj) -> None:
-    """Write ``obj`` as JSON atomically (a temporary sibling, then a rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    """Write ``obj`` as JSON atomically and durably (:func:`jpg.files.write_json`)."""
+    files_lib.write_json(path, obj)
 
 
 def stage_collect(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
@@ -335,25 +333,54 @@ class StageClock:
         self._save()
 
 
+def _read_json(path: Path, what: str):
+    """A JSON file the project wrote, or a ConfigError that says which and why."""
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, huge ints
+        raise ConfigError(f"{path} ({what}) is damaged: {str(e)[:200]}; restore it, or use a new --workdir") from None
+
+
+def _stage_recipe(wd: Workdir, stage: str) -> tuple[dict | None, Path]:
+    """The recipe a stage ran with, from its own record: ``stages/<stage>.json`` when it
+    finished, ``stages/<stage>.started.json`` while unfinished (older runs: ``recipe.json``
+    for a finished stage; None for an unfinished one)."""
+    done, started = wd.stage_done(stage), wd.stage_started(stage)
+    if done.is_file():
+        rec = _read_json(done, f"the report of stage {stage}")
+        if isinstance(rec, dict) and isinstance(rec.get("recipe"), dict):
+            return rec["recipe"], done
+        return (_read_json(wd.recipe, "the run's recipe") if wd.recipe.is_file() else None), wd.recipe
+    if started.is_file():
+        rec = _read_json(started, f"the start record of stage {stage}")
+        return (rec.get("recipe") if isinstance(rec, dict) else None), started
+    return None, started
+
+
 def _check_unchanged(wd: Workdir, now: dict) -> None:
-    """Refuse a recipe whose sections differ from those a finished stage used.
+    """Refuse a recipe whose sections differ from those a stage used: a finished one (its
+    results would describe another recipe) or one started and unfinished (its saved state,
+    resumed, would mix two recipes).
 
     Only what a stage's results depend on counts (:data:`SECTIONS`): moving the test block
-    after collection, say, leaves the finished collection valid.
+    after collection, say, leaves the finished collection valid. Each stage keeps the recipe
+    it ran with in its own record, so rewriting ``recipe.json`` (``--force``) erases nothing.
     """
-    # through the dataclasses: a key added to the code since (with the default that keeps
-    # what the run did) is filled in, not taken for a change
-    before = to_dict(from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe)))
     for stage in STAGES:
-        if not wd.stage_done(stage).is_file():
+        raw, source = _stage_recipe(wd, stage)
+        if raw is None:
             continue
+        # through the dataclasses: a key added to the code since (with the default that keeps
+        # what the run did) is filled in, not taken for a change
+        before = to_dict(from_dict(Recipe, raw, source=str(source)))
+        state = "finished" if wd.stage_done(stage).is_file() else "unfinished"
         for sec in SECTIONS[stage]:
             top = sec.partition(".")[0]
             if top in RESULT_FREE_SECTIONS or top not in before:
                 continue
             if _part(before, sec) != _part(now, sec):
                 raise ConfigError(
-                    f"{wd.root}: the finished stage '{stage}' used another [{sec}] section ({wd.recipe}); "
+                    f"{wd.root}: the {state} stage '{stage}' used another [{sec}] section ({source}); "
                     "use a new --workdir, or --force to go on anyway"
                 )
 
@@ -366,15 +393,26 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
     """
     wd = Workdir(workdir)
     now = to_dict(recipe)
-    if wd.recipe.is_file() and not force:
+    stages = tuple(stages)
+    for i, stage in enumerate(stages):  # each stage reads what the ones before it wrote
+        need = [s for s in STAGES[: STAGES.index(stage)] if s not in stages[:i] and not wd.stage_done(s).is_file()]
+        if need:
+            raise ConfigError(
+                f"stage '{stage}' needs the stage(s) {', '.join(need)} finished in {wd.root} first; "
+                f"run them too (--stages {','.join([*need, stage])}), or give the workdir of a run that has them"
+            )
+    if not force:
         _check_unchanged(wd, now)
     check_recipe(recipe, wd.root)  # the rules that need the workdir (its SAC runs' seeds, policy_run)
     reports = {}
-    with Executor(recipe.run) as ex:  # Ray once for the whole run
+    with Executor(recipe.run) as ex, contextlib.ExitStack() as hold:  # Ray once for the whole run
         if ex.kind == "ray" and stages:
             ex.ray()
         wd.root.mkdir(parents=True, exist_ok=True)
-        wd.recipe.write_text(json.dumps(now, indent=1))
+        hold.enter_context(files_lib.WorkdirLock(wd.root, "python -m jpg.train"))  # one run per workdir
+        if not force:  # again, now that no other run can write it
+            _check_unchanged(wd, now)
+        _write_json(wd.recipe, now)
         for stage in stages:
             done = wd.stage_done(stage)
             if done.is_file():
@@ -382,12 +420,15 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
                 print(f"[{stage}] finished earlier, skipped ({done})")
                 continue
             print(f"[{stage}] running")
+            _write_json(wd.stage_started(stage), {"recipe": now})
             with StageClock(wd.stage_clock(stage)) as clock:
                 report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress, executor=ex)
             report["wall_seconds"], report["processes"] = clock.total(), clock.processes
             report["code"] = clock.codes  # jpg's sources (code_version) of every process that ran it
+            report["recipe"] = now  # what it ran with, compared on every rerun (_check_unchanged)
             _write_json(done, report)
             wd.stage_clock(stage).unlink()  # the report holds it now; a rerun of the stage starts at 0
+            wd.stage_started(stage).unlink(missing_ok=True)
             reports[stage] = report
             print(f"[{stage}] done: {json.dumps(report)[:300]}")
     return reports
@@ -438,6 +479,8 @@ def main(argv: list[str] | None = None) -> int:
             run_cfg = replace(recipe.run, executor=args.executor or recipe.run.executor, address=address)
             recipe = replace(recipe, run=from_dict(RunConfig, to_dict(run_cfg), source="--executor/--address"))
         stages = [s.strip() for s in args.stages.split(",") if s.strip()]
+        if not stages:
+            raise ConfigError(f"--stages names no stage ({args.stages!r}); expected a subset of {','.join(STAGES)}")
         bad = [s for s in stages if s not in STAGES]
         if bad:
             raise ConfigError(f"--stages: unknown stage(s) {bad}; expected a subset of {list(STAGES)}")
@@ -447,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     wd = Workdir(args.workdir if args.workdir else Path("runs") / recipe.name)
     try:
         reports = run(recipe, wd.root, stages, progress=not args.no_progress, force=args.force)
-    except ConnectionError as e:
+    except (ConnectionError, files_lib.BusyError, ConfigError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except WorkerError as e:  # a worker that cannot start, or workers that keep dying: the stage stopped

@@ -5,6 +5,8 @@
     recipe.json               the recipe the run was started with (checked on every rerun)
     stages/<stage>.json       what each finished stage reported; its presence marks it done
     stages/<stage>.clock.json its wall time so far, over every process that worked on it
+    stages/<stage>.started.json  the recipe an unfinished stage was started with (checked on resume)
+    .lock                     held by the one process working in the run (jpg.files.WorkdirLock)
     data/                     shards + manifest.json (collect; the layout is jpg.data's)
     ckpt/ae_train/            autoencoder training state, every epoch (for resuming)
     ckpt/ae/                  the trained autoencoder's parameters
@@ -97,6 +99,9 @@ class Workdir:
 
     def stage_done(self, stage: str) -> Path:
         return self.root / "stages" / f"{stage}.json"
+
+    def stage_started(self, stage: str) -> Path:
+        return self.root / "stages" / f"{stage}.started.json"
 
     def stage_clock(self, stage: str) -> Path:
         return self.root / "stages" / f"{stage}.clock.json"

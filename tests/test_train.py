@@ -319,3 +319,99 @@ def test_an_eval_worker_that_cannot_start_stops_the_command_with_its_error(smoke
     err = capsys.readouterr().err
     assert "a worker process could not start" in err and "CheckpointError" in err and "sha256" in err
     assert not (work / "stages" / "eval.json").exists()
+
+
+# ------------------------------------------------------------------ one run per workdir, a recipe that cannot drift
+def test_a_second_process_on_a_busy_workdir_is_refused_naming_the_holder(tmp_path, capsys):
+    import subprocess
+    import sys
+
+    work = tmp_path / "w"
+    work.mkdir()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"from jpg.files import WorkdirLock; import time\nwith WorkdirLock({str(work)!r}):\n"
+         "    print('held', flush=True); time.sleep(60)"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        t0 = time.perf_counter()
+        rc = train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "collect"])
+        assert rc == 2 and time.perf_counter() - t0 < 30
+        err = capsys.readouterr().err
+        assert f"pid {holder.pid}" in err and "in use by another process" in err
+        assert not (work / "recipe.json").exists() and not (work / "data").exists()
+        from jpg import evaluate, weights
+
+        assert evaluate.main(["--workdir", str(work), "--tau", "0.9", "--methods", "direct"]) == 2
+        assert weights.main(["export", "--workdir", str(work), "--out", str(tmp_path / "o")]) == 2
+        assert capsys.readouterr().err.count(f"pid {holder.pid}") == 2
+    finally:
+        holder.kill()
+        holder.wait()
+    train.run(train.load_recipe("train/smoke.toml"), work, stages=(), progress=False)  # free again
+
+
+def test_an_unfinished_stage_refuses_a_changed_recipe(tmp_path):
+    """A started collect (its start record there, no report) and a recipe with fewer attempts:
+    on 2c54bda it went on, kept the old shards, and data.load returned 80 attempts for 40."""
+    from dataclasses import replace
+
+    recipe = train.load_recipe("train/smoke.toml")
+    work = tmp_path / "w"
+    (work / "stages").mkdir(parents=True)
+    (work / "stages" / "collect.started.json").write_text(json.dumps({"recipe": train.to_dict(recipe)}))
+    fewer = replace(recipe, collect=replace(recipe.collect, num_attempts=40))
+    with pytest.raises(ConfigError, match=r"unfinished stage 'collect' used another \[collect\]"):
+        train.run(fewer, work, stages=("collect",), progress=False)
+    train.run(
+        replace(recipe, eval=replace(recipe.eval, num_scenes=9)), work, stages=(), progress=False
+    )  # not collect's
+
+
+def test_a_finished_stage_keeps_its_recipe_through_force(smoke_workdir, tmp_path):
+    """--force --stages ... rewrote recipe.json on 2c54bda, and the next run took the changed
+    recipe for the record. Each stage's report holds its own recipe now."""
+    from dataclasses import replace
+
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    recipe = train.load_recipe("train/smoke.toml")
+    changed = replace(recipe, gsp=replace(recipe.gsp, epochs=9))
+    train.run(changed, work, stages=(), progress=False, force=True)
+    assert json.loads((work / "recipe.json").read_text())["gsp"]["epochs"] == 9
+    with pytest.raises(ConfigError, match=r"finished stage 'gsp' used another \[gsp\]"):
+        train.run(changed, work, stages=(), progress=False)
+    train.run(recipe, work, stages=(), progress=False)  # the recipe the stages ran with
+
+
+@pytest.mark.parametrize("name", ["../../elsewhere", "a/b", "/abs", "..", "", ".hidden", "a b"])
+def test_a_recipe_name_must_be_plain(tmp_path, name):
+    text = (RECIPES_DIR / "smoke.toml").read_text().replace('name = "smoke"', f"name = {json.dumps(name)}")
+    text = text.replace('"envs/clutter11.toml"', json.dumps(str(RECIPES_DIR.parent / "envs" / "clutter11.toml")))
+    (tmp_path / "r.toml").write_text(text)
+    with pytest.raises(ConfigError, match="'name' is"):
+        train.load_recipe(tmp_path / "r.toml")
+
+
+def test_no_stage_is_an_error(tmp_path, capsys):
+    work = tmp_path / "w"
+    assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", ","]) == 2
+    assert "--stages names no stage" in capsys.readouterr().err and not work.exists()
+
+
+def test_a_truncated_recipe_json_is_a_one_line_error(tmp_path, capsys):
+    work = tmp_path / "w"
+    (work / "stages").mkdir(parents=True)
+    (work / "recipe.json").write_text('{"name": "smo')
+    (work / "stages" / "collect.json").write_text("{}")
+    assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "collect"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "recipe.json" in err and "damaged" in err and "Traceback" not in err
+
+
+def test_a_stage_without_the_ones_before_it_is_a_one_line_error(tmp_path, capsys):
+    work = tmp_path / "w"
+    assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "gsp"]) == 2
+    err = capsys.readouterr().err
+    assert "stage 'gsp' needs the stage(s) collect, ae" in err and not work.exists()

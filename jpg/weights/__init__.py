@@ -21,6 +21,7 @@ from pathlib import Path
 
 from jpg import ckpt
 from jpg.evaluate import paired_table, table
+from jpg.files import BusyError, WorkdirLock
 from jpg.workdir import Workdir
 
 HERE = Path(__file__).resolve().parent
@@ -30,6 +31,13 @@ POLICY = HERE / "policy" / "ours"
 def export(workdir: str | Path, out: str | Path = HERE) -> Path:
     """Write ``out/{ae,gsp,policy/ours}`` and ``out/CARD.md`` from a finished run."""
     wd, out = Workdir(workdir), Path(out)
+    if not wd.root.is_dir():
+        raise FileNotFoundError(f"{wd.root} is not a folder: expected a finished python -m jpg.train workdir")
+    with WorkdirLock(wd.root, "python -m jpg.weights export"):
+        return _export(wd, out)
+
+
+def _export(wd: Workdir, out: Path) -> Path:
     for d, what in ((wd.ae, "ae"), (wd.gsp, "gsp"), (wd.sac("ours").policy, "sac"), (wd.results, "eval")):
         if not d.exists():
             raise FileNotFoundError(f"{d} is missing: the run's '{what}' stage has not finished")
@@ -113,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         out = export(args.workdir, args.out)
-    except FileNotFoundError as e:
+    except (FileNotFoundError, BusyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {out}/ae, gsp, policy/ours and CARD.md")
