@@ -35,6 +35,8 @@ from __future__ import annotations
 import hashlib
 import io
 import json
+import math
+import re
 import tempfile
 import zipfile
 from dataclasses import dataclass, field
@@ -172,8 +174,49 @@ def write_shard(path: Path, data: bytes) -> dict:
     }
 
 
-def read_shard(directory: Path, entry: dict) -> dict[str, np.ndarray]:
-    """Read one shard, checking it against its manifest entry; raise DataError naming it."""
+_SHARD_FILE = re.compile(r"shard_[0-9]{5}\.npz")  # what _shard_name writes, and nothing else
+_IMAGE_ARRAYS = {"rgb": 4, "depth": 3, "mask": 3}  # name -> ndim: (count, H, W[, 3])
+MAX_IMAGE_SIDE = 1024
+
+
+def _check_members(path: Path, entry: dict, camera) -> None:
+    """Refuse a shard whose arrays are not what its manifest entry and the camera say, from
+    the npy headers alone, before anything is decompressed: a small shard can otherwise
+    declare (and inflate to) gigabytes (0.64 MB grew data.load by 1,250 MiB on 2c54bda)."""
+    n = entry["count"]
+    hw = None if camera is None else tuple(camera)
+    with zipfile.ZipFile(path) as zf:
+        infos = zf.infolist()
+        allowed = {f"{a}.npy" for a in ARRAYS}
+        names = [i.filename for i in infos]
+        if len(set(names)) != len(names) or not set(names) <= allowed:
+            raise DataError(f"shard {path} holds members {sorted(names)[:10]}; expected some of {sorted(allowed)}")
+        for info in infos:
+            name = info.filename[: -len(".npy")]
+            with zf.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(f, max_header_size=1 << 12)
+                header = f.tell()
+            if dtype.hasobject or dtype.kind not in "biuf":
+                raise DataError(f"shard {path}: {name} has dtype {dtype}, not numbers")
+            ok = len(shape) == _IMAGE_ARRAYS.get(name, 1) and shape[0] == n
+            if ok and name in _IMAGE_ARRAYS:
+                side = shape[1:3]
+                ok = side == hw if hw is not None else all(0 < s <= MAX_IMAGE_SIDE for s in side)
+                ok = ok and (name != "rgb" or shape[3] == 3)
+            if not ok:
+                raise DataError(
+                    f"shard {path}: {name} has shape {shape}; expected {n} attempts"
+                    + (f" of {hw[0]} x {hw[1]} images" if hw is not None and name in _IMAGE_ARRAYS else "")
+                )
+            if info.file_size != header + math.prod(shape) * dtype.itemsize:
+                raise DataError(f"shard {path}: {name} inflates to {info.file_size} bytes, not what its header says")
+
+
+def read_shard(directory: Path, entry: dict, camera=None) -> dict[str, np.ndarray]:
+    """Read one shard, checking it against its manifest entry (and ``camera``'s ``(H, W)``,
+    when known) before decompressing it; raise DataError naming it."""
     path = Path(directory) / entry["file"]
     if not path.is_file():
         raise DataError(f"shard {path} is listed in the manifest but missing")
@@ -182,6 +225,12 @@ def read_shard(directory: Path, entry: dict) -> dict[str, np.ndarray]:
         raise DataError(f"shard {path} is truncated or altered: {size} bytes, the manifest says {entry['bytes']}")
     if _sha256(path) != entry["sha256"]:
         raise DataError(f"shard {path} is corrupt: its sha256 does not match the manifest")
+    try:
+        _check_members(path, entry, camera)
+    except DataError:
+        raise
+    except Exception as e:  # not a zip, a bad npy header, ...
+        raise DataError(f"shard {path} cannot be read: {e}") from None
     try:
         with np.load(path, allow_pickle=False) as z:
             n = len(z["label"])
@@ -198,9 +247,45 @@ def read_manifest(directory: str | Path) -> dict:
     if not path.is_file():
         raise DataError(f"no data set in {directory}: {MANIFEST} is missing (run the collect stage)")
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise DataError(f"{path} is not valid JSON: {e}") from None
+        manifest = json.loads(path.read_bytes().decode("utf-8"))
+    except (ValueError, RecursionError) as e:  # bad JSON or UTF-8, huge ints, deep nesting
+        raise DataError(f"{path} is not valid JSON: {str(e)[:200]}") from None
+    _check_manifest(manifest, path)
+    return manifest
+
+
+def _check_manifest(m, path: Path) -> None:
+    """A manifest's structure, every field that reading uses: a bad one is a DataError."""
+
+    def bad(what: str):
+        raise DataError(f"{path} is malformed: {what}")
+
+    if type(m) is not dict:
+        bad(f"it holds {type(m).__name__}, not an object")
+    c = m.get("collect")
+    if type(c) is not dict or any(
+        type(c.get(k)) is not int or not 0 <= c[k] <= 100 for k in ("val_percent", "test_percent")
+    ):
+        bad("'collect' lacks val_percent and test_percent (ints in [0, 100])")
+    cam = m.get("camera")
+    if cam is not None and not (
+        type(cam) is list and len(cam) == 2 and all(type(s) is int and 0 < s <= MAX_IMAGE_SIDE for s in cam)
+    ):
+        bad(f"'camera' is {str(cam)[:50]}; expected [height, width]")
+    shards = m.get("shards")
+    if type(shards) is not list:
+        bad("'shards' is not a list")
+    for e in shards:
+        if type(e) is not dict:
+            bad("a shard entry is not an object")
+        f = e.get("file")
+        if type(f) is not str or not _SHARD_FILE.fullmatch(f):
+            bad(f"a shard's file is {str(f)[:80]!r}; expected shard_NNNNN.npz in the data folder")
+        for k in ("count", "positives", "first_seed", "bytes"):
+            if type(e.get(k)) is not int or e[k] < 0:
+                bad(f"shard {f}: {k!r} is not a non-negative int")
+        if type(e.get("sha256")) is not str or not re.fullmatch(r"[0-9a-f]{64}", e["sha256"]):
+            bad(f"shard {f}: 'sha256' is not a sha256")
 
 
 def _write_manifest(directory: Path, manifest: dict) -> None:
@@ -284,6 +369,7 @@ def collect(
         "format": FORMAT_VERSION,
         "scene": cfg.scene,
         "scene_hash": config_hash(scene_cfg),
+        "camera": [scene_cfg.camera.height, scene_cfg.camera.width],  # what every image must be
         "collect": to_dict(cfg),
         "policy": policy,
     }
@@ -312,6 +398,7 @@ def collect(
     else:
         manifest = {**plan, "shards": []}
     manifest["collect"] = to_dict(cfg)
+    manifest["camera"] = plan["camera"]
     manifest["seeds"] = {"first": cfg.first_seed, "count": cfg.num_attempts}
 
     done: dict[int, dict] = {}
@@ -369,7 +456,7 @@ def load(directory: str | Path, split: str | None = None, progress: bool = False
     c = manifest["collect"]
     parts = {k: [] for k in ARRAYS}
     for entry in progress_bar(manifest["shards"], desc="load shards", progress=progress):
-        arrays = read_shard(directory, entry)
+        arrays = read_shard(directory, entry, manifest.get("camera"))
         if split is not None:
             keep = np.array([split_of(s, c["val_percent"], c["test_percent"]) == split for s in arrays["seed"]])
             arrays = {k: v[keep] for k, v in arrays.items()}

@@ -253,3 +253,95 @@ def test_shards_written_before_the_policy_column_read_as_random_pushes(collected
     old, new = data.load(d), data.load(collected)
     assert old["policy"].dtype == np.uint8 and not old["policy"].any()
     np.testing.assert_array_equal(old["rgb"], new["rgb"])
+
+
+# ------------------------------------------------------------------ shards and manifests that say what they hold
+def _rehash(d, manifest, entry, raw):
+    (d / entry["file"]).write_bytes(raw)
+    entry["bytes"], entry["sha256"] = len(raw), hashlib.sha256(raw).hexdigest()
+    (d / "manifest.json").write_text(json.dumps(manifest))
+
+
+def test_a_zip_bomb_shard_is_refused_before_it_is_decompressed(collected, tmp_path):
+    """A shard whose depth declares 2,000 attempts of zeros: a small file that inflates to
+    gigabytes (0.64 MB grew data.load by 1,250 MiB on 2c54bda). Refused from its header."""
+    import io
+    import shutil
+    import tracemalloc
+    import zipfile
+
+    d = tmp_path / "d"
+    shutil.copytree(collected, d)
+    manifest = data.read_manifest(d)
+    entry = manifest["shards"][0]
+    with np.load(d / entry["file"]) as z:
+        arrays = {k: z[k] for k in z.files}
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for k, v in arrays.items():
+            with zf.open(f"{k}.npy", "w", force_zip64=True) as f:
+                if k == "depth":
+                    np.lib.format.write_array(f, np.zeros((2000, *v.shape[1:]), v.dtype))
+                else:
+                    np.lib.format.write_array(f, v)
+    raw = buf.getvalue()
+    assert len(raw) < 2_000_000
+    _rehash(d, manifest, entry, raw)
+    tracemalloc.start()
+    try:
+        with pytest.raises(DataError, match=r"depth has shape \(2000"):
+            data.load(d)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 50 << 20, peak
+
+
+def test_a_shard_of_another_camera_is_refused(collected, tmp_path):
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(collected, d)
+    manifest = data.read_manifest(d)
+    h, w = manifest["camera"]
+    manifest["camera"] = [h * 2, w]
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match=f"of {h * 2} x {w} images"):
+        data.load(d)
+
+
+@pytest.mark.parametrize(
+    "edit, words",
+    [
+        (lambda m: m["shards"][0].update(file="../outside/x.npz"), "shard_NNNNN.npz"),
+        (lambda m: m["shards"][0].update(file="/etc/passwd"), "shard_NNNNN.npz"),
+        (lambda m: m["shards"][0].pop("count"), "'count'"),
+        (lambda m: m["shards"][0].update(sha256=5), "'sha256'"),
+        (lambda m: m.update(shards={"a": 1}), "'shards' is not a list"),
+        (lambda m: m.pop("collect"), "'collect'"),
+        (lambda m: m.update(camera="big"), "'camera'"),
+    ],
+)
+def test_a_malformed_manifest_is_a_data_error(collected, tmp_path, edit, words):
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(collected, d)
+    manifest = json.loads((d / "manifest.json").read_text())
+    edit(manifest)
+    (d / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match=words):
+        data.load(d)
+
+
+def test_a_smaller_collect_drops_the_shards_past_it(collected, tmp_path):
+    """On 2c54bda the manifest said the new count of seeds and the counts the old one, and
+    data.load returned every old attempt."""
+    import shutil
+
+    d = tmp_path / "d"
+    shutil.copytree(collected, d)
+    fewer = replace(CFG, num_attempts=8)  # 2 of the 3 shards
+    m = data.collect(fewer, d, progress=False)
+    assert m["counts"]["attempts"] == 8 and len(m["shards"]) == 2
+    assert len(data.load(d)["label"]) == 8 and not (d / "shard_00002.npz").exists()
