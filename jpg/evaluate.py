@@ -64,11 +64,11 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from jpg import ckpt, plots
 from jpg import executor as executor_lib
 from jpg import files as files_lib
-from jpg import plots
 from jpg import policy as policy_lib
-from jpg.config import ConfigError, from_dict
+from jpg.config import ConfigError, config_hash, from_dict
 from jpg.executor import Executor
 from jpg.heuristic import heuristic_point, tray_points
 from jpg.predictor import load_gsp
@@ -403,7 +403,30 @@ def _cache_key(job: tuple, settings: dict) -> str:
     """An episode's key in the cache: its job and its method's settings (:data:`SETTINGS`).
     A record written before a setting was recorded lacks it, so it matches no job and that
     episode runs again."""
-    return _key(job) + "".join(f"|{k}={settings[k]!r}" for k in SETTINGS.get(base_method(job[0]), ()) if k in settings)
+    key = _key(job) + "".join(f"|{k}={settings[k]!r}" for k in SETTINGS.get(base_method(job[0]), ()) if k in settings)
+    return key + f"|provenance={settings.get('provenance')!r}"
+
+
+def provenance(workdir: Path, recipe: Recipe, methods) -> dict[str, dict]:
+    """``{method: {"ae", "gsp", "policy", "scene"}}``: the sha256 of each checkpoint payload an
+    episode of the method acts with (the policy's: None for untrained methods) and the
+    scene's hash. Part of every cached episode's key: after retraining in place, or in a copied
+    workdir, old episodes match no job and run again."""
+    wd = Workdir(workdir)
+    base = {
+        "ae": ckpt.metadata(wd.ae)["sha256"],
+        "gsp": ckpt.metadata(wd.gsp)["sha256"],
+        "scene": config_hash(load_scene(recipe.collect.scene)),
+    }
+    runs: dict[str, str | None] = {}
+    out = {}
+    for m in methods:
+        run = policy_run(m) if trained_policy(m) else None
+        if run is not None and run not in runs:
+            folder = wd.sac(run).policy
+            runs[run] = ckpt.metadata(folder)["sha256"] if ckpt.latest_step(folder) is not None else None
+        out[m] = {**base, "policy": runs.get(run)}
+    return out
 
 
 def _absolute_scene(recipe: Recipe) -> Recipe:
@@ -430,7 +453,8 @@ def run_jobs(
                 continue
             job = (rec["method"], rec["seed"], rec["tau"], rec["max_pushes"])
             done[_cache_key(job, rec)] = rec
-    keys = {j: _cache_key(j, method_settings(j[0], recipe)) for j in jobs}
+    prov = provenance(wd.root, recipe, {j[0] for j in jobs})
+    keys = {j: _cache_key(j, method_settings(j[0], recipe) | {"provenance": prov[j[0]]}) for j in jobs}
     todo = [j for j in jobs if keys[j] not in done]
     bar = progress_bar(
         total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
@@ -443,6 +467,7 @@ def run_jobs(
         try:
             with open(cache_path, "a") as f:
                 for job, rec in zip(todo, executor.map(_job, todo, _init_worker, (models, _absolute_scene(recipe)))):
+                    rec["provenance"] = prov[job[0]]
                     f.write(json.dumps(rec) + "\n")
                     f.flush()
                     done[keys[job]] = rec

@@ -529,3 +529,41 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
     assert all(j[3] == recipe.eval.max_pushes + (j[0] != "heuristic") for j in ex.jobs)
     assert (res["gated_max_pushes"], res["max_pushes"]) == (recipe.eval.max_pushes + 1, recipe.eval.max_pushes)
     assert f"push at most {recipe.eval.max_pushes + 1} times" in evaluate.compare_text(res)
+
+
+def test_cached_episodes_are_reused_only_with_the_models_and_scene_they_ran_with(smoke_workdir, tmp_path):
+    """After retraining in place (here: a GSP checkpoint saved again with other parameters),
+    every cached episode runs again; on 2c54bda the old episodes were reused."""
+    import shutil
+
+    from jpg import ckpt
+    from jpg.recipe import load_recipe
+
+    recipe = load_recipe("train/smoke.toml")
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
+    cached = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    jobs = [(e["method"], e["seed"], e["tau"], e["max_pushes"]) for e in cached]
+    prov = evaluate.provenance(work, recipe, {j[0] for j in jobs})
+    assert all(e["provenance"] == prov[e["method"]] for e in cached)
+    assert prov["ours"]["policy"] and prov["direct"]["policy"] is None and len(prov["ours"]["gsp"]) == 64
+
+    class Recording:
+        def __init__(self):
+            self.jobs = []
+
+        def map(self, fn, todo, init, init_args):
+            self.jobs += list(todo)
+            for m, s, t, n in todo:
+                yield {"method": m, "seed": s, "tau": t, "max_pushes": n}
+
+    nothing = Recording()
+    evaluate.run_jobs(work, recipe, jobs, progress=False, executor=nothing)
+    assert nothing.jobs == []  # the same models: every episode comes from the cache
+    state = ckpt.restore(work / "ckpt" / "gsp")
+    meta = ckpt.metadata(work / "ckpt" / "gsp")
+    state["params"] = {k: {n: a + 1 for n, a in v.items()} for k, v in state["params"].items()}
+    ckpt.save(work / "ckpt" / "gsp", meta["step"], state, meta["user"], keep=1)  # retrained in place
+    again = Recording()
+    evaluate.run_jobs(work, recipe, jobs, progress=False, executor=again)
+    assert sorted(again.jobs) == sorted(set(jobs))

@@ -82,3 +82,20 @@ def test_weights_export_from_a_relative_workdir_equals_the_absolute_one(two_copi
     assert "gsp" in {k.split("/")[0] for k in fa}
     ckpt_a = {k: v for k, v in fa.items() if not k.endswith("metadata.json")}  # metadata holds its save time
     assert ckpt_a == {k: v for k, v in fb.items() if not k.endswith("metadata.json")}
+
+
+def test_weights_export_that_fails_leaves_the_old_weights_and_card(two_copies):
+    """Without recipe.json the card cannot be written: on 2c54bda the export exited 2 with the
+    GSP already replaced and CARD.md still describing the old one."""
+    from jpg import weights
+
+    out = two_copies / "out"
+    assert weights.main(["export", "--workdir", str(two_copies / "a"), "--out", str(out)]) == 0
+
+    def files(root):
+        return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+    before = files(out)
+    (two_copies / "b" / "recipe.json").unlink()
+    assert weights.main(["export", "--workdir", str(two_copies / "b"), "--out", str(out)]) == 2
+    assert files(out) == before

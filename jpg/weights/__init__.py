@@ -15,11 +15,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import sys
 from pathlib import Path
 
-from jpg import ckpt
+from jpg import ckpt, files
 from jpg.evaluate import paired_table, table
 from jpg.files import BusyError, WorkdirLock
 from jpg.workdir import Workdir
@@ -37,24 +38,50 @@ def export(workdir: str | Path, out: str | Path = HERE) -> Path:
         return _export(wd, out)
 
 
+PARTS = ("ae", "gsp", "policy/ours", "CARD.md")  # what an export writes under out/
+
+
 def _export(wd: Workdir, out: Path) -> Path:
-    for d, what in ((wd.ae, "ae"), (wd.gsp, "gsp"), (wd.sac("ours").policy, "sac"), (wd.results, "eval")):
+    """Everything is built first (the card included) in a temporary folder inside ``out``, and
+    only then swapped in, part by part: a failure leaves the old weights and their card as they
+    were (on 2c54bda the GSP was already replaced when the card failed)."""
+    for d, what in (
+        (wd.ae, "ae"),
+        (wd.gsp, "gsp"),
+        (wd.sac("ours").policy, "sac"),
+        (wd.results, "eval"),
+        (wd.recipe, "the run's recipe.json"),
+    ):
         if not d.exists():
             raise FileNotFoundError(f"{d} is missing: the run's '{what}' stage has not finished")
+    text = card(wd)
     ae_meta = ckpt.metadata(wd.ae)
     params = ckpt.restore(wd.ae)["params"]
-    for name in ("ae", "gsp", "policy/ours"):
-        shutil.rmtree(out / name, ignore_errors=True)
-    ckpt.save(
-        out / "ae",
-        ae_meta["step"],
-        {"params": {"encoder": params["encoder"]}},
-        {**ae_meta["user"], "encoder_only": True},
-        keep=1,
-    )
-    shutil.copytree(wd.gsp, out / "gsp")
-    shutil.copytree(wd.sac("ours").policy, out / "policy" / "ours")
-    (out / "CARD.md").write_text(card(wd))
+    out.mkdir(parents=True, exist_ok=True)
+    files.remove_stale(out, ".export.tmp-*")
+    tmp = out / f".export.tmp-{files.tmp_tag()}"
+    try:
+        ckpt.save(
+            tmp / "ae",
+            ae_meta["step"],
+            {"params": {"encoder": params["encoder"]}},
+            {**ae_meta["user"], "encoder_only": True},
+            keep=1,
+        )
+        shutil.copytree(wd.gsp, tmp / "gsp")
+        shutil.copytree(wd.sac("ours").policy, tmp / "policy" / "ours")
+        files.write_bytes(tmp / "CARD.md", text.encode())
+        for part in PARTS:  # each part in one rename (an exchange where one is there already)
+            new, old = tmp / part, out / part
+            old.parent.mkdir(parents=True, exist_ok=True)
+            if old.is_dir() and not old.is_symlink() and ckpt._exchange(new, old):
+                continue
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old)
+            os.replace(new, old)
+        files.fsync_dir(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
