@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from jpg import calibration, metrics, plots
+from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg.config import ConfigError, from_dict, to_dict
 from jpg.recipe import Recipe
@@ -226,8 +227,8 @@ def run(base: Path, out: Path, variants: list[tuple[str, dict]], progress: bool 
         train.run(recipe, wd.root, stages=("ae", "gsp"), progress=progress)
     res = compare(out, list(recipes), variants[0][0], dict(variants))
     res["base"] = str(base)
-    (out / f"{name}.json").write_text(json.dumps(res, indent=1))
-    (out / f"{name}.md").write_text(report(res))
+    files_lib.write_json(out / f"{name}.json", res)
+    files_lib.write_bytes(out / f"{name}.md", report(res).encode())
     plot(res, out / f"{name}.png")
     return res
 

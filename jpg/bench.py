@@ -570,6 +570,11 @@ def main(argv: list[str] | None = None) -> int:
         help="pin the process to one CPU first (jpg.bench.one_core, as taskset -c would; README: batch-1 latency)",
     )
     args = parser.parse_args(argv)
+    try:  # a path that cannot be written fails now, not after minutes of benchmarks
+        out = open(args.json, "w") if args.json else None
+    except OSError as e:
+        print(f"error: --json {args.json}: {e.strerror}", file=sys.stderr)
+        return 2
     if args.sync_dispatch:
         sync_dispatch()
     if args.one_core:
@@ -597,9 +602,9 @@ def main(argv: list[str] | None = None) -> int:
                     f"{g['group']:>15s} ({g['threads']:2d} threads): {g['cpu_us_per_call']:7.1f} us CPU, "
                     f"{g['wakeups_per_call']:5.2f} wake-ups"
                 )
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+    if out is not None:
+        with out:
+            json.dump(results, out, indent=2)
         print(f"wrote {args.json}")
     return 0
 

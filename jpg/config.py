@@ -205,14 +205,26 @@ def read_toml(path: str | Path) -> dict:
     return _read(Path(path), ())[0]
 
 
+MAX_BASE_CHAIN = 32  # files in one base chain: recipes use two or three
+MAX_CONFIG_BYTES = 1 << 20
+
+
 def _read(path: Path, chain: tuple[Path, ...]) -> tuple[dict, list[Path]]:
     """``(data, files)``: :func:`read_toml`'s data, and the files it came from, ``path`` first."""
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")
+    if len(chain) >= MAX_BASE_CHAIN:
+        raise ConfigError(f"{path}: a chain of more than {MAX_BASE_CHAIN} base files; expected a short one")
+    if path.stat().st_size > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: {path.stat().st_size} bytes, more than a config file may hold ({MAX_CONFIG_BYTES})")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (TOML files are UTF-8): byte {e.start}") from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: arrays or tables nested too deeply") from None
     if BASE_KEY not in data:
         return data, [path]
     base = data.pop(BASE_KEY)

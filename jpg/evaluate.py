@@ -68,7 +68,7 @@ from jpg import ckpt, plots
 from jpg import executor as executor_lib
 from jpg import files as files_lib
 from jpg import policy as policy_lib
-from jpg.config import ConfigError, config_hash, from_dict
+from jpg.config import ConfigError, config_hash, from_dict, to_dict
 from jpg.executor import Executor
 from jpg.heuristic import heuristic_point, tray_points
 from jpg.predictor import load_gsp
@@ -970,6 +970,10 @@ def compare(
     """Methods on the validation scenes (never the test block) with one tau: each one's
     table and the first against every other, paired by scene. This is where a choice
     between variants (``ours`` or ``ours_critic``, say) is made before Table I."""
+    if not methods:
+        raise ValueError(f"--methods names no method; expected one or more of {', '.join(ALL_METHODS)}")
+    if not (isinstance(tau, (int, float)) and math.isfinite(tau) and 0.0 <= tau <= 1.0):
+        raise ValueError(f"--tau must be a number in [0, 1], got {tau}")
     for m in methods:
         if base_method(m) not in ALL_METHODS:
             raise ValueError(f"unknown method {m!r}; expected one of {', '.join(ALL_METHODS)}")
@@ -1117,7 +1121,11 @@ def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> R
     scenes, and ``gated_max_pushes`` where given)."""
     if not wd.recipe.is_file():
         raise FileNotFoundError(f"{wd.recipe} is missing: not a python -m jpg.train workdir")
-    recipe = from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe))
+    try:
+        raw = json.loads(wd.recipe.read_bytes().decode("utf-8"))
+    except (ValueError, RecursionError) as e:
+        raise ConfigError(f"{wd.recipe} is damaged: {str(e)[:200]}") from None
+    recipe = from_dict(Recipe, raw, source=str(wd.recipe))
     if args.workers is not None:
         recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
     if args.candidates is not None:
@@ -1131,7 +1139,8 @@ def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> R
         if not 0 <= gated_max_pushes <= 50:
             raise ValueError(f"--gated-max-pushes must be in [0, 50], got {gated_max_pushes}")
         recipe = replace(recipe, eval=replace(recipe.eval, gated_max_pushes=gated_max_pushes))
-    return recipe
+    # the overrides pass the recipe's own bounds (--workers 5000 and --candidates 0 went through on 2c54bda)
+    return from_dict(Recipe, to_dict(recipe), source=f"{wd.recipe} with the command line's options")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1224,7 +1233,7 @@ def _main(args) -> int:
                 print(compare_runs_text(res))
                 out["against"] = res
             if args.json:
-                Path(args.json).write_text(json.dumps(out, indent=1))
+                files_lib.write_json(args.json, out)
             if args.plot:
                 tau = res["a"]["tau"] if res else choose_tau(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold)
                 curves = [(_curve_label(wd.root, recipe), sweep, tau)]
@@ -1258,7 +1267,7 @@ def _main(args) -> int:
         print()
         print(replay_text(result["replay"]))
     if args.json:
-        Path(args.json).write_text(json.dumps(result, indent=1))
+        files_lib.write_json(args.json, result)
     return 0
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import re
 import socket
 import traceback
 import uuid
@@ -64,7 +65,8 @@ class RunConfig:
 
 def _host_port(address: str) -> tuple[str, int] | None:
     host, _, port = address.rpartition(":")
-    return (host, int(port)) if host and port.isdigit() and 0 < int(port) < 65536 else None
+    ok = host and re.fullmatch(r"[0-9]{1,5}", port) and 0 < int(port) < 65536  # str.isdigit takes "²"
+    return (host, int(port)) if ok else None
 
 
 class WorkerError(RuntimeError):

@@ -26,6 +26,7 @@ from jax.sharding import SingleDeviceSharding
 from jpg import autoencoder as ae_lib
 from jpg import calibration as calibration_lib
 from jpg import ckpt
+from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg.config import ConfigError, from_dict
 from jpg.workdir import Workdir
@@ -467,7 +468,6 @@ def score(predictor: GraspPredictor, directory: str | Path, split: str = "val", 
 def main(argv: list[str] | None = None) -> int:
     """``python -m jpg.predictor``: score a trained run's GSP on a split of a data set."""
     import argparse
-    import json
     import sys
 
     parser = argparse.ArgumentParser(
@@ -493,7 +493,7 @@ def main(argv: list[str] | None = None) -> int:
             f"accuracy {v['accuracy']:.3f}  F1 {v['f1']:.3f}  ECE {v['ece']:.3f}"
         )
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1))
+        files_lib.write_json(args.json, res)
     return 0
 
 

@@ -473,7 +473,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.workers is not None:
             if args.workers < 0:
                 raise ConfigError(f"--workers must be 0 (one per CPU) or more, got {args.workers}")
-            recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
+            run_cfg = to_dict(replace(recipe.run, workers=args.workers))
+            recipe = replace(recipe, run=from_dict(RunConfig, run_cfg, source="--workers"))
         if args.executor is not None or args.address is not None:
             address = args.address if args.address is not None else recipe.run.address
             run_cfg = replace(recipe.run, executor=args.executor or recipe.run.executor, address=address)

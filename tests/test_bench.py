@@ -149,3 +149,12 @@ def test_gsp_profile_names_the_predictors_kernels():
     assert events and all(us > 0 for us in events.values())
     assert any(name.startswith("dot") for name in events)  # XLA's matrix products are in it
     assert not any(name.startswith("$profiler") for name in events)
+
+
+def test_json_that_cannot_be_written_fails_before_any_benchmark(tmp_path, monkeypatch, capsys):
+    from jpg import bench
+
+    ran = []
+    monkeypatch.setitem(bench.BENCHES, "env", lambda **kw: ran.append(1) or {})
+    assert bench.main(["env", "--json", str(tmp_path / "no" / "such" / "dir" / "x.json")]) == 2
+    assert not ran and "--json" in capsys.readouterr().err

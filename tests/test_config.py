@@ -102,3 +102,26 @@ def test_a_bad_base_is_refused(tmp_path):
 def test_hash_is_stable_and_content_sensitive():
     assert config_hash(Outer()) == config_hash(from_dict(Outer, {}))
     assert config_hash(Outer()) != config_hash(Outer(x=1.5))
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("x = " + "[" * 2000 + "]" * 2000 + "\n", "nested too deeply|not valid TOML"),
+        ("name = 'caf\xe9'\n", "not UTF-8"),
+    ],
+    ids=["deep arrays", "Latin-1"],
+)
+def test_a_hostile_toml_file_is_a_config_error(tmp_path, text, words):
+    path = tmp_path / "r.toml"
+    path.write_bytes(text.encode("latin-1"))
+    with pytest.raises(ConfigError, match=words):
+        read_toml(path)
+
+
+def test_a_long_base_chain_is_refused(tmp_path):
+    """1,200 files, each the base of the one before: a RecursionError on 2c54bda."""
+    for i in range(1200):
+        (tmp_path / f"r{i}.toml").write_text(f'base = "r{i + 1}.toml"\n' if i < 1199 else "x = 1\n")
+    with pytest.raises(ConfigError, match="a chain of more than"):
+        read_toml(tmp_path / "r0.toml")

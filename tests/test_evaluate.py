@@ -567,3 +567,20 @@ def test_cached_episodes_are_reused_only_with_the_models_and_scene_they_ran_with
     again = Recording()
     evaluate.run_jobs(work, recipe, jobs, progress=False, executor=again)
     assert sorted(again.jobs) == sorted(set(jobs))
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--methods", ",", "--tau", "0.9"], "--methods names no method"),
+        (["--methods", "ours,direct", "--tau", "nan"], "--tau must be a number in [0, 1]"),
+        (["--methods", "ours,direct", "--tau", "0.9", "--candidates", "0"], "critic_candidates"),
+        (["--methods", "ours,direct", "--tau", "0.9", "--workers", "5000"], "workers"),
+    ],
+)
+def test_bad_command_line_values_are_one_line_errors(smoke_workdir, capsys, argv, words):
+    before = (smoke_workdir / "eval" / "episodes.jsonl").read_bytes()
+    assert evaluate.main(["--workdir", str(smoke_workdir), *argv, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and words in err and "Traceback" not in err
+    assert (smoke_workdir / "eval" / "episodes.jsonl").read_bytes() == before

@@ -73,3 +73,25 @@ def test_pack_takes_relative_and_absolute_folders_alike(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="not inside"):
         pack("w", [tmp_path])
     assert (unpack(want, tmp_path / "u") / "ckpt/ae/3/state.pkl").read_bytes() == b"x"
+
+
+@pytest.mark.parametrize("address", ["h:²", "h:١٢", "h:0", "h:65536", "h:"])
+def test_an_address_with_a_port_that_is_not_ascii_digits_is_a_config_error(address):
+    from jpg.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match="'auto' or 'host:port'"):
+        from_dict(RunConfig, {"executor": "ray", "address": address}, source="--address")
+
+
+def test_bad_command_line_values_are_one_line_errors(tmp_path, capsys):
+    from jpg import train
+
+    work = tmp_path / "w"
+    for argv, words in (
+        (["--address", "h:²", "--executor", "ray"], "'auto' or 'host:port'"),
+        (["--workers", "5000"], "workers"),
+    ):
+        assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), *argv]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and words in err and "Traceback" not in err
+    assert not work.exists()

@@ -235,7 +235,7 @@ def _parse_action(action) -> tuple[int, np.ndarray]:
     if prim not in (PUSH, GRASP):
         raise ValueError(f"action['primitive'] must be 0 (push) or 1 (grasp), got {prim}")
     point = action["point"]
-    if not isinstance(point, np.ndarray):
+    if type(point) is not np.ndarray:  # a subclass (a masked array, a matrix) may hide its values
         raise TypeError(f"action['point'] must be a numpy float32 array of shape (3,), got {type(point).__name__}")
     if point.shape != (3,):
         raise ValueError(f"action['point'] must have shape (3,), got {point.shape}")

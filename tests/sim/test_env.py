@@ -286,3 +286,11 @@ def test_rebuild_makes_a_scene_independent_of_the_scenes_before():
     first = episode()
     assert _obs_equal(first, episode())
     env.close()
+
+
+def test_a_masked_array_point_is_refused_not_counted(env):
+    """np.ma hides its masked values from the checks (a masked NaN reads as fine): refused."""
+    env.reset(seed=0)
+    point = np.ma.masked_array(np.array([np.nan, 0.0, 0.0], np.float32), mask=[True, False, False])
+    with pytest.raises(TypeError, match="numpy float32 array"):
+        env.step({"primitive": 0, "point": point})
