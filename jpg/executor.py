@@ -126,6 +126,23 @@ def _stop_pool(pool: ProcessPoolExecutor) -> None:
 
 
 # ------------------------------------------------------------------ the executor
+class _Release:
+    """Results as they finish, handed on in item order (``ordered``) or at once."""
+
+    def __init__(self, ordered: bool):
+        self.ordered, self.held, self.next = ordered, {}, 0
+
+    def add(self, i: int, value) -> list:
+        if not self.ordered:
+            return [value]
+        self.held[i] = value
+        out = []
+        while self.next in self.held:
+            out.append(self.held.pop(self.next))
+            self.next += 1
+        return out
+
+
 class Executor:
     """Run ``fn`` over items in worker processes, locally or on Ray; a context manager."""
 
@@ -214,8 +231,7 @@ class Executor:
         times, and then the map raises :class:`WorkerError`. Finished items are kept."""
         ctx = mp.get_context("spawn")  # fork after JAX has started can deadlock
         todo = list(range(len(items)))
-        done: dict[int, object] = {}
-        next_out, breaks = 0, 0
+        release, breaks = _Release(ordered), 0
         while todo:
             pool = ProcessPoolExecutor(
                 self.workers(len(todo)), mp_context=ctx, initializer=_pool_init, initargs=(init, init_args, fn)
@@ -228,25 +244,13 @@ class Executor:
                         i = futures[fut]
                         value = fut.result()  # an item's own error (or a WorkerError) ends the map here
                         finished.add(i)
-                        if not ordered:
-                            yield value
-                            continue
-                        done[i] = value
-                        while next_out in done:
-                            yield done.pop(next_out)
-                            next_out += 1
+                        yield from release.add(i, value)
                 except BrokenProcessPool:
                     breaks += 1
                     for fut, i in futures.items():  # what finished before the pool broke is kept
                         if i not in finished and fut.done() and not fut.cancelled() and fut.exception() is None:
                             finished.add(i)
-                            if ordered:
-                                done[i] = fut.result()
-                            else:
-                                yield fut.result()
-                    while next_out in done:
-                        yield done.pop(next_out)
-                        next_out += 1
+                            yield from release.add(i, fut.result())
                     if breaks > LOCAL_RETRIES:
                         raise WorkerError(
                             f"a worker process died {breaks} times (the budget is {LOCAL_RETRIES} retries); "
@@ -264,8 +268,7 @@ class Executor:
         token = uuid.uuid4().hex
         window = 2 * self.workers(len(items))  # tasks in flight: enough to keep every CPU busy
         refs, todo, pending = {}, list(enumerate(items)), []
-        done: dict[int, object] = {}
-        next_out = 0
+        release = _Release(ordered)
         try:
             while todo or pending:
                 while todo and len(pending) < window:
@@ -282,13 +285,7 @@ class Executor:
                         raise WorkerError(
                             f"a Ray worker died more often than the budget of {RAY_TASK_RETRIES} retries allows: {e}"
                         ) from None
-                    if not ordered:
-                        yield value
-                        continue
-                    done[i] = value
-                    while next_out in done:
-                        yield done.pop(next_out)
-                        next_out += 1
+                    yield from release.add(i, value)
         finally:
             for ref in pending:
                 ray.cancel(ref, force=True)
