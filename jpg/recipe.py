@@ -186,18 +186,25 @@ def load_recipe(path: str | Path) -> Recipe:
     if not path.is_file() and (RECIPES_DIR.parent / path).is_file():
         path = RECIPES_DIR.parent / path
     recipe = load_toml(Recipe, path)
+    check_name(recipe, source=str(path))
     check(recipe, source=str(path))
     return recipe
+
+
+def check_name(recipe: Recipe, source: str | None = None) -> None:
+    """A recipe file's ``name`` is a plain name: it names the default workdir ``runs/<name>``
+    (``"../../elsewhere"`` wrote outside ``runs/`` on 2c54bda). Recipes made in code with an
+    explicit workdir (``jpg.ablation``'s variants) are not held to it."""
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", recipe.name) or ".." in recipe.name:
+        raise ConfigError(
+            f"{source + ': ' if source else ''}'name' is {recipe.name!r}; expected a plain name (letters, digits, "
+            "'_', '-', '.'; no '..' or '/'): it names the default workdir runs/<name>"
+        )
 
 
 def check(recipe: Recipe, workdir: str | Path | None = None, source: str | None = None) -> None:
     """Every cross-section rule; a :class:`~jpg.config.ConfigError` names the first broken one."""
     where = f"{source}: " if source else ""
-    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", recipe.name) or ".." in recipe.name:
-        raise ConfigError(
-            f"{where}'name' is {recipe.name!r}; expected a plain name (letters, digits, '_', '-', '.'; "
-            "no '..' or '/'): it names the default workdir runs/<name>"
-        )
     scene_path = resolve_scene(recipe.collect.scene)
     if not Path(scene_path).is_file():
         raise ConfigError(f"{where}'collect.scene' names {recipe.collect.scene}, which does not exist")

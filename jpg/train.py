@@ -37,7 +37,7 @@ from jpg.config import ConfigError, from_dict, to_dict
 from jpg.executor import Executor, RunConfig, WorkerError
 from jpg.predictor import load_autoencoder, load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import Recipe, load_recipe
+from jpg.recipe import Recipe, check_name, load_recipe
 from jpg.recipe import check as check_recipe
 from jpg.sim.config import load_scene, resolve_scene
 from jpg.sim.env import PushGraspEnv
@@ -488,10 +488,16 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if not args.workdir:
+        try:
+            check_name(recipe, source=args.recipe)
+        except ConfigError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     wd = Workdir(args.workdir if args.workdir else Path("runs") / recipe.name)
     try:
         reports = run(recipe, wd.root, stages, progress=not args.no_progress, force=args.force)
-    except (ConnectionError, files_lib.BusyError, ConfigError) as e:
+    except (ConnectionError, files_lib.BusyError, ConfigError, ckpt.CheckpointError, data.DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except WorkerError as e:  # a worker that cannot start, or workers that keep dying: the stage stopped

@@ -306,18 +306,21 @@ def test_the_readme_command_as_written_finishes(tmp_path):
 
 
 def test_an_eval_worker_that_cannot_start_stops_the_command_with_its_error(smoke_workdir, tmp_path, capsys):
-    """The eval stage's workers load the models the driver sends: a tampered GSP checkpoint
+    """The eval stage's workers load the models the driver sends: a GSP whose calibration in
+    its metadata is bad (the driver checks the payloads' sha256s, the workers load the model)
     makes every worker's initializer raise. The command must stop in seconds with the
     worker's error and a non-zero status (on 2c54bda the pool replaced the dead workers for ever)."""
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("eval", "eval.json", "report.md"))
-    (state,) = (work / "ckpt" / "gsp").glob("*/state.pkl")
-    state.write_bytes(state.read_bytes()[:-1] + b"\x00")  # one byte changed: its sha256 no longer matches
+    (meta_file,) = (work / "ckpt" / "gsp").glob("*/metadata.json")
+    meta = json.loads(meta_file.read_text())
+    meta["user"]["calibration"] = {"method": "magic"}
+    meta_file.write_text(json.dumps(meta))
     t0 = time.perf_counter()
     rc = train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "eval", "--no-progress"])
     assert rc == 1 and time.perf_counter() - t0 < 120
     err = capsys.readouterr().err
-    assert "a worker process could not start" in err and "CheckpointError" in err and "sha256" in err
+    assert "a worker process could not start" in err and "CheckpointError" in err and "calibration" in err
     assert not (work / "stages" / "eval.json").exists()
 
 
@@ -415,3 +418,13 @@ def test_a_stage_without_the_ones_before_it_is_a_one_line_error(tmp_path, capsys
     assert train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "gsp"]) == 2
     err = capsys.readouterr().err
     assert "stage 'gsp' needs the stage(s) collect, ae" in err and not work.exists()
+
+
+def test_a_damaged_checkpoint_found_by_the_driver_is_a_one_line_error(smoke_workdir, tmp_path, capsys):
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("eval", "eval.json", "report.md"))
+    (state,) = (work / "ckpt" / "gsp").glob("*/state.pkl")
+    state.write_bytes(state.read_bytes()[:-1] + b"\x00")  # one byte changed: its sha256 no longer matches
+    rc = train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "eval", "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and "sha256" in err and "Traceback" not in err
