@@ -36,7 +36,6 @@ checks every leaf's path, shape and dtype and names the first that differs.
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import io
 import json
@@ -355,32 +354,7 @@ def latest_step(directory: str | Path) -> int | None:
     return s[-1] if s else None
 
 
-def _exchange(a: Path, b: Path) -> bool:
-    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the
-    platform or the filesystem has no such call."""
-    global _RENAMEAT2
-    if _RENAMEAT2 is None:
-        try:
-            import ctypes
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            _RENAMEAT2 = libc.renameat2
-        except (OSError, AttributeError):
-            _RENAMEAT2 = False
-    if _RENAMEAT2 is False:
-        return False
-    import ctypes
-
-    at_fdcwd, rename_exchange = -100, 2
-    if _RENAMEAT2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
-        return False
-    raise OSError(err, os.strerror(err), str(a))
-
-
-_RENAMEAT2 = None
+_exchange = files.exchange  # module-level, so that a test can take it away
 
 
 def _remove(path: Path) -> None:

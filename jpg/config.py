@@ -246,6 +246,15 @@ def _read(path: Path, chain: tuple[Path, ...]) -> tuple[dict, list[Path]]:
     return _merge(base_data, data), [path, *files]
 
 
+def read_json(path: str | Path, what: str) -> Any:
+    """A JSON file the project wrote (a recipe.json, a stage report), or a ConfigError that says
+    which file and why: bad JSON or UTF-8, an int of more digits than Python converts, deep nesting."""
+    try:
+        return json.loads(Path(path).read_bytes().decode("utf-8"))
+    except (ValueError, RecursionError) as e:
+        raise ConfigError(f"{path} ({what}) is damaged: {str(e)[:200]}; restore it, or use a new --workdir") from None
+
+
 def load_toml(cls: type[T], path: str | Path) -> T:
     """Read the TOML file ``path`` (its ``base`` resolved, :func:`read_toml`) into the
     validated dataclass ``cls``. An error in a file with a base names the chain of files, any

@@ -141,10 +141,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _write_atomic(path: Path, data: bytes) -> None:
-    files_lib.write_bytes(path, data)
-
-
 def shard_bytes(records: list[dict]) -> bytes:
     """``records`` as the bytes of one compressed shard (an ``.npz``), the same bytes for the
     same records whenever and wherever they are made (the zip entries carry a fixed date)."""
@@ -161,7 +157,7 @@ def shard_bytes(records: list[dict]) -> bytes:
 
 def write_shard(path: Path, data: bytes) -> dict:
     """Write one shard's bytes (:func:`shard_bytes`) atomically; return its manifest entry."""
-    _write_atomic(path, data)
+    files_lib.write_bytes(path, data)
     with np.load(io.BytesIO(data), allow_pickle=False) as z:
         labels, seeds = z["label"], z["seed"]
     return {
@@ -294,7 +290,7 @@ def _write_manifest(directory: Path, manifest: dict) -> None:
     pos = sum(e["positives"] for e in entries)
     manifest["counts"] = {"attempts": total, "successes": pos, "failures": total - pos}
     manifest["label_balance"] = pos / total if total else None
-    _write_atomic(directory / MANIFEST, json.dumps(manifest, indent=1).encode())
+    files_lib.write_bytes(directory / MANIFEST, json.dumps(manifest, indent=1).encode())
 
 
 def _shard_name(index: int) -> str:

@@ -68,7 +68,7 @@ from jpg import ckpt, plots
 from jpg import executor as executor_lib
 from jpg import files as files_lib
 from jpg import policy as policy_lib
-from jpg.config import ConfigError, config_hash, from_dict, to_dict
+from jpg.config import ConfigError, config_hash, from_dict, read_json, to_dict
 from jpg.executor import Executor
 from jpg.heuristic import heuristic_point, tray_points
 from jpg.predictor import load_gsp
@@ -1121,11 +1121,7 @@ def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> R
     scenes, and ``gated_max_pushes`` where given)."""
     if not wd.recipe.is_file():
         raise FileNotFoundError(f"{wd.recipe} is missing: not a python -m jpg.train workdir")
-    try:
-        raw = json.loads(wd.recipe.read_bytes().decode("utf-8"))
-    except (ValueError, RecursionError) as e:
-        raise ConfigError(f"{wd.recipe} is damaged: {str(e)[:200]}") from None
-    recipe = from_dict(Recipe, raw, source=str(wd.recipe))
+    recipe = from_dict(Recipe, read_json(wd.recipe, "the run's recipe"), source=str(wd.recipe))
     if args.workers is not None:
         recipe = replace(recipe, run=replace(recipe.run, workers=args.workers))
     if args.candidates is not None:

@@ -13,6 +13,7 @@ whose they are, and one process per workdir.
 
 from __future__ import annotations
 
+import ctypes
 import errno
 import fcntl
 import json
@@ -108,6 +109,30 @@ def write_json(path: str | Path, obj: Any, indent: int | None = 1) -> Path:
 def write_lines(path: str | Path, lines: list[str]) -> Path:
     """A JSONL file's ``lines`` (without their newlines), through :func:`write_bytes`."""
     return write_bytes(path, "".join(line + "\n" for line in lines).encode())
+
+
+_RENAMEAT2 = None
+
+
+def exchange(a: str | Path, b: str | Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False where the
+    platform or the filesystem has no such call."""
+    global _RENAMEAT2
+    if _RENAMEAT2 is None:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            _RENAMEAT2 = libc.renameat2
+        except (OSError, AttributeError):
+            _RENAMEAT2 = False
+    if _RENAMEAT2 is False:
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if _RENAMEAT2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(a))
 
 
 class BusyError(RuntimeError):

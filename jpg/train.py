@@ -33,7 +33,7 @@ from jpg import executor as executor_lib
 from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg import workdir as layout
-from jpg.config import ConfigError, from_dict, to_dict
+from jpg.config import ConfigError, from_dict, read_json, to_dict
 from jpg.executor import Executor, RunConfig, WorkerError
 from jpg.predictor import load_autoencoder, load_gsp
 from jpg.progress import bar as progress_bar
@@ -56,11 +56,6 @@ __all__ = ["STAGES", "Recipe", "load_recipe", "main", "run", "to_dict"]
 
 
 # ------------------------------------------------------------------ stages
-def _write_json(path: Path, obj) -> None:
-    """Write ``obj`` as JSON atomically and durably (:func:`jpg.files.write_json`)."""
-    files_lib.write_json(path, obj)
-
-
 def stage_collect(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
     wd = Workdir(workdir)
     t0 = time.perf_counter()
@@ -145,7 +140,7 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
         gsp_lib.plot_reliability(y, before, after, wd.figure("gsp_reliability"), title)
     meta = {"gsp": to_dict(cfg), "metrics": result, "calibration": cal}
     ckpt.save(wd.gsp, hist["best_epoch"] + 1, {"params": jax.device_get(params)}, meta, keep=1)
-    _write_json(wd.gsp_metrics, {**result, "history": hist})
+    files_lib.write_json(wd.gsp_metrics, {**result, "history": hist})
     gsp_lib.plot_curves(hist, wd.figure("gsp_accuracy"))
     result["seconds"] = time.perf_counter() - t0
     return result
@@ -227,7 +222,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     gsp_cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
     results["calibration"] = {k: gsp_cal.get(k) for k in ("method", "ece_before", "ece_after")}
     results["seconds"] = time.perf_counter() - t0
-    _write_json(wd.results, results)
+    files_lib.write_json(wd.results, results)
     evaluate.plot_sweep(results, wd.figure("threshold_sweep"))
     film = evaluate.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
     extra = {}
@@ -315,7 +310,9 @@ class StageClock:
         return self.before + (self._end if self._end is not None else time.perf_counter()) - self._t0
 
     def _save(self) -> None:
-        _write_json(self.path, {"wall_seconds": self.total(), "processes": self.processes, "codes": self.codes})
+        files_lib.write_json(
+            self.path, {"wall_seconds": self.total(), "processes": self.processes, "codes": self.codes}
+        )
 
     def _tick(self) -> None:
         while not self._stop.wait(self.every):
@@ -333,26 +330,18 @@ class StageClock:
         self._save()
 
 
-def _read_json(path: Path, what: str):
-    """A JSON file the project wrote, or a ConfigError that says which and why."""
-    try:
-        return json.loads(path.read_bytes().decode("utf-8"))
-    except (ValueError, RecursionError) as e:  # JSONDecodeError, UnicodeDecodeError, huge ints
-        raise ConfigError(f"{path} ({what}) is damaged: {str(e)[:200]}; restore it, or use a new --workdir") from None
-
-
 def _stage_recipe(wd: Workdir, stage: str) -> tuple[dict | None, Path]:
     """The recipe a stage ran with, from its own record: ``stages/<stage>.json`` when it
     finished, ``stages/<stage>.started.json`` while unfinished (older runs: ``recipe.json``
     for a finished stage; None for an unfinished one)."""
     done, started = wd.stage_done(stage), wd.stage_started(stage)
     if done.is_file():
-        rec = _read_json(done, f"the report of stage {stage}")
+        rec = read_json(done, f"the report of stage {stage}")
         if isinstance(rec, dict) and isinstance(rec.get("recipe"), dict):
             return rec["recipe"], done
-        return (_read_json(wd.recipe, "the run's recipe") if wd.recipe.is_file() else None), wd.recipe
+        return (read_json(wd.recipe, "the run's recipe") if wd.recipe.is_file() else None), wd.recipe
     if started.is_file():
-        rec = _read_json(started, f"the start record of stage {stage}")
+        rec = read_json(started, f"the start record of stage {stage}")
         return (rec.get("recipe") if isinstance(rec, dict) else None), started
     return None, started
 
@@ -412,7 +401,7 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
         hold.enter_context(files_lib.WorkdirLock(wd.root, "python -m jpg.train"))  # one run per workdir
         if not force:  # again, now that no other run can write it
             _check_unchanged(wd, now)
-        _write_json(wd.recipe, now)
+        files_lib.write_json(wd.recipe, now)
         for stage in stages:
             done = wd.stage_done(stage)
             if done.is_file():
@@ -420,13 +409,13 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
                 print(f"[{stage}] finished earlier, skipped ({done})")
                 continue
             print(f"[{stage}] running")
-            _write_json(wd.stage_started(stage), {"recipe": now})
+            files_lib.write_json(wd.stage_started(stage), {"recipe": now})
             with StageClock(wd.stage_clock(stage)) as clock:
                 report = STAGE_FUNCS[stage](recipe, wd.root, progress=progress, executor=ex)
             report["wall_seconds"], report["processes"] = clock.total(), clock.processes
             report["code"] = clock.codes  # jpg's sources (code_version) of every process that ran it
             report["recipe"] = now  # what it ran with, compared on every rerun (_check_unchanged)
-            _write_json(done, report)
+            files_lib.write_json(done, report)
             wd.stage_clock(stage).unlink()  # the report holds it now; a rerun of the stage starts at 0
             wd.stage_started(stage).unlink(missing_ok=True)
             reports[stage] = report

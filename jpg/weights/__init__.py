@@ -74,7 +74,7 @@ def _export(wd: Workdir, out: Path) -> Path:
         for part in PARTS:  # each part in one rename (an exchange where one is there already)
             new, old = tmp / part, out / part
             old.parent.mkdir(parents=True, exist_ok=True)
-            if old.is_dir() and not old.is_symlink() and ckpt._exchange(new, old):
+            if old.is_dir() and not old.is_symlink() and files.exchange(new, old):
                 continue
             if old.is_dir() and not old.is_symlink():
                 shutil.rmtree(old)
