@@ -38,7 +38,7 @@ from jpg import calibration, metrics, plots
 from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg.config import ConfigError, from_dict, to_dict
-from jpg.recipe import Recipe
+from jpg.recipe import Recipe, from_stored
 from jpg.workdir import Workdir
 
 # name -> the [ae] options it changes from the base recipe's ("recipe": none)
@@ -142,7 +142,7 @@ def compare(out: Path, names: list[str], reference: str, changes: dict | None = 
     halves = None
     for name in names:
         wd = Workdir(out / name)
-        recipe = from_dict(Recipe, json.loads(wd.recipe.read_text()), source=str(wd.recipe))
+        recipe = from_stored(json.loads(wd.recipe.read_text()), source=str(wd.recipe))
         lat = dict(np.load(wd.latents))
         if y is None:
             y = lat["y_val"]

@@ -311,13 +311,6 @@ def _decode_array(x: tuple, path: tuple, budget: list[int]) -> np.ndarray:
 _fsync_dir = files.fsync_dir
 
 
-def _write(path: Path, data: bytes) -> None:
-    with open(path, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-
-
 _STEP = re.compile(r"[0-9]+")  # a step folder's name: ASCII digits only ("²".isdigit() is true)
 
 
@@ -396,8 +389,8 @@ def save(directory: str | Path, step: int, tree: Any, metadata: dict | None = No
     tag = files.tmp_tag()
     tmp = d / f".tmp-{step}-{tag}"
     tmp.mkdir()
-    _write(tmp / STATE, payload)
-    _write(tmp / METADATA, blob)
+    files.write_synced(tmp / STATE, payload)
+    files.write_synced(tmp / METADATA, blob)
     _fsync_dir(tmp)
     final = d / str(step)
     if final.is_symlink() or final.is_file():

@@ -11,11 +11,12 @@ Ranges and choices are declared next to the field::
     direction: str = field(default="radial", metadata=choices("radial", "fixed"))
 
 A dataclass may define ``_check(self) -> str | None`` for checks that span several
-fields; the returned message becomes a ``ConfigError``.
+fields; the returned message becomes a ``ConfigError``. A class attribute ``_removed``,
+``{key: why}``, names keys taken out of the schema: one in the data is refused with its why.
 
 A file may start from another: ``base = "other.toml"`` at its top, then only what
-differs (:func:`read_toml`). ``train/seeds3_long.toml``, for one, is ``seeds3.toml`` with
-one key changed.
+differs (:func:`read_toml`). ``train/paper_1se_1000.toml``, for one, is ``paper_1se.toml`` with
+its test scenes moved.
 """
 
 from __future__ import annotations
@@ -146,6 +147,9 @@ def _check_meta(value: Any, meta: typing.Mapping, key: str, source: str | None) 
 def _build(cls: type[T], data: dict, prefix: str, source: str | None) -> T:
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    removed = sorted(set(data) & set(getattr(cls, "_removed", {})) - set(fields))
+    if removed:  # a key taken out of the schema: say so, not just "not a known key"
+        raise ConfigError(f"{_where(source, prefix + removed[0])} {cls._removed[removed[0]]}")
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ConfigError(

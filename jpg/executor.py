@@ -10,6 +10,9 @@ filesystem), so shards, manifests and logs are written in one place, atomically,
 one machine.
 
 * ``local`` (default): ``workers`` spawned processes on this machine (0: one per CPU).
+* ``inline``: one worker, this process: ``init`` and every item run here, in order, with no
+  process to spawn and JAX's compilations kept between maps (tests, notebooks, debugging
+  a worker with pdb). A worker that crashes takes the driver with it.
 * ``ray``: Ray tasks. With no ``address`` Ray starts here with ``workers`` CPUs (0: all);
   ``address = "auto"`` or ``"host:port"`` joins a running cluster (``ray start --head``
   on one machine, ``ray start --address=HOST:PORT`` on the others). A task whose worker
@@ -51,7 +54,7 @@ CONNECT_TIMEOUT_S = 3.0
 class RunConfig:
     """The ``[run]`` section of a recipe: where the parallel stages run (no result depends on it)."""
 
-    executor: str = field(default="local", metadata=choices("local", "ray"))
+    executor: str = field(default="local", metadata=choices("local", "inline", "ray"))
     address: str | None = None  # ray only: None starts Ray here; "auto" or "host:port" joins a cluster
     workers: int = field(default=0, metadata=bounds(0, 4096))  # 0: one per CPU (local), all CPUs (ray)
 
@@ -158,7 +161,7 @@ class Executor:
     @property
     def shares_filesystem(self) -> bool:
         """Whether the workers see the driver's files (local, or Ray started on this machine)."""
-        return self.cfg.executor == "local" or self.cfg.address is None
+        return self.cfg.executor != "ray" or self.cfg.address is None
 
     def __enter__(self) -> Executor:
         return self
@@ -173,6 +176,8 @@ class Executor:
 
     def workers(self, n_items: int) -> int:
         """How many worker processes ``map`` uses for ``n_items`` items."""
+        if self.cfg.executor == "inline":
+            return 1
         if self.cfg.executor == "ray":
             ray = self.ray()
             n = self.cfg.workers or int(ray.cluster_resources().get("CPU", 1))
@@ -223,7 +228,21 @@ class Executor:
         if self.cfg.executor == "ray":
             yield from self._map_ray(fn, items, init, init_args, ordered)
             return
+        if self.cfg.executor == "inline":
+            yield from self._map_inline(fn, items, init, init_args)
+            return
         yield from self._map_local(fn, items, init, init_args, ordered)
+
+    def _map_inline(self, fn, items, init, init_args) -> Iterator:
+        """Here, in order: ``init`` once per map, as a worker would (its error is a
+        :class:`WorkerError`, as from a worker), then each item."""
+        if init is not None:
+            try:
+                init(*init_args)
+            except Exception as e:
+                raise _init_failed(e) from None
+        for item in items:
+            yield fn(item)
 
     def _map_local(self, fn, items, init, init_args, ordered) -> Iterator:
         """A spawn process pool. A worker that dies mid-item (killed, out of memory, a crash in

@@ -82,16 +82,22 @@ def remove_stale(folder: str | Path, pattern: str = ".*.tmp-*") -> list[Path]:
     return gone
 
 
+def write_synced(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` (in place) and fsync it: the file of a folder that is renamed
+    into place afterwards (a checkpoint's), or the temporary file of :func:`write_bytes`."""
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+
+
 def write_bytes(path: str | Path, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically and durably (see the module docstring)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_name(path)
     try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        write_synced(tmp, data)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)

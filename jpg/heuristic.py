@@ -1,8 +1,7 @@
 """The paper's height heuristic: where it pushes, read off the depth image.
 
 :func:`heuristic_point` is the push point of the ``heuristic`` and ``heuristic_gsp``
-methods of :mod:`jpg.evaluate`, and of the training pushes that ``[sac] heuristic_share``
-gives to it (:mod:`jpg.rollout`). :func:`tray_points` lifts a depth image's pixels to the
+methods of :mod:`jpg.evaluate`. :func:`tray_points` lifts a depth image's pixels to the
 tray, for it and for :func:`jpg.evaluate.push_touches`.
 """
 

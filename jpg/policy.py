@@ -1,6 +1,6 @@
 """The push policy's inference: what it sees, how it acts, and loading a trained one.
 
-The SAC step loop (:mod:`jpg.rollout`) and the evaluation (:mod:`jpg.evaluate`) both act
+The SAC step loop (:mod:`jpg.rollout`) and the evaluation (:mod:`jpg.eval`) both act
 through a :class:`Policy`:
 
 * :meth:`Policy.features` ``(z, p) -> obs``: the latent standardised with the training
@@ -11,17 +11,11 @@ through a :class:`Policy`:
   the policy's frame is the aligned view's, turned by ``theta`` (:meth:`Policy.frame` of
   the observation's mask), so what the policy sees and where it pushes agree.
 
-:meth:`Policy.best_of` acts on the critic instead: it scores ``n`` actions sampled from
-the actor's distribution (and its mean) by the smaller of the two Q-values and pushes at
-the best (the ``ours_critic`` method of :mod:`jpg.evaluate`); :meth:`Policy.judge` scores
-the mean action beside points given in the env's frame (``ours_or_heuristic``).
-
 :func:`save` writes the inference parameters (the actor, and the critic when given) with
 the settings above in the checkpoint's metadata; :func:`load` rebuilds the policy from
 them, without the training state or the replay buffer (:func:`pusher`: a trained run's
-policy as ``obs -> point``); :func:`load_critic` reads the
-critic, from the policy checkpoint or, for runs saved before it held one, from the SAC
-training checkpoint.
+policy as ``obs -> point``); :func:`load_critic` reads the critic. Without a folder, both
+load the policy shipped in the package (``jpg/weights/policy/ours``, :data:`SHIPPED`).
 """
 
 from __future__ import annotations
@@ -40,6 +34,7 @@ from jpg.sac import SAC, SACConfig
 from jpg.workdir import Workdir
 
 ACTION_DIM = 3  # a point in the push box, in [-1, 1]^3
+SHIPPED = Path(__file__).resolve().parent / "weights" / "policy" / "ours"  # jpg.weights.POLICY
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,70 +91,10 @@ class Policy:
         act = self.point(actor)
         return lambda z, p, mask: act(z, p, mask)
 
-    def best_of(self, actor, critic, n: int = 64):
-        """A jitted ``(z, p, mask, key) -> point (3,) float32 numpy``: of ``n`` actions sampled
-        from the actor at this observation, and the mean action, the one with the highest
-        ``min(Q1, Q2)`` (ties to the first: the mean)."""
-        if n < 1:
-            raise ValueError(f"best_of needs n >= 1 candidates, got {n}")
-
-        def choose(actor, critic, z, p, mask, key):
-            obs = self.features(z, p)
-            cand = self._candidates(actor, obs, key, n)
-            return self.to_world(cand[jnp.argmax(self._min_q(critic, obs, cand))], self.frame(mask))
-
-        return _on_numpy(jax.jit(choose), actor, critic)
-
     def from_world(self, a_world: jax.Array, theta: jax.Array) -> jax.Array:
         """A point in the env's box coordinates (..., 3) to the policy's frame: the inverse of
         :meth:`to_world`, clipped into the policy's [-1, 1]^3 (:func:`jpg.view.world_to_aligned`)."""
         return view.world_to_aligned(a_world, theta)
-
-    def _min_q(self, critic, obs: jax.Array, cand: jax.Array) -> jax.Array:
-        """``min(Q1, Q2)`` (n,) of the actions ``cand`` (n, 3) at the observation ``obs``."""
-        q = self.agent.critic_net.apply({"params": critic}, jnp.broadcast_to(obs, (len(cand), obs.shape[0])), cand)
-        return q.min(axis=0)
-
-    def judge(self, actor, critic):
-        """A jitted ``(z, p, mask, points (k, 3)) -> q (k + 1,) float32 numpy``: ``min(Q1, Q2)``
-        at this observation of the mean action and of ``points`` (given in the env's frame,
-        each taken to the policy's by :meth:`from_world`). The ``ours_or_heuristic`` method
-        of :mod:`jpg.evaluate` pushes at the higher of the mean action and the height
-        heuristic's point. A point outside the turned box is judged at its clipped image,
-        the nearest point the policy could have chosen; the env still gets the point itself."""
-
-        def run(actor, critic, z, p, mask, points):
-            obs = self.features(z, p)
-            mean = self.agent.act(actor, obs, None)
-            cand = jnp.concatenate([mean[None], self.from_world(points, self.frame(mask))])
-            return self._min_q(critic, obs, cand)
-
-        fn = jax.jit(run)
-
-        def q(z, p, mask, points):
-            pts = jnp.asarray(points, jnp.float32).reshape(-1, ACTION_DIM)
-            return np.asarray(fn(actor, critic, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, pts), np.float32)
-
-        return q
-
-    def _candidates(self, actor, obs, key, n: int) -> jax.Array:
-        """(n + 1, 3) actions in the policy's frame: the mean one, then ``n`` sampled from the
-        policy's squashed Gaussian at ``obs`` with ``key``."""
-        mean, log_std = self.agent.dist(actor, obs)
-        u = mean + jnp.exp(log_std) * jax.random.normal(key, (n, ACTION_DIM))
-        return jnp.concatenate([jnp.tanh(mean)[None], jnp.tanh(u)])
-
-    def candidates(self, actor, n: int = 64):
-        """A jitted ``(z, p, mask, key) -> points (n + 1, 3) float32 numpy`` in the env's
-        frame: the mean action first, then ``n`` samples (what ``ours_contact`` picks from)."""
-        if n < 1:
-            raise ValueError(f"candidates needs n >= 1 samples, got {n}")
-        fn = jax.jit(
-            lambda actor, z, p, mask, key: self.to_world(
-                self._candidates(actor, self.features(z, p), key, n), self.frame(mask)
-            )
-        )
-        return _on_numpy(fn, actor)
 
     def settings(self) -> dict:
         """What :func:`load` needs to rebuild the policy (JSON)."""
@@ -183,14 +118,20 @@ def _on_numpy(fn, *params):
     return act
 
 
-def pusher(workdir: str | Path, run: str = "ours"):
+def pusher(workdir: str | Path | None = None, run: str = "ours"):
     """``obs -> push point`` (3,) float32 in the env's box coordinates: the mean action of the
     trained policy ``run`` of a ``python -m jpg.train`` workdir, seeing that run's own
-    autoencoder and GSP (P of a view without target pixels is 0), as :mod:`jpg.evaluate`'s
-    ``ours`` pushes. The collect stage's second round (``collect.policy_run``) uses it."""
-    wd = Workdir(workdir)
-    predictor = load_gsp(wd.root)
-    policy, actor = load(wd.sac(run).policy)
+    autoencoder and GSP (P of a view without target pixels is 0), as the evaluation's
+    ``ours`` pushes; without a workdir, the shipped policy with the shipped encoder and GSP.
+    The collect stage's second round (``collect.policy_run``) uses it."""
+    if workdir is None:
+        if run != "ours":
+            raise ValueError(f"the shipped weights hold the policy 'ours' only, not {run!r}; give a workdir")
+        predictor, (policy, actor) = load_gsp(), load()
+    else:
+        wd = Workdir(workdir)
+        predictor = load_gsp(wd.root)
+        policy, actor = load(wd.sac(run).policy)
     greedy = policy.greedy(actor)
 
     def push(obs: dict) -> np.ndarray:
@@ -249,9 +190,12 @@ def _restore(directory: str | Path) -> tuple[Policy, dict]:
     return policy, ckpt.restore(directory, template=template)
 
 
-def load(directory: str | Path) -> tuple[Policy, dict]:
-    """``(policy, actor_params)`` of the latest checkpoint in ``directory`` (:func:`save`)."""
-    policy, params = _restore(directory)
+def load(directory: str | Path | None = None) -> tuple[Policy, dict]:
+    """``(policy, actor_params)`` of the latest checkpoint in ``directory`` (:func:`save`);
+    without one, the policy shipped in the package (:data:`SHIPPED`, its card
+    ``jpg/weights/CARD.md``). It sees the latent of the encoder it was trained with: the
+    shipped policy goes with ``jpg.load_gsp()``, a run's with ``jpg.load_gsp(run)``."""
+    policy, params = _restore(SHIPPED if directory is None else directory)
     return policy, params["actor"]
 
 
@@ -261,42 +205,13 @@ def _critic_template(policy: Policy):
     return ckpt.shape_template(a.critic_net.init, jax.random.PRNGKey(0), obs, act)["params"]
 
 
-def load_critic(directory: str | Path):
-    """The critic's parameters of the policy saved in ``directory`` (see :func:`attach_critic`
-    for a policy saved with its actor only)."""
+def load_critic(directory: str | Path | None = None):
+    """The critic's parameters of the policy saved in ``directory`` (default: the shipped one)."""
+    directory = SHIPPED if directory is None else directory
     _, params = _restore(directory)
     if "critic" not in params:
         raise ckpt.CheckpointError(
-            f"the policy in {directory} holds its actor only; jpg.policy.attach_critic(policy_dir, "
-            "sac_training_ckpt) copies the critic into it from the SAC run's training checkpoint"
+            f"the policy in {directory} holds its actor only (saved before policies kept their critic); "
+            "its SAC run's training checkpoint (ckpt/sac/<run>) holds the critic as carry/sac/critic"
         )
     return params["critic"]
-
-
-def attach_critic(directory: str | Path, training_ckpt: str | Path) -> bool:
-    """Give a policy saved with its actor only (before critics were kept) the critic of the
-    SAC run's last training checkpoint (``carry.sac.critic``), checked against the policy's
-    network shapes, and the actor that checkpoint holds checked equal to the saved one.
-    Returns False when the policy already holds a critic."""
-    meta = ckpt.metadata(directory)
-    if meta["user"].get("has_critic"):
-        return False
-    policy, actor = load(directory)
-    if ckpt.latest_step(training_ckpt) is None:
-        raise FileNotFoundError(f"no SAC training checkpoint in {training_ckpt} to read the critic of {directory}")
-    try:
-        sac_state = ckpt.restore(training_ckpt)["carry"]["sac"]
-        trained_actor, critic = sac_state["actor"], sac_state["critic"]
-    except (KeyError, TypeError) as e:
-        raise ckpt.CheckpointError(f"checkpoint {training_ckpt}: no carry/sac/critic in it ({e!r})") from None
-    trained_actor = ckpt.fill(actor, trained_actor, training_ckpt)
-    same = jax.tree_util.tree_all(jax.tree_util.tree_map(lambda a, b: bool(np.array_equal(a, b)), actor, trained_actor))
-    if not same:
-        raise ckpt.CheckpointError(
-            f"the last training checkpoint {training_ckpt} holds another actor than the policy in {directory}"
-        )
-    critic = ckpt.fill(_critic_template(policy), critic, training_ckpt)
-    extra = {k: v for k, v in meta["user"].items() if k not in ("policy", "has_critic")}
-    # the next step, so the actor-only checkpoint stays whole until the new one is in place
-    save(directory, policy, actor, meta["step"] + 1, extra, critic=critic)
-    return True

@@ -23,8 +23,9 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from jpg.autoencoder import AEConfig
-from jpg.config import ConfigError, bounds, choices, load_toml
+from jpg.config import ConfigError, bounds, choices, from_dict, load_toml
 from jpg.data import CollectConfig
+from jpg.eval import methods as methods_lib
 from jpg.executor import RunConfig
 from jpg.gsp import GSPConfig
 from jpg.rollout import GSP_REWARDS, SACStageConfig
@@ -33,17 +34,6 @@ from jpg.workdir import Workdir
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
 POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push policies and their recipe sections
-# Table I's columns: ours, the gated ablations (ours' stop with other push points), the paper's baselines
-METHODS = ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
-# Columns a recipe may add: a trained policy acting another way (ours_critic: the best of
-# sampled actions under ours' critic, jpg.policy.Policy.best_of; ours_resample: ours, but a
-# sample of its policy instead of the mean after a push that left P where it was; ours_contact:
-# ours, but a sample that the depth image says meets something in place of a mean action that
-# would sweep empty floor; ours_or_heuristic: ours' mean action or the height heuristic's point,
-# whichever ours' critic values more), and the policy it uses
-VARIANTS = {"ours_critic": "ours", "ours_resample": "ours", "ours_contact": "ours", "ours_or_heuristic": "ours"}
-ALL_METHODS = ("ours", *VARIANTS, *METHODS[1:])  # a table's columns, in order
-GATED = ("ours", *(v for v, p in VARIANTS.items() if p == "ours"), "heuristic_gsp", "random_gsp")  # stop once P >= tau
 TAU_RULES = ("fixed", "max_tcr", "max_tcr_1se")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 
@@ -56,23 +46,6 @@ class SACRunSpec:
     policy: str  # a key of POLICIES
     seed: int  # the training seed: the agent's seed is its section's agent.seed plus this
     cfg: SACStageConfig  # its section, with this run's agent seed and scene seeds
-
-
-def base_method(name: str) -> str:
-    """The method of a column or run name (``ours-seed1`` -> ``ours``)."""
-    return name.split("-seed")[0]
-
-
-def trained_policy(name: str) -> str | None:
-    """The trained policy (a key of :data:`POLICIES`) a method or run name acts with, if any."""
-    base = base_method(name)
-    return base if base in POLICIES else VARIANTS.get(base)
-
-
-def policy_run(name: str) -> str:
-    """The SAC run a method's episode name acts with (``ours_critic-seed1`` -> ``ours-seed1``)."""
-    base = base_method(name)
-    return trained_policy(name) + name[len(base) :]
 
 
 @dataclass(frozen=True)
@@ -111,12 +84,14 @@ class EvalConfig:
     ``fixed`` keeps ``tau_threshold``; ``max_tcr`` takes the tau of ``sweep_taus`` (and
     ``tau_threshold``) with the highest task completion on them, ties going to fewer
     pushes, then to the lower tau; ``max_tcr_1se`` the fewest pushes among the taus within
-    one standard error of that highest TCR (:func:`jpg.evaluate.choose_tau`). Table I then
+    one standard error of that highest TCR (:func:`jpg.eval.protocol.choose_tau`). Table I then
     runs once on ``num_scenes`` test scenes.
 
     ``max_pushes`` is the push count of the baselines that do not stop (``heuristic``,
     ``sac_no_gsp``: the paper's five); ``gated_max_pushes`` is the budget of the methods that
-    push only while P < tau (:data:`GATED`), unset: ``max_pushes`` (:meth:`pushes`).
+    push only while P < tau (``gated`` in :mod:`jpg.eval.methods`), unset: ``max_pushes``
+    (:meth:`pushes`). ``methods``: Table I's columns, registered methods (checked when the
+    recipe is loaded, so a plugin's method needs its plugin loaded first).
     """
 
     num_scenes: int = field(default=200, metadata=bounds(1, 1_000_000))  # test scenes: the block's first
@@ -124,16 +99,25 @@ class EvalConfig:
     tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
     tau_rule: str = field(default="max_tcr", metadata=choices(*TAU_RULES))
     max_pushes: int = field(default=5, metadata=bounds(0, 50))  # at most the scene's max_pushes (checked)
-    gated_max_pushes: int | None = field(default=None, metadata=bounds(0, 50))  # GATED methods' budget
-    methods: tuple[str, ...] = field(default=METHODS, metadata=choices(*ALL_METHODS))
-    critic_candidates: int = field(default=64, metadata=bounds(1, 100_000))  # ours_critic's sampled actions
-    contact_candidates: int = field(default=64, metadata=bounds(1, 100_000))  # ours_contact's sampled actions
+    gated_max_pushes: int | None = field(default=None, metadata=bounds(0, 50))  # the gated methods. budget
+    methods: tuple[str, ...] = methods_lib.TABLE_I
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
 
+    def _check(self) -> str | None:
+        unknown = [m for m in self.methods if m not in methods_lib.names()]
+        if unknown:
+            return (
+                f"'methods' names {', '.join(map(repr, unknown))}; expected registered methods: "
+                f"{', '.join(methods_lib.names())} (jpg.eval.methods)"
+            )
+        if len(set(self.methods)) != len(self.methods):
+            return f"'methods' lists a method twice: {list(self.methods)}"
+        return None
+
     def pushes(self, method: str) -> int:
-        """The most pushes an episode of ``method`` (a column or run name) may make."""
-        gated = base_method(method) in GATED and self.gated_max_pushes is not None
+        """The most pushes an episode of ``method`` may make."""
+        gated = methods_lib.get(method).gated and self.gated_max_pushes is not None
         return self.gated_max_pushes if gated else self.max_pushes
 
 
@@ -178,6 +162,33 @@ class Recipe:
     def validation_seeds(self) -> list[int]:
         """The scenes every choice is made on: the validation block's first ``eval.validation_scenes``."""
         return list(range(self.seeds.validation[0], self.seeds.validation[0] + self.eval.validation_scenes))
+
+
+# Options removed from the code on 2026-12-17 (measured, not adopted: docs/results/; their code
+# is in commit cd9d882), with the values that left them off. A recipe that a run stored
+# (recipe.json, a stage record) with them off still loads; one that used them is refused.
+_SAC_OFF = {"heuristic_share": 0.0, "still_reward": None, "skip_threshold": None}
+REMOVED = {"sac": _SAC_OFF, "sac_no_gsp": _SAC_OFF, "eval": {"critic_candidates": any, "contact_candidates": any}}
+
+
+def from_stored(raw: dict, source: str | None = None) -> Recipe:
+    """A recipe as a run stored it (``recipe.json``, a stage's record), written by this code
+    or by code before an option was removed (:data:`REMOVED`)."""
+    raw = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+    for section, options in REMOVED.items():
+        part = raw.get(section)
+        if not isinstance(part, dict):
+            continue
+        for key, off in options.items():
+            if key not in part:
+                continue
+            value = part.pop(key)
+            if off is not any and value != off:
+                raise ConfigError(
+                    f"{source + ': ' if source else ''}the run used '{section}.{key}' = {value!r}, an option removed "
+                    "on 2026-12-17 (not adopted; docs/results/); its code is in commit cd9d882"
+                )
+    return from_dict(Recipe, raw, source=source)
 
 
 def load_recipe(path: str | Path) -> Recipe:

@@ -2,9 +2,7 @@
 ``jax.experimental.io_callback(..., ordered=True)``.
 
 One **tick** of the scan does, inside one jit: pick the action (random for the first
-``learning_starts`` pushes, then a sample of the policy; with ``heuristic_share``, that
-share of the pushes goes to the height heuristic's point instead, decided by the tick's
-key, and the transition stores the action that point is in the policy's frame), call the host (the PyBullet
+``learning_starts`` pushes, then a sample of the policy), call the host (the PyBullet
 env) with what to do, encode the returned observation with the frozen autoencoder,
 compute P with the frozen GSP, compute the reward, write the transition into the replay
 buffer and run the SAC update(s). What the host does depends on the tick's *mode*,
@@ -16,41 +14,33 @@ decided by the previous tick inside the jit:
 * ``END``: the episode is over (P reached tau, ``max_pushes`` pushes, or the target left
   the workspace): grasp (if the target is still in the workspace and no grasp was made
   yet), record the outcome, and reset to the next scene.
-* ``SKIP``: the new scene's P is already >= tau, so it needs no push (paper's rule;
-  ``skip_threshold`` moves that bar): count it and reset to the next scene.
+* ``SKIP``: the new scene's P is already >= tau, so it needs no push (paper's rule):
+  count it and reset to the next scene.
 * ``START``: the first tick of a run: reset to the first scene.
 
-Three rewards (``SACStageConfig.reward``):
+Two rewards (``SACStageConfig.reward``):
 
 * ``gsp``, the paper's Eq. 2: ``R = 1 + (P(s') - P(s))`` if ``P(s') > 0.5`` else ``-1``;
   the episode terminates when ``P(s') >= tau``; the grasp is recorded, not rewarded.
   ``reward_threshold`` is Eq. 2's 0.5; set to the training ``tau``, every push short of
   tau costs -1 and the one that reaches it is paid, which trains pushes that reach a
   tau above 0.5 without paying for hovering below it.
-* ``gsp_gain``: ``R = P(s') - P(s)``, the push's gain in predicted success alone, so an
-  episode's return telescopes to its last P minus its first (what the grasp at its end
-  is expected to gain from the pushes); the same stop at ``tau`` as ``gsp``. Eq. 2's
-  constant 1 pays every push that stays above 0.5, so with a ``tau`` above 0.5 it pays
-  more to hover below ``tau`` than to reach it; this one does not.
-
-With either, ``still_reward`` (unset: off) pays a push that did not move the scene (its
-latent changed by at most ``latent_delta``, relative) that value instead: Eq. 2 pays such
-a push 1 when P stays above 0.5, and in evaluation at a tau above 0.5 the mean action
-can repeat a push through empty space until the budget runs out.
-
-With either reward, a push that sends the target out of the workspace is a failure: the
-transition is terminal with reward -1 (Eq. 2's failure value), and P of a view without
-target pixels is 0 (:func:`jpg.predictor.without_target_is_zero`), not the GSP's guess on
-a view it never saw.
 * ``latent``, the paper's SAC baseline without the predictor: ``+1`` when the latent
   moved (relative change above ``latent_delta``), else ``-1``, and ``grasp_reward``
   added to the last push when the grasp succeeds (the grasp is made in the last push's
   tick, so no update ever samples that transition without it); always ``max_pushes``
   pushes.
 
+With either reward, a push that sends the target out of the workspace is a failure: the
+transition is terminal with reward -1 (Eq. 2's failure value), and P of a view without
+target pixels is 0 (:func:`jpg.predictor.without_target_is_zero`), not the GSP's guess on
+a view it never saw. Options measured and not adopted are gone (:data:`REMOVED`; their
+findings are in docs/results/).
+
 What the agent sees and where it pushes is :class:`jpg.policy.Policy`'s (shared with the
-evaluation). The scan's state is a :class:`Carry`; each tick sends the host the
-episode's :class:`EpisodeStats` and gets a :class:`HostReply` back.
+evaluation). The scan's state is a :class:`Carry`; each tick sends the host
+(:class:`jpg.host.PushHost`) the episode's :class:`~jpg.host.EpisodeStats` and gets a
+:class:`~jpg.host.HostReply` back.
 
 :func:`train` runs the scan in chunks of ``chunk_ticks`` ticks; between chunks the
 Python loop writes the episodes' JSON lines, updates the progress bar and (every
@@ -65,10 +55,8 @@ from __future__ import annotations
 import json
 import math
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -76,21 +64,29 @@ import numpy as np
 from flax import struct
 from jax.experimental import io_callback
 
-from jpg import ckpt, plots, replay, view
+from jpg import ckpt, plots, replay
 from jpg import files as files_lib
 from jpg import policy as policy_lib
 from jpg.config import bounds, choices, to_dict
-from jpg.heuristic import heuristic_point
+from jpg.host import END, PUSH, SKIP, START, EpisodeStats, PushHost
 from jpg.policy import Policy
 from jpg.predictor import without_target_is_zero
 from jpg.progress import bar as progress_bar
 from jpg.sac import SAC, SACConfig, SACState, transition_example
 from jpg.workdir import SACRun
 
-PUSH, END, SKIP, START = 0, 1, 2, 3
-GSP_REWARDS = ("gsp", "gsp_gain")  # the rewards computed from P (ours); "latent" is the baseline's
+GSP_REWARDS = ("gsp",)  # the rewards computed from P (ours); "latent" is the baseline's
 _READY = jax.ShapeDtypeStruct((), jnp.int32)  # what PushHost.start returns
 METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q")
+
+# settings measured and not adopted, {key: why it is gone}: a config naming one is refused
+# (jpg.config.from_dict). The reward "gsp_gain" went with them. Findings: docs/results/.
+_GONE = "was removed on 2026-12-17 (not adopted; docs/results; its code is in commit cd9d882)"
+REMOVED = {
+    "heuristic_share": _GONE,  # a share of the pushes at the height heuristic's point
+    "still_reward": _GONE,  # another value for a push that moved nothing
+    "skip_threshold": _GONE,  # the bar for skipping a scene (now always tau_threshold)
+}
 
 
 @dataclass(frozen=True)
@@ -103,14 +99,7 @@ class SACStageConfig:
     max_pushes: int = field(default=5, metadata=bounds(1, 100))
     # Eq. 2's 0.5: a push is paid 1 + dP when P(s') is above it, else -1 ("gsp" reward)
     reward_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.0))
-    # a new scene whose first P is at least this is skipped (rewards from P only); unset:
-    # tau_threshold, the paper's rule. Above tau_threshold, the scenes in between give
-    # episodes that start where an evaluation at a higher tau still pushes
-    skip_threshold: float | None = field(default=None, metadata=bounds(0.0, 1.01))
-    latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward; still_reward
-    # ours' rewards: a push that changes the latent by at most latent_delta (relative; the
-    # scene did not move) is paid this instead. Unset: Eq. 2 (or the gain) as it is
-    still_reward: float | None = field(default=None, metadata=bounds(-100.0, 100.0))
+    latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward
     grasp_reward: float = field(default=1.0, metadata=bounds(-100.0, 100.0))  # latent reward
     chunk_ticks: int = field(default=50, metadata=bounds(1, 100_000))
     ckpt_every: int = field(default=2, metadata=bounds(1, 100_000))  # chunks
@@ -123,24 +112,15 @@ class SACStageConfig:
     # updates on the jitted side), on the buffer before that push's transition, which they
     # would otherwise include; false: one after the other, as runs made before it was added
     overlap_env: bool = False
-    # this share of the pushes (decided by the tick's key, from the first push on) goes to the
-    # height heuristic's point (jpg.heuristic.heuristic_point) instead of the policy's: pushes
-    # off the policy that SAC learns from like its own. The point is taken into the policy's
-    # frame and clipped to its box, and the env pushes there. 0: the policy alone, as before
-    heuristic_share: float = field(default=0.0, metadata=bounds(0.0, 1.0))
     agent: SACConfig = field(default_factory=SACConfig)
+    _removed = REMOVED  # not a field: read by jpg.config.from_dict
 
     def _check(self) -> str | None:
         if self.agent.batch_size > self.agent.buffer_size:
             return f"agent.batch_size ({self.agent.batch_size}) cannot exceed agent.buffer_size"
         # a setting the chosen reward never reads is refused rather than silently ignored
         defaults = {f.name: f.default for f in fields(self)}
-        still = () if self.still_reward is not None else ("latent_delta",)
-        unused = {
-            "gsp": (*still, "grasp_reward"),
-            "gsp_gain": ("reward_threshold", *still, "grasp_reward"),
-            "latent": ("reward_threshold", "skip_threshold", "still_reward"),
-        }[self.reward]
+        unused = {"gsp": ("latent_delta", "grasp_reward"), "latent": ("reward_threshold",)}[self.reward]
         for name in unused:
             if getattr(self, name) != defaults[name]:
                 return (
@@ -148,196 +128,6 @@ class SACStageConfig:
                     f"(it would be silently ignored); remove it or leave it at {defaults[name]!r}"
                 )
         return None
-
-
-# ------------------------------------------------------------------ what crosses the callback
-class EpisodeStats(NamedTuple):
-    """The jitted side's running figures of the episode, sent to the host every tick."""
-
-    ret: jax.Array
-    p_start: jax.Array
-    p_now: jax.Array
-    pushes: jax.Array
-    env_steps: jax.Array
-    alpha: jax.Array
-
-
-class HostReply(NamedTuple):
-    """What the host returns every tick: the observation and what the env said."""
-
-    rgb: jax.Array  # (H, W, 3) uint8
-    depth: jax.Array  # (H, W) float32
-    mask: jax.Array  # (H, W) uint8
-    left_workspace: jax.Array  # bool: the push sent the target out of the workspace
-    grasp_success: jax.Array  # bool: the grasp made in this tick (PUSH with grasp_after) succeeded
-    action: jax.Array  # (3,) float32: a heuristic push's action in the policy's frame (else zeros)
-
-
-# ------------------------------------------------------------------ host side
-def heuristic_action(obs: dict, info: dict, scene_cfg, theta: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(action, point)``, float32: the height heuristic's point taken into the policy's
-    frame (turned by ``theta``, :meth:`jpg.policy.Policy.frame`) and clipped to its box
-    (:func:`jpg.view.world_to_aligned`), and the point in the env's frame that action pushes
-    at (:func:`jpg.view.aligned_to_world`), both in numpy: the env's thread calls no JAX."""
-    a = view.world_to_aligned(heuristic_point(obs, info, scene_cfg), theta).astype(np.float32)
-    return a, view.aligned_to_world(a, theta).astype(np.float32)
-
-
-class PushHost:
-    """The env side of the loop; called by ``io_callback`` once per tick.
-
-    Owns a :class:`jpg.sim.env.PushGraspEnv` and the scene-seed counter, remembers the
-    pushes of the current episode (to rebuild it on resume) and the finished episodes
-    (until the Python loop collects them). ``env_seconds`` is the time spent inside the
-    env (reset, push, grasp), for the loop-overhead benchmark.
-    """
-
-    def __init__(self, env, first_seed: int, max_pushes: int, grasp_reward: float = 0.0):
-        self.env = env
-        self.next_seed = int(first_seed)
-        self.seed: int | None = None
-        self.max_pushes = max_pushes
-        self.grasp_reward = grasp_reward
-        self.actions: list[list[float]] = []
-        self.episodes: list[dict] = []
-        self.skipped = 0
-        self.num_episodes = 0
-        self.env_seconds = 0.0
-        self._in_ws = True
-        self._grasp: bool | None = None  # the outcome of a grasp made right after the last push
-        self._thread: ThreadPoolExecutor | None = None  # runs the env for start/finish
-        self._pending = None
-        cam = env.cfg.camera
-        self.shapes = HostReply(
-            jax.ShapeDtypeStruct((cam.height, cam.width, 3), jnp.uint8),
-            jax.ShapeDtypeStruct((cam.height, cam.width), jnp.float32),
-            jax.ShapeDtypeStruct((cam.height, cam.width), jnp.uint8),
-            jax.ShapeDtypeStruct((), jnp.bool_),
-            jax.ShapeDtypeStruct((), jnp.bool_),
-            jax.ShapeDtypeStruct((3,), jnp.float32),
-        )
-        self.heuristic_pushes = 0  # pushes made at the heuristic's point (heuristic_share)
-        self._obs: dict | None = None  # the env's latest observation and info, for the heuristic
-        self._info: dict | None = None
-
-    # --- the callbacks
-    def start(self, mode, action, grasp_after, stats: EpisodeStats, heuristic=False, theta=0.0) -> np.ndarray:
-        """Begin this tick's env work (:meth:`__call__`) in the host's env thread and return
-        at once, so that the jitted side computes meanwhile; :meth:`finish` collects it."""
-        if self._pending is not None:
-            raise RuntimeError("PushHost.start called twice without finish")
-        if self._thread is None:
-            self._thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix="jpg-env")
-        args = [np.array(a, copy=True) for a in (mode, action, grasp_after)]  # the callback's buffers are XLA's
-        stats = EpisodeStats(*(np.array(v, copy=True) for v in stats))
-        more = [np.array(a, copy=True) for a in (heuristic, theta)]
-        self._pending = self._thread.submit(self.__call__, *args, stats, *more)
-        return np.int32(0)
-
-    def finish(self, ready, _after) -> HostReply:
-        """Wait for the env work begun by :meth:`start` and return its reply. ``ready`` is
-        start's result and ``_after`` anything computed meanwhile: they order the calls."""
-        pending, self._pending = self._pending, None
-        if pending is None:
-            raise RuntimeError("PushHost.finish called without start")
-        return pending.result()
-
-    def __call__(self, mode, action, grasp_after, stats: EpisodeStats, heuristic=False, theta=0.0) -> HostReply:
-        """PUSH: push at ``action`` (in the env's frame), or with ``heuristic`` at the height
-        heuristic's point, taken into the policy's frame (turned by ``theta``) and clipped
-        there, whose action the reply carries; then grasp at once if ``grasp_after`` and the
-        target is still in the workspace. END: finish the episode (grasp unless done) and
-        reset; SKIP/START: reset."""
-        mode = int(mode)
-        left, success = False, False
-        used = np.zeros(3, np.float32)
-        t0 = time.perf_counter()
-        if mode == PUSH:
-            point = np.asarray(action, np.float32)
-            if bool(heuristic):
-                used, point = heuristic_action(self._obs, self._info, self.env.cfg, float(theta))
-                self.heuristic_pushes += 1
-            obs, _, _, _, info = self.env.step({"primitive": 0, "point": point})
-            self._obs, self._info = obs, info
-            if info.get("push_refused"):
-                raise RuntimeError("the rollout asked for more pushes than the env allows (max_pushes)")
-            self.actions.append(point.tolist())
-            self._in_ws = bool(info["target_in_workspace"])
-            left = not self._in_ws
-            if bool(grasp_after) and self._in_ws:
-                success = self._grasp = self._do_grasp()
-        else:
-            if mode == END:
-                self._finish(stats)
-            elif mode == SKIP:
-                self.skipped += 1
-            obs = self._reset()
-        self.env_seconds += time.perf_counter() - t0
-        return HostReply(obs["rgb"], obs["depth"], obs["mask"], np.bool_(left), np.bool_(success), used)
-
-    def _do_grasp(self) -> bool:
-        _, _, _, _, info = self.env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
-        return bool(info["grasp_success"])
-
-    def _reset(self):
-        self.seed = self.next_seed
-        self.next_seed += 1
-        self.actions = []
-        self._in_ws = True
-        self._grasp = None
-        obs, info = self.env.reset(seed=self.seed)
-        self._obs, self._info = obs, info
-        return obs
-
-    def _finish(self, stats: EpisodeStats) -> None:
-        """Grasp (unless the target left or the grasp was made already) and record the episode."""
-        grasped = self._in_ws
-        success = self._grasp if self._grasp is not None else (self._do_grasp() if grasped else False)
-        ret = float(stats.ret)  # the grasp bonus of the latent reward is in it already
-        self.episodes.append(
-            {
-                "episode": self.num_episodes,
-                "seed": self.seed,
-                "return": ret,
-                "p_before": float(stats.p_start),
-                "p_after": float(stats.p_now),
-                "pushes": int(stats.pushes),
-                "grasped": grasped,
-                "grasp_success": success,
-                "out_of_workspace": not self._in_ws,
-                "env_steps": int(stats.env_steps),
-                "alpha": float(stats.alpha),
-            }
-        )
-        self.num_episodes += 1
-
-    # --- resume
-    def state(self) -> dict:
-        return {
-            "next_seed": self.next_seed,
-            "seed": self.seed,
-            "actions": [list(a) for a in self.actions],
-            "grasp": self._grasp,
-            "skipped": self.skipped,
-            "num_episodes": self.num_episodes,
-            "heuristic_pushes": self.heuristic_pushes,
-        }
-
-    def restore(self, s: dict) -> None:
-        """Rebuild the env as it was when ``state()`` was taken (reset + replay the pushes)."""
-        self.skipped, self.num_episodes = int(s["skipped"]), int(s["num_episodes"])
-        self.heuristic_pushes = int(s.get("heuristic_pushes", 0))  # checkpoints from before it was kept: none
-        self.seed, self.actions = s["seed"], []
-        if self.seed is not None:
-            obs, info = self.env.reset(seed=int(self.seed))
-            self._in_ws = True
-            for a in s["actions"]:
-                obs, _, _, _, info = self.env.step({"primitive": 0, "point": np.asarray(a, np.float32)})
-                self.actions.append(list(a))
-                self._in_ws = bool(info["target_in_workspace"])
-            self._obs, self._info = obs, info
-        self._grasp = s["grasp"]  # made already: its outcome is all the episode still needs
-        self.next_seed = int(s["next_seed"])
 
 
 # ------------------------------------------------------------------ jitted side
@@ -394,7 +184,6 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
     agent = policy.agent
     sac_cfg = cfg.agent
     use_p = cfg.reward in GSP_REWARDS
-    skip_at = cfg.tau_threshold if cfg.skip_threshold is None else cfg.skip_threshold
 
     def tick(c: Carry, key, ae_params, gsp_params) -> tuple[Carry, None]:
         k_rand, k_act, k_upd = jax.random.split(key, 3)
@@ -403,10 +192,6 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         random_a = jax.random.uniform(k_rand, (agent.action_dim,), minval=-1.0, maxval=1.0)
         policy_a, _ = policy.act(c.sac.actor, c.z, c.p, c.theta, k_act)
         a = jnp.where(c.env_steps < sac_cfg.learning_starts, random_a, policy_a)
-        if cfg.heuristic_share > 0:  # a key of its own, so that runs without it keep their draws
-            use_h = is_push & (jax.random.uniform(jax.random.fold_in(key, 1)) < cfg.heuristic_share)
-        else:
-            use_h = jnp.bool_(False)
         pushes2 = c.pushes + 1
         trunc = pushes2 >= cfg.max_pushes
         # the latent reward's grasp bonus: grasp in the same tick as the last push, so that
@@ -426,23 +211,19 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
             )
 
         if cfg.overlap_env:  # the updates run while the host's thread works the env
-            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, use_h, c.theta, ordered=True)
+            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, ordered=True)
             sac_state, metrics = learn_from(c.buf, jax.random.fold_in(k_upd, ready))
             reply = io_callback(host.finish, host.shapes, ready, metrics["alpha"], ordered=True)
         else:
-            reply = io_callback(host, host.shapes, c.mode, world_a, grasp_after, stats, use_h, c.theta, ordered=True)
-        a = jnp.where(use_h, reply.action, a)  # a heuristic push is stored as the action it was
+            reply = io_callback(host, host.shapes, c.mode, world_a, grasp_after, stats, ordered=True)
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
         out = reply.left_workspace
-        moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)  # the scene changed
-        if use_p:  # Eq. 2, or the gain alone
-            gain = p2 - c.p
-            r = gain if cfg.reward == "gsp_gain" else jnp.where(p2 > cfg.reward_threshold, 1.0 + gain, -1.0)
-            if cfg.still_reward is not None:  # a push that moved nothing
-                r = jnp.where(moved, r, cfg.still_reward)
+        if use_p:  # Eq. 2
+            r = jnp.where(p2 > cfg.reward_threshold, 1.0 + (p2 - c.p), -1.0)
             term = (p2 >= cfg.tau_threshold) | out
         else:
+            moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)  # the scene changed
             r = jnp.where(moved, 1.0, -1.0) + jnp.where(reply.grasp_success, cfg.grasp_reward, 0.0)
             term = out
         r = jnp.where(out, -1.0, r)  # pushing the target out of the workspace fails the episode
@@ -456,7 +237,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         buf = replay.add(c.buf, trans, valid=is_push)
         if not cfg.overlap_env:
             sac_state, metrics = learn_from(buf, k_upd)
-        fresh_next = jnp.where(use_p & (p2 >= skip_at), SKIP, PUSH)
+        fresh_next = jnp.where(use_p & (p2 >= cfg.tau_threshold), SKIP, PUSH)
         next_mode = jnp.where(is_push, jnp.where(term | trunc, END, PUSH), fresh_next).astype(jnp.int32)
         new = Carry(
             sac=sac_state,
@@ -623,7 +404,6 @@ def summarise(episodes: list[dict], host: PushHost, seconds: float, cfg: SACStag
         "grasp_success": mean("grasp_success", episodes),
         "grasp_success_last_fifth": mean("grasp_success", last),
         "mean_pushes_last_fifth": mean("pushes", last),
-        "heuristic_pushes": host.heuristic_pushes,
     }
 
 

@@ -17,7 +17,7 @@ import sys
 
 import numpy as np
 
-from jpg.evaluate import wilson
+from jpg.eval.stats import wilson
 from jpg.progress import bar as progress_bar
 from jpg.sim.env import PushGraspEnv
 

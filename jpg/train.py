@@ -28,16 +28,18 @@ import jax
 import numpy as np
 
 from jpg import autoencoder as ae_lib
-from jpg import calibration, ckpt, data, evaluate, metrics, rollout
+from jpg import calibration, ckpt, data, metrics, rollout
 from jpg import executor as executor_lib
 from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg import workdir as layout
 from jpg.config import ConfigError, from_dict, read_json, to_dict
+from jpg.eval import protocol
+from jpg.eval import report as eval_report
 from jpg.executor import Executor, RunConfig, WorkerError
 from jpg.predictor import load_autoencoder, load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import Recipe, check_name, load_recipe
+from jpg.recipe import Recipe, check_name, from_stored, load_recipe
 from jpg.recipe import check as check_recipe
 from jpg.sim.config import load_scene, resolve_scene
 from jpg.sim.env import PushGraspEnv
@@ -89,12 +91,18 @@ def stage_ae(recipe: Recipe, workdir: Path, progress: bool = True, executor: Exe
 def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dict[str, np.ndarray]:
     """Latents and labels of every split with the trained encoder (cached in gsp/latents.npz)."""
     wd = Workdir(workdir)
-    cfg, params, meta = load_autoencoder(wd.ae)
+    return encode_data(wd.ae, wd.data, batch)
+
+
+def encode_data(ae_dir: Path, data_dir: Path, batch: int = 512) -> dict[str, np.ndarray]:
+    """``{z_<split>, y_<split>, seed_<split>, policy_<split>}`` for every split of the data set
+    ``data_dir``, encoded by the autoencoder of ``ae_dir``."""
+    cfg, params, meta = load_autoencoder(ae_dir)
     model = ae_lib.make_model(cfg, tuple(meta["image_shape"]))
     encode = ae_lib.make_encode(cfg, model, meta["eye_height_m"])
     out = {}
     for split in ("train", "val", "test"):
-        d = data.load(wd.data, split)
+        d = data.load(data_dir, split)
         zs = [
             np.asarray(encode(params, d["rgb"][s : s + batch], d["depth"][s : s + batch], d["mask"][s : s + batch]))
             for s in range(0, len(d["label"]), batch)
@@ -218,13 +226,13 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     wd = Workdir(workdir)
     t0 = time.perf_counter()
     with _executor(recipe, executor) as ex:
-        results = evaluate.evaluate(workdir, recipe, progress=progress, executor=ex)
+        results = protocol.evaluate(workdir, recipe, progress=progress, executor=ex)
     gsp_cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
     results["calibration"] = {k: gsp_cal.get(k) for k in ("method", "ece_before", "ece_after")}
     results["seconds"] = time.perf_counter() - t0
     files_lib.write_json(wd.results, results)
-    evaluate.plot_sweep(results, wd.figure("threshold_sweep"))
-    film = evaluate.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
+    eval_report.plot_sweep(results, wd.figure("threshold_sweep"))
+    film = eval_report.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
     extra = {}
     for name in (r.name for r in recipe.sac_runs()):
         summ = wd.sac(name).summary
@@ -245,7 +253,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
             extra["GSP on the test split"] = (
                 f"accuracy {t['accuracy']:.3f}, F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f}"
             )
-    evaluate.write_report(workdir, results, recipe, extra)
+    eval_report.write_report(workdir, results, recipe, extra)
     return {
         "methods": {
             m: {k: v[k] for k in ("gsr", "tcr", "apc", "psr", "episodes")} for m, v in results["methods"].items()
@@ -361,7 +369,7 @@ def _check_unchanged(wd: Workdir, now: dict) -> None:
             continue
         # through the dataclasses: a key added to the code since (with the default that keeps
         # what the run did) is filled in, not taken for a change
-        before = to_dict(from_dict(Recipe, raw, source=str(source)))
+        before = to_dict(from_stored(raw, source=str(source)))
         state = "finished" if wd.stage_done(stage).is_file() else "unfinished"
         for sec in SECTIONS[stage]:
             top = sec.partition(".")[0]
@@ -495,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
     if wd.results.is_file() and "eval" in reports:
         results = json.loads(wd.results.read_text())
         print("\nTable I (this run; 95% intervals) beside the paper's reported figures:\n")
-        print(evaluate.table(results))
+        print(eval_report.table(results))
         print(f"\nreport: {wd.report}")
     elif "gsp" in reports and "test" in reports["gsp"]:
         t = reports["gsp"]["test"]

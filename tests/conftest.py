@@ -23,9 +23,14 @@ def push_action(x, y, z):
 
 @pytest.fixture(scope="session")
 def smoke_workdir(tmp_path_factory):
-    """A workdir with the smoke recipe's collect, ae and gsp stages done (shared by tests)."""
+    """A workdir with every stage of the smoke recipe done (shared by tests: copy it before
+    changing it). Its stages run in this process (``executor = "inline"``: no result depends
+    on it), so the suite compiles each jitted function once and spawns no pool."""
+    from dataclasses import replace
+
     from jpg.train import load_recipe, run
 
     workdir = tmp_path_factory.mktemp("smoke")
-    run(load_recipe("train/smoke.toml"), workdir, progress=False)
+    recipe = load_recipe("train/smoke.toml")
+    run(replace(recipe, run=replace(recipe.run, executor="inline")), workdir, progress=False)
     return workdir

@@ -3,6 +3,9 @@
 Timings themselves are the benchmarks' business (python -m jpg.bench), not the tests'.
 """
 
+import ast
+import importlib.util
+import inspect
 import json
 import math
 import os
@@ -11,8 +14,10 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+import jpg
 from jpg import bench
 from jpg.recipe import load_recipe
 
@@ -82,9 +87,13 @@ def test_torch_reference_ratios_and_a_failing_reference(tmp_path):
     ref = {"gsp_latency_b1": {"ms": 2.0}, "gsp_throughput_b256": {"images_per_s": 1000.0}}
     ref["train_b128"] = {"samples_per_s": 300.0}
     script = tmp_path / "ref.py"
-    script.write_text(f"import json\nprint('warming up')\nprint(json.dumps({ref!r}))\n")
+    script.write_text(
+        f"import json, sys\nprint('warming up')\nprint(json.dumps({{**{ref!r}, 'argv': sys.argv[1:]}}))\n"
+    )
     got = bench.run_torch_reference(sys.executable, script)
+    assert got.pop("argv") == []
     assert got == ref
+    assert bench.run_torch_reference(sys.executable, script, repeats=7)["argv"] == ["--repeats", "7"]
     results = {
         "gsp": {"one_observation_ms": 0.5, "one_observation_sync_ms": 0.4, "batch256_observations_per_s": 3000.0},
         "ae": {"train_samples_per_s": 450.0},
@@ -100,6 +109,109 @@ def test_torch_reference_ratios_and_a_failing_reference(tmp_path):
         bench.run_torch_reference(sys.executable, script)
     with pytest.raises(FileNotFoundError, match="--torch-script"):
         bench.run_torch_reference(sys.executable, tmp_path / "missing.py")
+
+
+def _fake_benches(monkeypatch, ran):
+    """Every bench replaced by one that records its name and returns the figures the ratios need."""
+    figures = {
+        "gsp": {"one_observation_ms": 0.5, "one_observation_sync_ms": 0.4, "batch256_observations_per_s": 3000.0},
+        "ae": {"train_samples_per_s": 450.0},
+    }
+    for name in bench.BENCHES:
+        monkeypatch.setitem(
+            bench.BENCHES,
+            name,
+            lambda name=name, **kw: ran.append((name, kw["repeats"])) or dict(figures.get(name, {})),
+        )
+
+
+def test_main_runs_the_benches_named_and_the_torch_reference_first(tmp_path, monkeypatch, capsys):
+    """Several benches in one sitting, in the order given (``gsp ae``), the reference's JSON read
+    and turned into ratios in the table and the JSON; no name: every bench."""
+    ran = []
+    _fake_benches(monkeypatch, ran)
+    ref = {"gsp_latency_b1": {"ms": 2.0}, "gsp_throughput_b256": {"images_per_s": 1000.0}}
+    ref["train_b128"] = {"samples_per_s": 300.0}
+    script, log = tmp_path / "ref.py", tmp_path / "ref.log"
+    script.write_text(
+        f"import json, sys\nopen({str(log)!r}, 'w').write(' '.join(sys.argv[1:]))\nprint(json.dumps({ref!r}))\n"
+    )
+    out = tmp_path / "b.json"
+    argv = ["gsp", "ae", "--repeats", "4", "--torch", sys.executable, "--torch-script", str(script), "--json", str(out)]
+    assert bench.main(argv) == 0
+    assert ran == [("gsp", 4), ("ae", 4)] and log.read_text() == "--repeats 4"
+    f = json.loads(out.read_text())
+    assert list(f) == ["gsp", "ae"]
+    assert f["gsp"]["torch_one_observation_ms"] == 2.0 and f["gsp"]["one_observation_x_torch"] == pytest.approx(4.0)
+    assert f["ae"]["train_x_torch"] == pytest.approx(1.5)
+    table = capsys.readouterr().out
+    assert "one_observation_x_torch" in table and "train_x_torch" in table and table.startswith("# jpg.bench on ")
+    ran.clear()
+    assert bench.main(["--no-progress"]) == 0
+    assert [name for name, _ in ran] == list(bench.BENCHES) == ["env", "collect", "ae", "gsp", "sac"]
+    ran.clear()
+    assert bench.main(["sac", "all"]) == 0 and [name for name, _ in ran] == list(bench.BENCHES)
+
+
+def test_the_torch_reference_is_the_projects_own_script():
+    """The default reference lies inside the repository (jpg/bench/), and nothing of jpg/ points
+    outside it; the script imports neither jpg nor torch where jpg could load it (torch only
+    inside its functions), and no other module of jpg imports torch."""
+    package = Path(jpg.__file__).resolve().parent
+    script = bench.TORCH_SCRIPT.resolve()
+    assert script.is_file() and script.parent == package / "bench"
+    for path in package.rglob("*.py"):
+        text = path.read_text()
+        assert "shared/ref" not in text and '"shared"' not in text, path
+        tree = ast.parse(text)
+        top = [n for n in tree.body if isinstance(n, ast.Import | ast.ImportFrom)]
+        every = [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)]
+        names = lambda nodes: {  # noqa: E731
+            (a.name if isinstance(n, ast.Import) else n.module or "").split(".")[0] for n in nodes for a in n.names
+        }
+        if path == script:
+            assert not names(every) & {"jpg", "jax", "flax"} and "torch" not in names(top)
+            assert "torch" in names(every)
+        else:
+            assert "torch" not in names(every), path
+
+
+def _torch_reference_module():
+    spec = importlib.util.spec_from_file_location("torch_reference", bench.TORCH_SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)  # imports no torch: its functions do
+    return module
+
+
+def test_the_torch_reference_builds_our_models_at_the_benchmarks_defaults():
+    """The script's constants are the defaults of the models the JAX benchmarks time."""
+    from jpg import autoencoder, gsp, predictor
+
+    ref = _torch_reference_module()
+    a, g = autoencoder.AEConfig(), gsp.GSPConfig()
+    assert ref.CHANNELS == a.channels and ref.LATENT == a.latent_dim and ref.IN_CHANNELS == autoencoder.IN_CHANNELS
+    assert (ref.HEIGHT_SCALE_M, ref.ALIGN_ZOOM, ref.MASK_WEIGHT) == (a.height_scale_m, a.align_zoom, a.mask_weight)
+    assert a.align_to_target and a.augment and ref.AUX_GSP_WEIGHT == a.aux_gsp_weight > 0
+    assert (ref.LEARNING_RATE, ref.WEIGHT_DECAY, ref.TRAIN_BATCH) == (a.learning_rate, a.weight_decay, a.batch_size)
+    assert ref.GSP_HIDDEN == g.hidden and ref.GSP_DROPOUT == g.dropout
+    defaults = inspect.signature(predictor.random_predictor).parameters
+    assert ref.IMAGE == defaults["image_shape"].default and ref.EYE_HEIGHT_M == defaults["eye_height_m"].default
+    assert ref.DEPTH_RANGE_M == (0.0, defaults["far_m"].default)
+    assert ref.SPACED_MS == bench.SPACED_MS
+    for mine, theirs in zip(ref.fake_batch(np, 5), bench._fake_batch(5)):
+        np.testing.assert_array_equal(mine, theirs)
+
+
+def test_the_command_lines_help_runs_without_torch():
+    """``python -m jpg.bench --help`` and the reference's ``--help`` (in jpg's venv, no torch)."""
+    root = Path(jpg.__file__).resolve().parents[1]
+    run = lambda *a: subprocess.run([sys.executable, *a], capture_output=True, text=True, check=True, cwd=root)  # noqa: E731
+    out = run("-m", "jpg.bench", "--help").stdout
+    for option in ("--json", "--repeats", "--memory-resets", "--no-progress", "--torch", "--torch-script", "--profile"):
+        assert option in out
+    assert "--sync-dispatch" in out and "--one-core" in out and "torch_reference.py" in out
+    out = run(str(bench.TORCH_SCRIPT), "--help").stdout
+    assert "--repeats" in out and "--threads" in out
 
 
 def test_sac_bench_reports_every_figure(tmp_path):

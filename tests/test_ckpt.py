@@ -65,7 +65,7 @@ def test_keep_last_n_and_latest(tmp_path):
 def test_exception_mid_write_keeps_previous(tmp_path, monkeypatch):
     old = make_tree(seed=1)
     ckpt.save(tmp_path, 1, old)
-    real_write = ckpt._write
+    real_write = ckpt.files.write_synced
     calls = []
 
     def failing_write(path, data):
@@ -73,10 +73,10 @@ def test_exception_mid_write_keeps_previous(tmp_path, monkeypatch):
         real_write(path, data[: len(data) // 2])  # half the file, then the crash
         raise OSError("disk full")
 
-    monkeypatch.setattr(ckpt, "_write", failing_write)
+    monkeypatch.setattr(ckpt.files, "write_synced", failing_write)
     with pytest.raises(OSError, match="disk full"):
         ckpt.save(tmp_path, 2, make_tree(seed=2))
-    monkeypatch.setattr(ckpt, "_write", real_write)
+    monkeypatch.setattr(ckpt.files, "write_synced", real_write)
     assert calls, "the failing write was never reached"
     assert ckpt.latest_step(tmp_path) == 1
     assert trees_equal(ckpt.restore(tmp_path, template=old), old)
@@ -93,11 +93,11 @@ def test_killed_process_mid_save_keeps_previous(tmp_path):
         f"""
         import os, jax, jax.numpy as jnp
         from jpg import ckpt
-        real = ckpt._write
+        real = ckpt.files.write_synced
         def dying(path, data):
             real(path, data[:100])
             os._exit(9)  # killed: no cleanup, no exception handling
-        ckpt._write = dying
+        ckpt.files.write_synced = dying
         ckpt.save({str(tmp_path)!r}, 2, {{"w": jnp.ones((256, 256))}})
         """
     )

@@ -30,10 +30,10 @@ def _always_die(x):
     os._exit(3)
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_an_initializer_that_raises_ends_the_map_with_its_error(workers):
+@pytest.mark.parametrize("kind, workers", [("local", 1), ("local", 2), ("inline", 0)])
+def test_an_initializer_that_raises_ends_the_map_with_its_error(kind, workers):
     t0 = time.perf_counter()
-    with pytest.raises(WorkerError) as e, Executor(RunConfig(workers=workers)) as ex:
+    with pytest.raises(WorkerError) as e, Executor(RunConfig(executor=kind, workers=workers)) as ex:
         list(ex.map(_square, list(range(6)), _init_raises, ("/nowhere/ae",)))
     assert time.perf_counter() - t0 < 60  # seconds of spawning, not a pool replacing workers for ever
     msg = str(e.value)
@@ -48,6 +48,22 @@ def test_a_worker_that_dies_once_loses_nothing(tmp_path, ordered):
         out = list(ex.map(_die_once, items, ordered=ordered))
     assert (tmp_path / "died").exists()  # it did die
     assert (out if ordered else sorted(out)) == [i * i for i in range(5)]
+
+
+_INITS = []
+
+
+def _record_init(tag):
+    _INITS.append((tag, os.getpid()))
+
+
+def test_inline_runs_here_in_order_with_init_once_per_map():
+    _INITS.clear()
+    with Executor(RunConfig(executor="inline")) as ex:
+        assert ex.workers(100) == 1 and ex.shares_filesystem
+        assert list(ex.map(_square, [3, 1, 2], _record_init, ("a",), ordered=False)) == [9, 1, 4]
+        assert list(ex.map(_square, [5], _record_init, ("b",))) == [25]
+    assert _INITS == [("a", os.getpid()), ("b", os.getpid())]  # this process, once per map
 
 
 def test_workers_that_keep_dying_end_the_map_after_the_budget():

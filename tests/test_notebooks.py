@@ -155,3 +155,24 @@ def test_gsp_losses_notebook_runs_on_tiny_data(smoke_workdir, tmp_path, monkeypa
         np.testing.assert_allclose(p, probs[name], rtol=0, atol=1e-6, err_msg=name)
 
     assert (work / "figures" / "gsp_losses.png").stat().st_size > 5000
+
+
+def test_without_a_workdir_the_notebook_reads_the_shipped_latents(monkeypatch):
+    """A fresh install has no run: the notebook's data cells take jpg/weights/latents.npz
+    (the shipped encoder's latents, float16) and the shipped GSP's settings."""
+    from jpg import weights
+
+    lat = weights.latents()
+    assert {k: v.dtype for k, v in lat.items() if k[:2] in ("z_", "y_")} == dict.fromkeys(
+        [f"{k}_{s}" for s in ("train", "val", "test") for k in ("z", "y")], np.float32
+    )
+    sizes = {s: len(lat[f"y_{s}"]) for s in ("train", "val", "test")}
+    assert all(lat[f"z_{s}"].shape == (n, 128) and len(lat[f"seed_{s}"]) == n for s, n in sizes.items())
+    assert not set(lat["seed_train"]) & set(lat["seed_val"]) and 0 < lat["y_val"].mean() < 1
+    monkeypatch.delenv("JPG_WORKDIR", raising=False)
+    nb = nbformat.read(NOTEBOOKS / "gsp_losses.ipynb", as_version=4)
+    nb.cells = nb.cells[:4]  # set-up, data and the variants: no training
+    NotebookClient(nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": os.getcwd()}}).execute()
+    printed = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+    assert "latents: shipped" in printed and f"attempts per split: {sizes}" in printed
+    assert "hidden=(256, 256)" in printed  # the shipped GSP's settings, not the smoke recipe's

@@ -10,9 +10,10 @@ import pytest
 
 ray = pytest.importorskip("ray")  # in the test extra; CI runs these
 
-from jpg import data, evaluate  # noqa: E402
+from jpg import data  # noqa: E402
 from jpg.config import ConfigError, from_dict  # noqa: E402
 from jpg.data import CollectConfig  # noqa: E402
+from jpg.eval import episodes  # noqa: E402
 from jpg.executor import Executor, RunConfig  # noqa: E402
 from jpg.recipe import load_recipe  # noqa: E402
 
@@ -84,8 +85,9 @@ def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "episodes.jsonl"))
     local = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
-    jobs = [(e["method"], e["seed"], e["tau"], e["max_pushes"]) for e in local]
-    got = evaluate.run_jobs(work, recipe, jobs, progress=False, executor=ray_executor)
+    runs = {r.name: r for m in recipe.eval.methods for r in episodes.runs_of(recipe, m)}
+    jobs = [episodes.Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"]) for e in local]
+    got = episodes.run_jobs(work, recipe, jobs, progress=False, executor=ray_executor)
     assert list(got.values()) == local
 
 
@@ -124,7 +126,8 @@ def test_a_worker_that_cannot_start_ends_the_map_with_its_error(ray_executor):
     recipe = load_recipe("train/smoke.toml")
     t0 = time.perf_counter()
     with pytest.raises(WorkerError, match="could not start: FileNotFoundError: no ae checkpoint"):
-        list(ray_executor.map(evaluate._job, [("direct", 4000000, 0.9, 2)] * 4, evaluate._init_worker, ({}, recipe)))
+        job = episodes.Job(episodes.Run("direct", "direct"), 4000000, 0.9, 2)
+        list(ray_executor.map(episodes._job, [job] * 4, episodes._init_worker, ({}, recipe)))
     assert time.perf_counter() - t0 < 60
 
 

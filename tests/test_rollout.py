@@ -33,9 +33,9 @@ def _run(cfg, predictor, out, **kw):
         env.close()
 
 
-@pytest.mark.parametrize("overlap, share", [(False, 0.0), (True, 0.0), (False, 0.5)])
-def test_resume_equals_uninterrupted(tmp_path, predictor, overlap, share):
-    cfg = _cfg(overlap_env=overlap, heuristic_share=share)
+@pytest.mark.parametrize("overlap", [False, True])
+def test_resume_equals_uninterrupted(tmp_path, predictor, overlap):
+    cfg = _cfg(overlap_env=overlap)
     full = _run(cfg, predictor, tmp_path / "full")
     part = _run(cfg, predictor, tmp_path / "part", stop_after_chunks=2)
     assert int(part.carry.env_steps) < cfg.total_steps  # it really stopped early
@@ -49,39 +49,6 @@ def test_resume_equals_uninterrupted(tmp_path, predictor, overlap, share):
     assert [json.loads(x) for x in lines] == full.episodes
 
 
-def test_heuristic_share_pushes_at_the_heuristics_point_and_stores_its_action(tmp_path, predictor):
-    """With heuristic_share = 1 every push goes to the height heuristic's point, taken into
-    the policy's frame: replaying the run's first episode by hand gives the same actions in
-    the buffer and the same pushes; with 0.5, some pushes are the policy's."""
-    import jax.numpy as jnp
-
-    from jpg.heuristic import heuristic_point
-
-    cfg = _cfg(heuristic_share=1.0, total_steps=6)
-    res = _run(cfg, predictor, tmp_path / "all")
-    n = int(res.carry.env_steps)
-    assert res.host.heuristic_pushes == n >= 6
-    summary = json.loads((tmp_path / "all" / "summary.json").read_text())
-    assert summary["heuristic_pushes"] == n
-    actions = np.asarray(res.carry.buf.data["action"])[:n]
-    policy = rollout.make_policy(cfg, predictor.ae_cfg.latent_dim, predictor.ae_cfg.align_to_target)
-    env = PushGraspEnv()
-    try:
-        obs, info = env.reset(seed=res.episodes[0]["seed"])
-        for k in range(res.episodes[0]["pushes"]):
-            theta = float(policy.frame(jnp.asarray(obs["mask"])))
-            h = heuristic_point(obs, info, env.cfg)
-            want = np.asarray(policy.from_world(jnp.asarray(h), theta))
-            np.testing.assert_allclose(actions[k], want, atol=1e-6)  # stored in the policy's frame
-            a, point = rollout.heuristic_action(obs, info, env.cfg, theta)
-            np.testing.assert_allclose(point, np.asarray(policy.to_world(jnp.asarray(a), theta)), atol=1e-6)
-            obs, _, _, _, info = env.step({"primitive": 0, "point": point})
-    finally:
-        env.close()
-    half = _run(_cfg(heuristic_share=0.5), predictor, tmp_path / "half")
-    assert 0 < half.host.heuristic_pushes < int(half.carry.env_steps)
-
-
 def test_episode_logic_with_unreachable_threshold(tmp_path, predictor):
     """tau > 1: no scene is skipped and every episode does max_pushes pushes, then grasps."""
     cfg = _cfg(total_steps=9)
@@ -89,7 +56,6 @@ def test_episode_logic_with_unreachable_threshold(tmp_path, predictor):
     eps = res.episodes
     assert len(eps) >= 2
     assert res.host.skipped == 0
-    assert res.host.heuristic_pushes == 0  # heuristic_share 0: the policy's pushes only
     for e in eps:
         if not e["out_of_workspace"]:
             assert e["pushes"] == 3 and e["grasped"]
@@ -196,12 +162,12 @@ def _q(x):
     return np.round(np.asarray(x) * 255) / 255
 
 
-@pytest.mark.parametrize("reward, threshold", [("gsp", 0.5), ("gsp", 0.7), ("gsp_gain", 0.5)])
-def test_gsp_rewards_and_terminal_transitions(reward, threshold):
-    """Scripted P: rewards follow Eq. 2 on both sides of P(s') = reward_threshold (``gsp``;
-    0.5 is the paper's, 0.7 this test's tau) or are the gain P(s') - P(s) (``gsp_gain``), -1
-    when the target left; a transition is terminal when P(s') >= tau or the target left the
-    workspace, and not when the episode is truncated."""
+@pytest.mark.parametrize("threshold", [0.5, 0.7])
+def test_gsp_rewards_and_terminal_transitions(threshold):
+    """Scripted P: rewards follow Eq. 2 on both sides of P(s') = reward_threshold (0.5 is
+    the paper's, 0.7 this test's tau), -1 when the target left; a transition is terminal
+    when P(s') >= tau or the target left the workspace, and not when the episode is
+    truncated."""
 
     seed0 = 2_000_000
     script = {
@@ -212,7 +178,7 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
         seed0 + 4: [0.4, 0.4, 0.4, 0.4, 0.4],
     }
     cfg = _cfg(
-        reward=reward,
+        reward="gsp",
         reward_threshold=threshold,
         tau_threshold=0.7,
         max_pushes=3,
@@ -226,14 +192,9 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
     want_next = _q([0.6, 0.4, 0.8, 0.3, 0.0, 0.2, 0.2, 0.2])
     np.testing.assert_allclose(d["obs"][:, -1], want_p, atol=1e-6)
     np.testing.assert_allclose(d["next_obs"][:, -1], want_next, atol=1e-6)
-    if reward == "gsp":
-        want_r = np.where(want_next > threshold, 1.0 + want_next - want_p, -1.0)
-        paid = 2 if threshold == 0.5 else 1  # 0.6 is paid above 0.5, not above 0.7; 0.8 is both
-        assert (want_next > threshold).sum() == paid and (want_next <= threshold).sum() == 8 - paid
-    else:
-        want_r = want_next - want_p
-        want_r[4] = -1.0  # the target left: the failure value, not the gain -0.3
-        assert (want_r > 0).sum() == 4 and (want_r < 0).sum() == 2 and (want_r == 0).sum() == 2
+    want_r = np.where(want_next > threshold, 1.0 + want_next - want_p, -1.0)
+    paid = 2 if threshold == 0.5 else 1  # 0.6 is paid above 0.5, not above 0.7; 0.8 is both
+    assert (want_next > threshold).sum() == paid and (want_next <= threshold).sum() == 8 - paid
     np.testing.assert_allclose(d["reward"], want_r, atol=1e-5)
     np.testing.assert_array_equal(d["done"], [0, 0, 1, 0, 1, 0, 0, 0])
     assert host.skipped == 1
@@ -245,43 +206,24 @@ def test_gsp_rewards_and_terminal_transitions(reward, threshold):
     assert eps[0]["return"] == pytest.approx(float(want_r[:3].sum()), abs=1e-5)
 
 
-def test_still_reward_pays_a_push_that_moved_nothing():
-    """still_reward replaces Eq. 2's value for a push whose latent did not change (here the
-    latent is the view's P), also above Eq. 2's 0.5, where Eq. 2 pays such a push 1; a
-    target pushed out is still the failure value, and the recipe check refuses the setting
-    where the reward never reads it."""
-    seed0 = 2_000_000
-    script = {
-        seed0: [0.6, 0.6, 0.6, 0.65],  # above 0.5 (skip_threshold 0.95): two still pushes, then one that moves
-        seed0 + 1: [0.2, 0.2, "out"],  # a still push below 0.5, then the target leaves
-        **{seed0 + k: [0.99] for k in range(2, 12)},  # skipped (P >= 0.95 at the start) to the chunk's end
-    }
-    base = dict(tau_threshold=0.7, skip_threshold=0.95, max_pushes=3, total_steps=5, chunk_ticks=8, first_seed=seed0)
-    r = _scripted_buffer(_cfg(still_reward=-2.0, **base), script)[0]["reward"]
-    np.testing.assert_allclose(r, [-2.0, -2.0, 1.0 + _q(0.65) - _q(0.6), -2.0, -1.0], atol=1e-5)
-    plain = _scripted_buffer(_cfg(**base), script)[0]["reward"]
-    np.testing.assert_allclose(plain[:2], [1.0, 1.0], atol=1e-5)  # Eq. 2
-    with pytest.raises(ConfigError, match="still_reward = -1.0 is not used by reward = 'latent'"):
-        from_dict(rollout.SACStageConfig, {"reward": "latent", "still_reward": -1.0})
+@pytest.mark.parametrize("name, value", [("heuristic_share", 0.0), ("still_reward", -1.0), ("skip_threshold", 0.9)])
+def test_a_removed_option_is_refused_by_name(name, value):
+    """Options measured and not adopted (rollout.REMOVED) are refused, whatever the value,
+    with a message that says so; the reward gsp_gain is no longer a choice."""
+    with pytest.raises(ConfigError, match=f"r.toml: '{name}' was removed on 2026-12-17 .not adopted; docs/results"):
+        from_dict(rollout.SACStageConfig, {name: value}, source="r.toml")
+    with pytest.raises(ConfigError, match="'reward' must be one of 'gsp', 'latent', got 'gsp_gain'"):
+        from_dict(rollout.SACStageConfig, {"reward": "gsp_gain"})
 
 
-@pytest.mark.parametrize("skip_threshold", [None, 0.95])
-def test_skip_threshold_moves_the_bar_for_skipping_a_scene(skip_threshold):
-    """A scene that starts at P = 0.8 is skipped with tau 0.7 (the paper's rule); with
-    skip_threshold 0.95 it is pushed, and its first push that keeps P >= tau ends it."""
-
-    seed0 = 2_000_000
-    script = {seed0: [0.8, 0.9], seed0 + 1: [0.2, 0.3, 0.4, 0.3], seed0 + 2: [0.1, 0.1, 0.1, 0.1]}
-    cfg = _cfg(tau_threshold=0.7, skip_threshold=skip_threshold, max_pushes=3, chunk_ticks=7, first_seed=seed0)
-    d, host = _scripted_buffer(cfg, script)
-    done, first_p = d["done"], d["obs"][:, -1]
-    if skip_threshold is None:
-        assert host.skipped == 1 and [e["seed"] for e in host.episodes] == [seed0 + 1]
-        assert first_p[0] == pytest.approx(0.2, abs=0.01)
-    else:
-        assert host.skipped == 0 and [e["seed"] for e in host.episodes] == [seed0, seed0 + 1]
-        assert host.episodes[0]["pushes"] == 1 and done[0] == 1  # 0.9 >= tau: terminal
-        assert first_p[0] == pytest.approx(0.8, abs=0.01)
+@pytest.mark.parametrize(
+    "reward, setting",
+    [("gsp", {"latent_delta": 0.05}), ("gsp", {"grasp_reward": 2.0}), ("latent", {"reward_threshold": 0.7})],
+)
+def test_a_setting_the_reward_never_reads_is_refused(reward, setting):
+    ((name, value),) = setting.items()
+    with pytest.raises(ConfigError, match=f"{name} = {value} is not used by reward = '{reward}'"):
+        from_dict(rollout.SACStageConfig, {"reward": reward, **setting})
 
 
 @pytest.mark.parametrize("grasp_ok", [True, False])

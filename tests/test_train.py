@@ -84,7 +84,7 @@ def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monk
         ("[sack]\nsteps = 1\n", "'sack' is not a known key"),
         ("[collect]\nval_percent = 50\ntest_percent = 50\n", "leave a training split"),
         ("[ae]\nchannels = [8, 8, 8, 8, 8, 8, 8]\n", "divisible by 128"),
-        ("[sac]\nreward = 'latent'\n", "'sac.reward' must be one of gsp, gsp_gain"),
+        ("[sac]\nreward = 'latent'\n", "'sac.reward' must be one of gsp .ours"),
         ("[sac_no_gsp]\nreward = 'gsp'\n", "'sac_no_gsp.reward' must be 'latent'"),
         (
             "[seeds]\ntest = [1000010, 1000100]\n",
@@ -98,18 +98,13 @@ def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monk
         ("[eval]\nmax_pushes = 6\n", "'eval.max_pushes' is 6, but the scene"),
         ("[sac_no_gsp]\nreward = 'latent'\nmax_pushes = 7\n", "'sac_no_gsp.max_pushes' is 7, but the scene"),
         ("[sac]\nfirst_seed = 2500000\n", "overlap"),
-        (
-            "[sac_no_gsp]\nreward = 'latent'\nskip_threshold = 0.9\n",
-            "sac_no_gsp: skip_threshold = 0.9 is not used by reward = 'latent'",
-        ),
+        ("[sac]\nstill_reward = -1.0\n", "'sac.still_reward' was removed on 2026-12-17"),
+        ("[sac_no_gsp]\nreward = 'latent'\nskip_threshold = 0.9\n", "'sac_no_gsp.skip_threshold' was removed"),
         (
             "[sac_no_gsp]\nreward = 'latent'\nreward_threshold = 0.7\n",
             "reward_threshold = 0.7 is not used by reward = 'latent'",
         ),
-        (
-            "[sac]\nreward = 'gsp_gain'\nreward_threshold = 0.7\n",
-            "reward_threshold = 0.7 is not used by reward = 'gsp_gain'",
-        ),
+        ("[sac]\nreward = 'gsp_gain'\n", "'sac.reward' must be one of 'gsp', 'latent', got 'gsp_gain'"),
         ("[sac]\nlatent_delta = 0.05\n", "sac: latent_delta = 0.05 is not used by reward = 'gsp'"),
     ],
 )
@@ -269,17 +264,19 @@ def test_the_recipes_are_found():
     assert {"smoke", "default", "paper", "paper_1se"} <= {p.stem for p in RECIPES}
 
 
-def test_a_variant_recipe_is_its_base_with_its_own_keys():
+def test_a_variant_recipe_is_its_base_with_its_own_keys(tmp_path):
     """train/seeds3.toml names train/default.toml as its base and three keys of its own; the
-    rest, at every depth, is the default's (jpg.config.read_toml)."""
+    rest, at every depth, is the default's (jpg.config.read_toml). So for a variant of a variant."""
     default = train.load_recipe(RECIPES_DIR / "default.toml")
     seeds3 = train.load_recipe(RECIPES_DIR / "seeds3.toml")
     assert seeds3 == replace(
         default, name="seeds3", training_seeds=(0, 1, 2), eval=replace(default.eval, validation_scenes=200)
     )
-    still = train.load_recipe(RECIPES_DIR / "seeds3_still.toml")  # seeds3_skip09's, itself seeds3's
-    assert (still.sac.skip_threshold, still.sac.still_reward) == (0.9, -1.0)
-    assert replace(still, name="seeds3", sac=seeds3.sac) == seeds3
+    (tmp_path / "once.toml").write_text(f'base = "{RECIPES_DIR / "seeds3.toml"}"\n[sac]\nckpt_every = 3\n')
+    (tmp_path / "twice.toml").write_text('base = "once.toml"\nname = "twice"\n[sac]\nreward_threshold = 0.7\n')
+    twice = train.load_recipe(tmp_path / "twice.toml")  # once's, itself seeds3's
+    assert (twice.name, twice.sac.ckpt_every, twice.sac.reward_threshold) == ("twice", 3, 0.7)
+    assert replace(twice, name="seeds3", sac=seeds3.sac) == seeds3
 
 
 @pytest.mark.slow

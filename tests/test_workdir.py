@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 from jpg import evaluate
+from jpg.eval import episodes
 from jpg.recipe import RECIPES_DIR, load_recipe
 from jpg.sim.config import resolve_scene
 from jpg.workdir import PROJECT_ROOT, SACRun, Workdir, from_env
@@ -49,7 +50,7 @@ def test_recipes_and_scenes_relative_to_the_folder_or_to_the_project_root(tmp_pa
     recipe = load_recipe("train/smoke.toml")  # this folder's copy wins
     assert recipe.name == "here" and resolve_scene(recipe.collect.scene) == tmp_path / "mine" / "scene.toml"
     # what the eval workers get names the scene absolutely (they may run in another folder)
-    assert Path(evaluate._absolute_scene(recipe).collect.scene) == tmp_path / "mine" / "scene.toml"
+    assert Path(episodes.absolute_scene(recipe).collect.scene) == tmp_path / "mine" / "scene.toml"
 
 
 @pytest.fixture

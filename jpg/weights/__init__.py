@@ -1,7 +1,7 @@
 """Trained weights shipped with the package, and the command that makes them.
 
 ``jpg.load_gsp()`` with no argument loads ``jpg/weights/{ae,gsp}`` (the encoder only, and
-the calibrated GSP), and ``jpg.policy.load(jpg.weights.POLICY)`` our push policy; the card
+the calibrated GSP), and ``jpg.policy.load()`` (``jpg.policy.load(jpg.weights.POLICY)``) our push policy; the card
 ``jpg/weights/CARD.md`` says which recipe and run they come from and what they scored.
 
     python -m jpg.weights export --workdir runs/default [--out jpg/weights]
@@ -14,19 +14,54 @@ writes the card from the run's recipe, ``gsp/metrics.json`` and ``eval/results.j
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import os
 import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from jpg import ckpt, files
-from jpg.evaluate import paired_table, table
+from jpg.eval.report import paired_table, table
 from jpg.files import BusyError, WorkdirLock
 from jpg.workdir import Workdir
 
 HERE = Path(__file__).resolve().parent
 POLICY = HERE / "policy" / "ours"
+LATENTS = HERE / "latents.npz"  # the shipped encoder's latents of a data set, for notebooks
+SPLITS = ("train", "val", "test")
+
+
+def write_latents(data_dir: str | Path, out: str | Path = LATENTS, ae_dir: str | Path = HERE / "ae") -> Path:
+    """Encode every split of a collected data set (a run's ``DIR/data``) with the shipped
+    encoder and write ``{z_<split>}`` as float16 with ``{y, seed, policy}_<split>`` beside
+    them: what a notebook on the GSP needs, without collecting and training first."""
+    from jpg.train import encode_data  # the training stages: only for this command
+
+    lat = encode_data(Path(ae_dir), Path(data_dir))
+    small = {k: v.astype(np.float16) if k.startswith("z_") else v for k, v in lat.items()}
+    manifest = json.loads((Path(data_dir) / "manifest.json").read_text())
+    source = {"collect": manifest.get("collect"), "ae_sha256": ckpt.metadata(ae_dir)["sha256"]}
+    small["source"] = np.array(json.dumps(source))  # what was encoded, and by which encoder
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **small)
+    return files.write_bytes(out, buf.getvalue())
+
+
+def latents(path: str | Path = LATENTS) -> dict[str, np.ndarray]:
+    """The shipped latents (:func:`write_latents`) as float32, keyed as a run's
+    ``gsp/latents.npz`` is: ``z_train``, ``y_train``, ``seed_train``, ``policy_train``, ..."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: python -m jpg.weights latents --data RUN/data writes it")
+    with np.load(path) as d:
+        need = [f"{k}_{s}" for s in SPLITS for k in ("z", "y", "seed", "policy")]
+        missing = [k for k in need if k not in d.files]
+        if missing:
+            raise ValueError(f"{path} lacks {', '.join(missing)}: expected the arrays jpg.weights.write_latents writes")
+        return {k: d[k].astype(np.float32) if k[:2] in ("z_", "y_") else d[k] for k in need}
 
 
 def export(workdir: str | Path, out: str | Path = HERE) -> Path:
@@ -102,7 +137,7 @@ def card(wd: Workdir) -> str:
             "- `ae/`: the autoencoder's encoder (RGB-D + target mask, 64 x 64, to a 128-d latent);",
             "- `gsp/`: the grasp-success predictor with its calibration (`jpg.load_gsp()` loads both);",
             "- `policy/ours/`: our push policy's actor (`jpg.policy.load(jpg.weights.POLICY)`), and its critic "
-            "when the run kept it (`jpg.policy.load_critic`, for `ours_critic` and `ours_or_heuristic`).",
+            "when the run kept it (`jpg.policy.load_critic()`).",
             "",
             f"GSP on the test split ({gsp['sizes']['test']} attempts): accuracy {t['accuracy']:.3f}, "
             f"F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f} ({cal.get('method', 'no')} calibration "
@@ -145,10 +180,17 @@ def main(argv: list[str] | None = None) -> int:
     ex = sub.add_parser("export", help="copy a finished run's inference weights and write their card")
     ex.add_argument("--workdir", required=True, help="a finished python -m jpg.train workdir")
     ex.add_argument("--out", default=str(HERE), help="where to write them (default: the package's jpg/weights)")
+    la = sub.add_parser("latents", help="encode a data set with the shipped encoder, for the notebooks")
+    la.add_argument("--data", required=True, help="a collected data set (a run's DIR/data)")
+    la.add_argument("--out", default=str(LATENTS), help=f"where to write them (default: {LATENTS})")
     args = parser.parse_args(argv)
     try:
+        if args.command == "latents":
+            out = write_latents(args.data, args.out)
+            print(f"wrote {out}")
+            return 0
         out = export(args.workdir, args.out)
-    except (FileNotFoundError, BusyError) as e:
+    except (FileNotFoundError, BusyError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {out}/ae, gsp, policy/ours and CARD.md")

@@ -1,0 +1,122 @@
+"""``python -m jpg.bench``: the command line, and the registry of benchmarks it runs."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from jpg.bench.ae import bench_ae
+from jpg.bench.collect import bench_collect
+from jpg.bench.common import _table
+from jpg.bench.env import bench_env
+from jpg.bench.gsp import bench_gsp, profile_gsp, thread_use_gsp
+from jpg.bench.process import one_core, sync_dispatch
+from jpg.bench.reference import TORCH_SCRIPT, run_torch_reference, torch_ratios
+from jpg.bench.sac import bench_sac
+
+BENCHES: dict[str, Callable[..., dict[str, float]]] = {
+    "env": bench_env,
+    "collect": bench_collect,
+    "ae": bench_ae,
+    "gsp": bench_gsp,
+    "sac": bench_sac,
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m jpg.bench",
+        description="Time the project's hot paths and print medians (with targets) as a table.",
+    )
+    parser.add_argument(
+        "which",
+        nargs="*",
+        default="all",
+        choices=[*BENCHES, "all"],
+        help="benchmarks to run, in that order (default all)",
+    )
+    parser.add_argument("--json", metavar="FILE", help="also write the figures as JSON {bench: {figure: value}}")
+    parser.add_argument("--repeats", type=int, default=30, help="timed repeats per figure (default 30)")
+    parser.add_argument(
+        "--memory-resets",
+        type=int,
+        default=10_000,
+        help="env: resets over which memory growth is measured (default 10,000, the target's count)",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    parser.add_argument(
+        "--torch",
+        metavar="PYTHON",
+        help="the python of a venv with torch: run the PyTorch reference first, in the same sitting, "
+        "and report gsp and ae as ratios to it (*_x_torch)",
+    )
+    parser.add_argument(
+        "--torch-script", type=Path, default=TORCH_SCRIPT, help=f"the reference script (default {TORCH_SCRIPT})"
+    )
+    parser.add_argument(
+        "--profile", action="store_true", help="gsp: also print where one observation's time goes (JAX's profiler)"
+    )
+    parser.add_argument(
+        "--sync-dispatch",
+        action="store_true",
+        help="run every benchmark with JAX's CPU client dispatching synchronously (README: lowest latency)",
+    )
+    parser.add_argument(
+        "--one-core",
+        action="store_true",
+        help="pin the process to one CPU first (jpg.bench.one_core, as taskset -c would; README: batch-1 latency)",
+    )
+    return parser
+
+
+def _print_profile() -> None:
+    """``--profile``: the largest events of one observation, then which threads work."""
+    print("\n# one observation under JAX's profiler (microseconds per call, largest events)")
+    for name, us in profile_gsp():
+        print(f"{us:10.1f}  {name[:80]}")
+    for own, client in ((True, "the predictor's own CPU client"), (False, "JAX's CPU client")):
+        use = thread_use_gsp(own_client=own)
+        wall = use[0]["wall_us_per_call"]
+        print(f"\n# one observation on {client}: which threads work (no profiler; {wall:.0f} us per call)")
+        for g in use:
+            print(
+                f"{g['group']:>15s} ({g['threads']:2d} threads): {g['cpu_us_per_call']:7.1f} us CPU, "
+                f"{g['wakeups_per_call']:5.2f} wake-ups"
+            )
+
+
+def main(argv: list[str] | None = None) -> int:
+    import json
+
+    args = _parser().parse_args(argv)
+    try:  # a path that cannot be written fails now, not after minutes of benchmarks
+        out = open(args.json, "w") if args.json else None
+    except OSError as e:
+        print(f"error: --json {args.json}: {e.strerror}", file=sys.stderr)
+        return 2
+    if args.sync_dispatch:
+        sync_dispatch()
+    if args.one_core:
+        one_core()
+    which = [args.which] if isinstance(args.which, str) else args.which
+    names = list(BENCHES) if "all" in which else list(dict.fromkeys(which))
+    ref = run_torch_reference(args.torch, args.torch_script, args.repeats) if args.torch else None
+    results = {}
+    for name in names:
+        kwargs = {"memory_resets": args.memory_resets} if name == "env" else {}
+        results[name] = BENCHES[name](repeats=args.repeats, progress=not args.no_progress, **kwargs)
+    if ref is not None:
+        torch_ratios(results, ref)
+    print(f"# jpg.bench on {platform.node()} ({os.cpu_count()} CPUs, Python {platform.python_version()})")
+    print(_table(results))
+    if args.profile:
+        _print_profile()
+    if out is not None:
+        with out:
+            json.dump(results, out, indent=2)
+        print(f"wrote {args.json}")
+    return 0

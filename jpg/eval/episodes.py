@@ -1,0 +1,275 @@
+"""Evaluation episodes: one loop that knows no method names, the workers that run it, and
+the cache of finished episodes.
+
+An episode of a :class:`Run` (a method, and the SAC run it acts with) on a scene seed, at
+a tau and with a push budget: reset to the scene, then, while the method's budget lasts
+(and for a gated method while P < tau), ask the method's pusher for a point
+(:mod:`jpg.eval.methods`) and push there; then grasp, unless a push sent the target out
+of the workspace. P is the same GSP for every method.
+
+Episodes run on the ``[run]`` executor's workers (:mod:`jpg.executor`), each with its own
+env, predictor and policies (the models are sent by the driver). Every finished episode
+is appended to the workdir's ``eval/episodes.jsonl`` at once, so an interrupted evaluation
+resumes; a record is reused only for the same run, scene, tau and budget, under the same
+method settings and the same models (:func:`provenance`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tempfile
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from jpg import ckpt
+from jpg import executor as executor_lib
+from jpg import policy as policy_lib
+from jpg.config import config_hash
+from jpg.eval import methods as methods_lib
+from jpg.executor import Executor
+from jpg.predictor import load_gsp
+from jpg.progress import bar as progress_bar
+from jpg.recipe import Recipe
+from jpg.sim.config import load_scene, resolve_scene
+from jpg.sim.env import PushGraspEnv
+from jpg.workdir import Workdir
+
+
+@dataclass(frozen=True)
+class Run:
+    """One column's episodes for one training seed: ``method`` acting with the SAC run
+    ``sac_run`` (None: a method without a trained policy, the same run for every seed).
+    ``name`` is what the records and the reports call it (``ours``, ``ours-seed7``)."""
+
+    method: str
+    name: str
+    sac_run: str | None = None
+
+
+@dataclass(frozen=True)
+class Job:
+    """One episode to run: ``run`` on scene ``seed``, at ``tau``, with at most ``max_pushes``."""
+
+    run: Run
+    seed: int
+    tau: float
+    max_pushes: int
+
+    def index(self) -> tuple:
+        """What a cached record must match besides the settings and the models."""
+        return (self.run.name, int(self.seed), f"{self.tau:.4f}", int(self.max_pushes))
+
+
+def runs_of(recipe: Recipe, method: str) -> list[Run]:
+    """A column's runs, one per training seed of the recipe: for a method with a trained
+    policy, the run of that policy's k-th SAC run; for the others the same run every time."""
+    m = methods_lib.get(method)
+    if m.policy is None:
+        return [Run(method, method)] * len(recipe.training_seeds)
+    return [Run(method, method + s.name[len(m.policy) :], s.name) for s in recipe.sac_runs(m.policy)]
+
+
+def settings_of(method: str, recipe: Recipe) -> dict:
+    """The settings an episode of ``method`` runs with (:attr:`Method.settings`)."""
+    return methods_lib.get(method).settings(recipe.eval)
+
+
+def _json(v):
+    return json.loads(json.dumps(v))
+
+
+class Worker:
+    """Everything one worker needs: env, predictor, policies (loaded when first asked for)."""
+
+    def __init__(self, workdir: str | Path, recipe: Recipe):
+        self.workdir = Workdir(workdir)
+        self.recipe = recipe
+        scene = load_scene(recipe.collect.scene)
+        budget = max(recipe.eval.max_pushes, recipe.eval.gated_max_pushes or 0)
+        if budget > scene.max_pushes:  # the gated methods' budget (eval.gated_max_pushes) is the eval's own
+            scene = replace(scene, max_pushes=budget)
+        self.env = PushGraspEnv(scene)
+        self.predictor = load_gsp(self.workdir.root)
+        self._loaded: dict = {}
+
+    def cached(self, key, make):
+        """``make()``, made once per worker under ``key`` (a method's jitted functions: made at
+        its first episode, reused by the others)."""
+        if key not in self._loaded:
+            self._loaded[key] = make()
+        return self._loaded[key]
+
+    def policy(self, sac_run: str):
+        """``(policy, actor)`` of the SAC run ``sac_run`` (:func:`jpg.policy.load`)."""
+        return self.cached(("policy", sac_run), lambda: policy_lib.load(self.workdir.sac(sac_run).policy))
+
+    def greedy(self, sac_run: str):
+        """The jitted ``(z, p, mask) -> point`` of the SAC run's mean action."""
+        return self.cached(("greedy", sac_run), lambda: (lambda pol, actor: pol.greedy(actor))(*self.policy(sac_run)))
+
+    def episode(self, run: Run, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
+        """One episode's record (the module docstring); ``frames``: also the observations
+        before each push and around the grasp (the filmstrip)."""
+        method = methods_lib.get(run.method)
+        env, pred = self.env, self.predictor
+        env.rebuild()  # the episode is the same whatever this worker ran before
+        obs, info = env.reset(seed=seed)
+        z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+        ps, points, shots, extras = [p], [], [], {}
+        in_ws = True
+        n_push = max_pushes if method.pushes else 0
+        push = method.start(self, run.sac_run, seed) if n_push else None
+        while len(points) < n_push and not (method.gated and p >= tau):
+            if frames:
+                shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push"})
+            a, extra = push(obs, info, z, p)
+            for k, v in extra.items():
+                extras.setdefault(k, []).append(v)
+            obs, _, _, _, info = env.step({"primitive": 0, "point": a})
+            if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
+                raise RuntimeError(f"the env refused push {len(points) + 1} of {run.name} on scene {seed}")
+            points.append(np.asarray(a).tolist())
+            z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+            ps.append(p)
+            if not info["target_in_workspace"]:
+                in_ws = False
+                break
+        success = False
+        if in_ws:
+            if frames:
+                shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "grasp"})
+            after, _, _, _, ginfo = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+            success = bool(ginfo["grasp_success"])
+            if frames:
+                what = "after the grasp:\ntarget lifted" if success else "after the grasp:\nmissed"
+                shots.append({"obs": after["rgb"].copy(), "mask": None, "p": math.nan, "what": what})
+        rec = {
+            "method": run.name,
+            "seed": seed,
+            "tau": tau,
+            "pushes": len(points),
+            "p": ps,
+            "points": points,
+            "grasped": in_ws,
+            "grasp_success": success,
+            "out_of_workspace": not in_ws,
+            **extras,
+        }
+        if frames:
+            rec["frames"] = shots
+        return rec
+
+    def close(self):
+        self.env.close()
+
+
+_WORKER: Worker | None = None
+_WORKER_DIR = None
+
+
+def _init_worker(files: dict[str, bytes], recipe: Recipe, plugins: tuple[str, ...] = ()) -> None:
+    """A worker's :class:`Worker`, on the trained models the driver sent (``executor.pack``),
+    with the plugins whose methods it may run."""
+    global _WORKER, _WORKER_DIR
+    for spec in plugins:
+        methods_lib.load_plugin(spec)
+    _WORKER_DIR = tempfile.TemporaryDirectory(prefix="jpg-eval-")
+    _WORKER = Worker(executor_lib.unpack(files, _WORKER_DIR.name), recipe)
+
+
+def _job(job: Job) -> dict:
+    rec = _WORKER.episode(job.run, job.seed, job.tau, job.max_pushes)
+    rec["max_pushes"] = job.max_pushes
+    rec.update(settings_of(job.run.method, _WORKER.recipe))
+    return rec
+
+
+def provenance(workdir: Path, recipe: Recipe, runs) -> dict[str, dict]:
+    """``{run name: {"ae", "gsp", "scene", "policy"}}``: the sha256 of each checkpoint payload
+    an episode of the run acts with (the policy's: None for a method without one) and the
+    scene's hash. Part of every cached episode's match: after retraining in place, or in a
+    copied workdir, old episodes match no job and run again."""
+    wd = Workdir(workdir)
+    base = {
+        "ae": ckpt.metadata(wd.ae)["sha256"],
+        "gsp": ckpt.metadata(wd.gsp)["sha256"],
+        "scene": config_hash(load_scene(recipe.collect.scene)),
+    }
+    policies: dict[str, str | None] = {}
+    out = {}
+    for run in runs:
+        if run.sac_run is not None and run.sac_run not in policies:
+            folder = wd.sac(run.sac_run).policy
+            policies[run.sac_run] = ckpt.metadata(folder)["sha256"] if ckpt.latest_step(folder) is not None else None
+        out[run.name] = {**base, "policy": policies.get(run.sac_run)}
+    return out
+
+
+def absolute_scene(recipe: Recipe) -> Recipe:
+    """``recipe`` with its scene file resolved here, at the driver (a path relative to this
+    folder would name nothing in a worker that runs in another one)."""
+    return replace(recipe, collect=replace(recipe.collect, scene=str(resolve_scene(recipe.collect.scene))))
+
+
+def _matches(rec: dict, job: Job, settings: dict, prov: dict) -> bool:
+    return rec.get("provenance") == prov and all(rec.get(k) == _json(v) for k, v in settings.items())
+
+
+def read_cache(path: Path) -> dict[tuple, list[dict]]:
+    """The cached records by :meth:`Job.index` (a line cut by a crash is skipped: that
+    episode runs again)."""
+    out: dict[tuple, list[dict]] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+                index = (rec["method"], int(rec["seed"]), f"{rec['tau']:.4f}", int(rec["max_pushes"]))
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+                continue
+            out.setdefault(index, []).append(rec)
+    return out
+
+
+def run_jobs(
+    workdir: Path, recipe: Recipe, jobs: list[Job], progress: bool = True, executor: Executor | None = None
+) -> dict[Job, dict]:
+    """Run episode jobs on the executor's workers (default: one made from the recipe's
+    ``[run]``), each finished episode appended to the cache at once; returns every job's
+    record, cached or new."""
+    wd = Workdir(workdir)
+    cache_path = wd.eval_episodes
+    cache_path.parent.mkdir(parents=True, exist_ok=True)
+    cached = read_cache(cache_path)
+    prov = provenance(wd.root, recipe, dict.fromkeys(j.run for j in jobs))
+    settings = {m: _json(settings_of(m, recipe)) for m in {j.run.method for j in jobs}}
+    done: dict[Job, dict] = {}
+    for j in jobs:
+        hit = [r for r in cached.get(j.index(), ()) if _matches(r, j, settings[j.run.method], prov[j.run.name])]
+        if hit:
+            done[j] = hit[-1]
+    todo = list(dict.fromkeys(j for j in jobs if j not in done))
+    bar = progress_bar(
+        total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
+    )
+    if todo:
+        models = executor_lib.pack(wd.root, [wd.ae, wd.gsp])  # every method needs them
+        models |= executor_lib.pack(wd.root, [wd.policies], missing_ok=True)  # the methods that push by a policy
+        own = executor is None
+        executor = Executor(recipe.run) if own else executor
+        init_args = (models, absolute_scene(recipe), methods_lib.plugins())
+        try:
+            with open(cache_path, "a") as f:
+                for job, rec in zip(todo, executor.map(_job, todo, _init_worker, init_args)):
+                    rec["provenance"] = prov[job.run.name]
+                    f.write(json.dumps(rec) + "\n")
+                    f.flush()
+                    done[job] = rec
+                    bar.update(1)
+        finally:
+            if own:
+                executor.close()
+    bar.close()
+    return {j: done[j] for j in jobs}

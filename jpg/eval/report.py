@@ -1,0 +1,303 @@
+"""Table I as text: the markdown tables, the run's ``report.md``, the figures (the
+threshold sweep, the TCR-against-APC frontier, the paper's Fig. 5 filmstrip) and the
+text of the comparisons on validation scenes."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from jpg import files as files_lib
+from jpg import plots
+from jpg.eval import methods as methods_lib
+from jpg.eval.episodes import Worker, runs_of
+from jpg.eval.protocol import PAPER, choose_tau
+from jpg.recipe import TAU_RULES, Recipe
+from jpg.workdir import Workdir
+
+
+def _in_order(names) -> list[str]:
+    """``names`` in the registry's (table) order."""
+    return [m for m in methods_lib.names() if m in names]
+
+
+def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
+    """The validation sweep as lines (TCR per tau, per training seed) and the tau ``rule`` picks."""
+    lines = ["validation sweep of ours (TCR averaged over the training seeds; per seed in brackets)"]
+    for q in sweep:
+        seeds = ", ".join(f"{t:.0%}" for t in q["per_seed_tcr"])
+        lines.append(f"  tau {q['tau']:.2f}: TCR {q['tcr']:.1%} [{seeds}]  GSR {q['gsr']:.1%}  APC {q['apc']:.2f}")
+    lines.append(f"tau_rule {rule} picks tau = {choose_tau(sweep, rule, fixed):g}")
+    has_episodes = all("episodes" in q for q in sweep)
+    others = [r for r in TAU_RULES if r not in (rule, "fixed") and (r != "max_tcr_1se" or has_episodes)]
+    if others:
+        lines.append("  (" + "; ".join(f"{r} would pick {choose_tau(sweep, r, fixed):g}" for r in others) + ")")
+    return "\n".join(lines)
+
+
+def _side(side: dict) -> str:
+    return f"tau {side['tau']:g}, at most {side['gated_max_pushes']} pushes"
+
+
+def compare_runs_text(res: dict) -> str:
+    lines = [
+        f"ours of {res['a']['workdir']} ({_side(res['a'])}) against ours of {res['b']['workdir']} "
+        f"({_side(res['b'])}), validation scenes {res['scenes'][0]}-{res['scenes'][1]}:"
+    ]
+    for k, (d, ta, tb) in enumerate(zip(res["per_seed"], res["tcr"]["a"], res["tcr"]["b"])):
+        lines.append(
+            f"  training seed #{k}: TCR {ta:.1%} vs {tb:.1%}, {100 * d['diff']:+.1f} points "
+            f"[{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], {d['ours_only']} / {d['other_only']}, "
+            f"McNemar p = {d['mcnemar_p']:.3g}"
+        )
+    lo, hi = res["ci_across_seeds"]
+    lines.append(
+        f"  mean over seeds: {100 * res['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}] (t, across seeds)"
+    )
+    return "\n".join(lines)
+
+
+def filmstrip(workdir: Path, recipe, path: Path, tau: float, max_seeds: int = 30) -> dict | None:
+    """The paper's Fig. 5: one episode of ``ours`` (the first test scene that needs a push)."""
+    runner = Worker(workdir, recipe)
+    try:
+        cfg = recipe.eval
+        rec = None
+        ours = runs_of(recipe, "ours")[0]
+        first = recipe.seeds.test[0]  # the test block's first scenes (an illustration, no figure of the table)
+        for s in range(first, min(first + max_seeds, recipe.seeds.test[1] + 1)):
+            r = runner.episode(ours, s, tau, cfg.pushes("ours"), frames=True)
+            if r["pushes"] >= 1:
+                rec = r
+                break
+        if rec is None:
+            return None
+    finally:
+        runner.close()
+    shots = rec.pop("frames")
+    fig, axes = plots.subplots(1, len(shots), figsize=(2.8 * len(shots), 3.4), squeeze=False)
+    for i, sh in enumerate(shots):
+        ax = axes[0, i]
+        ax.imshow(sh["obs"], interpolation="nearest")
+        if sh["mask"] is not None and sh["mask"].any():
+            ax.contour(sh["mask"], levels=[0.5], colors="white", linewidths=1.5)
+        title = f"before push {i + 1}" if sh["what"] == "push" else sh["what"]
+        if not math.isnan(sh["p"]):
+            title += f"\nP = {sh['p']:.2f}"
+        ax.set_title(title, fontsize=9)
+        ax.axis("off")
+    fig.suptitle(
+        f"Our policy on test scene {rec['seed']} (the overhead observation at each step; white: the target)",
+        fontsize=10,
+    )
+    plots.save(fig, path, dpi=110, rect=(0, 0, 1, 0.9))
+    return rec
+
+
+def plot_sweep(results: dict, path: Path) -> None:
+    """TCR and APC of ours against tau on the validation scenes, the chosen tau marked."""
+    pts = results["tau"]["sweep"]
+    if not pts:
+        return
+    t = [q["tau"] for q in pts]
+    fig, ax = plots.subplots(figsize=(6, 4))
+    tcr = [q["tcr"] for q in pts]
+    ax.plot(t, tcr, "o-", color="tab:blue", label="TCR")
+    if all(q.get("ci") for q in pts):  # one training seed: the Wilson band; several: each seed's curve
+        ax.fill_between(
+            t, [q["ci"]["tcr"][0] for q in pts], [q["ci"]["tcr"][1] for q in pts], color="tab:blue", alpha=0.15
+        )
+    else:
+        for k in range(len(pts[0]["per_seed_tcr"])):
+            ax.plot(t, [q["per_seed_tcr"][k] for q in pts], color="tab:blue", alpha=0.3, lw=0.8)
+    ax.set_xlabel("threshold tau on P")
+    ax.set_ylabel("task completion rate", color="tab:blue")
+    ax.set_ylim(0, 1)
+    ax2 = ax.twinx()
+    ax2.plot(t, [q["apc"] for q in pts], "s--", color="tab:red", label="APC")
+    ax2.set_ylabel("average push count", color="tab:red")
+    ax2.set_ylim(0, max(5.0, max(q["apc"] for q in pts)))
+    ax.axvline(results["tau"]["value"], color="grey", ls=":", lw=1, label="chosen")
+    ax.set_title(
+        f"Threshold sweep on {results['tau']['validation_scenes']} validation scenes "
+        f"(chosen: {results['tau']['value']:g}, rule {results['tau']['rule']})",
+        fontsize=10,
+    )
+    ax.grid(alpha=0.3)
+    plots.save(fig, path)
+
+
+def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scenes: int) -> None:
+    """Validation sweeps as task completion against pushes per episode, one curve per
+    ``(label, sweep, chosen tau)``, each point named by its tau and the chosen one ringed:
+    where two runs, or two budgets, trade pushes for completed tasks."""
+    fig, ax = plots.subplots(figsize=(6, 4.5))
+    for (label, sweep, chosen), color in zip(curves, ("tab:blue", "tab:orange", "tab:green", "tab:red")):
+        apc, tcr = [q["apc"] for q in sweep], [q["tcr"] for q in sweep]
+        ax.plot(apc, tcr, "o-", color=color, label=label)
+        for q in sweep:
+            ax.annotate(f"{q['tau']:g}", (q["apc"], q["tcr"]), textcoords="offset points", xytext=(4, -10), fontsize=7)
+            if q["tau"] == chosen:
+                ax.plot(q["apc"], q["tcr"], "o", ms=13, mfc="none", mec=color)
+    ax.set_xlabel("average push count (APC)")
+    ax.set_ylabel("task completion rate (TCR)")
+    ax.set_title(f"Validation sweeps of ours on {scenes} scenes (tau at each point; ringed: chosen)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    plots.save(fig, path)
+
+
+def _fmt_rate(m: dict, k: str) -> str:
+    v, (lo, hi) = m[k], m["ci"][k]
+    if math.isnan(v):
+        return "n/a"
+    return f"{100 * v:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
+
+
+def _fmt_apc(m: dict) -> str:
+    lo, hi = m["ci"]["apc"]
+    return f"{m['apc']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def table(results: dict) -> str:
+    """Markdown: our Table I (with 95% intervals) beside the paper's reported figures."""
+    ms = results["methods"]
+    names = _in_order(ms)
+    head = "| Metric | " + " | ".join(names) + " | paper: ours | paper: baseline |"
+    sep = "|---" * (len(names) + 3) + "|"
+    rows = []
+    for k, label in (("gsr", "GSR"), ("tcr", "TCR"), ("apc", "APC"), ("psr", "PSR")):
+        cells = [(_fmt_apc(ms[m]) if k == "apc" else _fmt_rate(ms[m], k)) for m in names]
+        paper = [f"{PAPER[w][k]:.1f}" if k == "apc" else f"{100 * PAPER[w][k]:.0f}%" for w in ("ours", "baseline")]
+        rows.append(f"| {label} | " + " | ".join(cells + paper) + " |")
+    n = len(results.get("seeds", [])) or (ms[names[0]]["episodes"] if names else 0)
+    k = len(results.get("training_seeds", [0]))
+    spread = (
+        f"; a trained policy's figures are the means over {k} training seeds, with 95% t-intervals across them, "
+        "the other methods' Wilson (bootstrap for APC) intervals over the scenes"
+        if k > 1
+        else " (brackets: 95% intervals)"
+    )
+    return "\n".join([head, sep, *rows]) + (
+        f"\n\nMeasured in this run on {n} test scenes{spread}; the 'paper:' columns are the paper's reported figures."
+    )
+
+
+def paired_table(results: dict) -> str:
+    """Markdown: ours against every other method on the same test scenes."""
+    rows = ["| ours vs | TCR difference [95%] | ours only / other only | McNemar p (exact) |", "|---|---|---|---|"]
+    for m in _in_order(results.get("paired", {})):
+        q = results["paired"][m]
+        if q is None:
+            continue
+        lo, hi = q["ci"]
+        rows.append(
+            f"| {m} | {100 * q['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] points | "
+            f"{q['ours_only']} / {q['other_only']} | {q['mcnemar_p']:.3g} |"
+        )
+    return "\n".join(rows)
+
+
+def _per_seed_lines(results: dict) -> list[str]:
+    """With several training seeds: each seed's TCR per method, and what the table's means are."""
+    per = results.get("per_seed", [])
+    if len(per) < 2:
+        return []
+    names = _in_order(results["methods"])
+    lines = [
+        f"Trained with {len(per)} seeds {results['training_seeds']}: the table gives the means over seeds with "
+        "95% t-intervals across them, the paired rows the mean difference and the largest McNemar p.",
+        "",
+        "| training seed | " + " | ".join(f"TCR {m}" for m in names) + " |",
+        "|---" * (len(names) + 1) + "|",
+    ]
+    for t in per:
+        cells = [f"{100 * t['methods'][m]['tcr']:.0f}%" for m in names]
+        lines.append(f"| {t['training_seed']} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def _budget_sentence(results: dict) -> str:
+    """How many pushes each kind of method had, naming only the methods of the table."""
+    ms = results["methods"]
+    gated = [m for m in _in_order(ms) if methods_lib.get(m).gated]
+    others = [m for m in _in_order(ms) if not methods_lib.get(m).gated and methods_lib.get(m).pushes]
+    parts = []
+    if gated:
+        verb = "pushes" if len(gated) == 1 else "push"
+        parts.append(
+            f"{', '.join(gated)} {verb} at most {results.get('gated_max_pushes', results['max_pushes'])} times"
+        )
+    if others:
+        parts.append(f"{' and '.join(others)} {results['max_pushes']} times")
+    return f"{'; '.join(parts)}. " if parts else ""
+
+
+def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
+    lines = [
+        f"# jpg: Table I from run `{recipe.name}`",
+        "",
+        table(results),
+        "",
+        "Metrics: GSR = successful grasps / grasp attempts; TCR = episodes that end with the target grasped /",
+        "episodes; APC = pushes per episode; PSR = pushes after which P rose / pushes (the same GSP for every",
+        f"method). tau = {results['tau']['value']:g}, chosen by the rule '{results['tau']['rule']}' on "
+        f"{results['tau']['validation_scenes']} validation scenes. {_budget_sentence(results)}The",
+        "paper's columns are its reported figures (its baseline is a height heuristic with a SAC trained without",
+        "the GSP), not ours. heuristic_gsp and random_gsp push at the heuristic's or random points but stop like",
+        "ours (P >= tau), so ours against them isolates the learnt push point from the gate.",
+        "",
+        "Paired on the same test scenes (the bootstrap interval and the exact McNemar test use the scene pairs):",
+        "",
+        paired_table(results),
+        "",
+        *_per_seed_lines(results),
+        f"Test scenes: seeds {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])}); seed "
+        f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked).",
+        "",
+    ]
+    for k, v in extra.items():
+        lines.append(f"- {k}: {v}")
+    lines += [
+        "",
+        "Figures: `figures/gsp_accuracy.png` (Fig. 3), `figures/sac_reward.png` (Fig. 4),",
+        "`figures/filmstrip.png` (Fig. 5), `figures/grasp_success_training.png` (Fig. 6),",
+        "`figures/threshold_sweep.png` (TCR and APC against tau, validation scenes).",
+        "",
+    ]
+    path = Workdir(workdir).report
+    files_lib.write_bytes(path, "\n".join(lines).encode())
+    return path
+
+
+def compare_text(result: dict) -> str:
+    """The comparison as one table per training seed (TCR, GSR, APC) and its paired lines."""
+    lines = [
+        f"validation scenes {result['scenes'][0]}-{result['scenes'][1]}, tau {result['tau']:g}, "
+        f"{result['reference']} against each other method; the gated methods push at most "
+        f"{result['gated_max_pushes']} times, the others {result['max_pushes']}"
+    ]
+    for t in result["per_seed"]:
+        lines.append(f"\ntraining seed {t['training_seed']}:")
+        for m, v in t["methods"].items():
+            lo, hi = v["ci"]["tcr"]
+            lines.append(
+                f"  {m:14s} TCR {v['tcr']:.1%} [{lo:.0%}, {hi:.0%}]  GSR {v['gsr']:.1%}  APC {v['apc']:.2f}"
+                f"  ({v['episodes']} episodes)"
+            )
+            lines.append(
+                f"  {'':14s} P >= tau: {v['stopped_success']} / {v['stopped']} lifted; pushes used up: "
+                f"{v['pushes_used_up_success']} / {v['pushes_used_up']}; target out: {v['out_of_workspace']}; "
+                f"per push: dP {v['mean_dp']:+.3f}, height {v['push_height']:+.2f}"
+            )
+        for m, d in t["paired"].items():
+            lines.append(
+                f"  {result['reference']} - {m}: {100 * d['diff']:+.1f} points "
+                f"[{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], {d['ours_only']} / {d['other_only']}, "
+                f"McNemar p = {d['mcnemar_p']:.3g}"
+            )
+    return "\n".join(lines)
+
+
+def curve_label(root: Path, recipe: Recipe) -> str:
+    return f"{Path(root).name}, at most {recipe.eval.pushes('ours')} pushes"

@@ -1,0 +1,100 @@
+"""jpg.eval.methods: the registry, the built-in methods, and a plugin registered from outside jpg/."""
+
+import json
+import shutil
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jpg.config import ConfigError, from_dict
+from jpg.eval import methods
+from jpg.eval.episodes import Run, Worker
+from jpg.recipe import EvalConfig, Recipe
+
+PLUGIN = Path(__file__).resolve().parents[2] / "experiments" / "ours_resample.py"
+
+
+def test_the_registry_says_how_each_table_i_method_behaves():
+    assert methods.TABLE_I == ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
+    gated = [m for m in methods.TABLE_I if methods.get(m).gated]
+    assert gated == ["ours", "heuristic_gsp", "random_gsp"]
+    assert {m: methods.get(m).policy for m in methods.TABLE_I if methods.get(m).policy} == {
+        "ours": "ours",
+        "sac_no_gsp": "sac_no_gsp",
+    }
+    assert [m for m in methods.TABLE_I if not methods.get(m).pushes] == ["direct"]
+    cfg = EvalConfig(heuristic_below_top_m=0.02)
+    assert methods.get("heuristic").settings(cfg) == {"heuristic_below_top_m": 0.02}
+    assert methods.get("ours").settings(cfg) == {} == methods.get("direct").settings(cfg)
+    # the budgets follow the registry: gated methods get gated_max_pushes
+    cfg = EvalConfig(max_pushes=5, gated_max_pushes=8)
+    assert [cfg.pushes(m) for m in methods.TABLE_I] == [8, 8, 8, 5, 5, 5]
+    assert EvalConfig(max_pushes=5).pushes("ours") == 5
+
+
+def test_register_refuses_clashes_and_unknown_names_are_clear():
+    with pytest.raises(KeyError, match="unknown method 'oracle'; expected one of ours, heuristic_gsp"):
+        methods.get("oracle")
+    with pytest.raises(ValueError, match="registered already"):
+        methods.register(methods.Method("ours", lambda w, r, s: None))
+    with pytest.raises(ValueError, match="an identifier"):
+        methods.register(methods.Method("ours-seed1", lambda w, r, s: None))
+    # a recipe naming a method nobody registered is refused when it is loaded
+    with pytest.raises(ConfigError, match="'methods' names 'ours_critic'; expected registered methods"):
+        from_dict(Recipe, {"eval": {"methods": ["ours", "ours_critic"]}})
+    with pytest.raises(ConfigError, match="lists a method twice"):
+        from_dict(Recipe, {"eval": {"methods": ["ours", "ours"]}})
+
+
+def test_random_gsp_points_depend_on_the_scene_only(smoke_workdir):
+    recipe = from_dict(Recipe, json.loads((smoke_workdir / "recipe.json").read_text()))
+    worker = Worker(smoke_workdir, recipe)
+    try:
+        push = methods.get("random_gsp").start(worker, None, 7)
+        a = [push({}, {}, None, 0.1)[0] for _ in range(3)]
+        again = methods.get("random_gsp").start(worker, None, 7)
+        assert all(np.array_equal(x, again({}, {}, None, 0.9)[0]) for x in a)  # P does not matter
+        other = methods.get("random_gsp").start(worker, None, 8)({}, {}, None, 0.1)[0]
+        assert not np.array_equal(a[0], other) and a[0].dtype == np.float32 and np.all(np.abs(a[0]) <= 1)
+    finally:
+        worker.close()
+
+
+def test_a_plugin_outside_jpg_adds_a_method(smoke_workdir, tmp_path):
+    """experiments/ours_resample.py registers through the public registry: ours, except a
+    sampled action after a push that moved P by less than STILL_P. Nothing in jpg/ names it."""
+    methods.load_plugin(str(PLUGIN))
+    methods.load_plugin(str(PLUGIN))  # twice: nothing new
+    m = methods.get("ours_resample")
+    assert m.gated and m.policy == "ours" and methods.names()[-1] == "ours_resample"
+    assert str(PLUGIN) in methods.plugins()
+    assert not any("ours_resample" in p.read_text() for p in (PLUGIN.parents[1] / "jpg").rglob("*.py"))
+
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval"))
+    recipe = from_dict(Recipe, json.loads((work / "recipe.json").read_text()))
+    worker = Worker(work, recipe)
+    seed = recipe.seeds.validation[0]
+    run = Run("ours_resample", "ours_resample", "ours")
+    try:
+        pol, actor = worker.policy("ours")
+        obs, _ = worker.env.reset(seed=seed)
+        z = worker.predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
+        greedy = pol.greedy(actor)(z, 0.2, obs["mask"])
+        push = m.start(worker, "ours", seed)
+        a0, e0 = push(obs, {}, z, 0.2)
+        a1, e1 = push(obs, {}, z, 0.2)  # P where it was: a sample
+        a2, e2 = push(obs, {}, z, 0.5)  # P moved: the mean again
+        np.testing.assert_array_equal(a0, greedy)
+        np.testing.assert_array_equal(a2, greedy)
+        assert (e0, e1, e2) == ({"resampled": False}, {"resampled": True}, {"resampled": False})
+        assert np.abs(a1 - greedy).max() > 1e-3 and np.all(np.abs(a1) <= 1)
+        # a whole episode: the record carries the plugin's extras, one per push
+        rec = worker.episode(run, seed, tau=0.99, max_pushes=3)
+        assert len(rec["resampled"]) == rec["pushes"] and rec["method"] == "ours_resample"
+        assert rec == worker.episode(run, seed, tau=0.99, max_pushes=3)  # keys from the scene: deterministic
+    finally:
+        worker.close()
+    assert replace(recipe.eval, methods=("ours", "ours_resample")).pushes("ours_resample") == recipe.eval.pushes("ours")

@@ -1,0 +1,120 @@
+"""jpg.eval.protocol: the tau rules and the smoke run's Table I, recomputed from its episodes."""
+
+import json
+import math
+
+import pytest
+
+from jpg.eval import protocol
+
+
+def test_tau_rules():
+    sweep = [
+        {"tau": 0.3, "tcr": 0.7, "apc": 0.5},
+        {"tau": 0.6, "tcr": 0.8, "apc": 1.5},
+        {"tau": 0.8, "tcr": 0.8, "apc": 1.2},
+    ]
+    assert protocol.choose_tau(sweep, "max_tcr", 0.5) == 0.8  # the tie at 0.8 goes to fewer pushes
+    assert protocol.choose_tau(sweep, "fixed", 0.5) == 0.5
+    # max_tcr_1se: the fewest pushes within one binomial standard error of the highest TCR
+    flat = [
+        {"tau": 0.7, "tcr": 0.854, "apc": 1.47, "episodes": 900},
+        {"tau": 0.8, "tcr": 0.861, "apc": 1.83, "episodes": 900},
+        {"tau": 0.9, "tcr": 0.859, "apc": 2.37, "episodes": 900},
+        {"tau": 0.6, "tcr": 0.821, "apc": 1.25, "episodes": 900},
+    ]
+    assert protocol.choose_tau(flat, "max_tcr", 0.5) == 0.8
+    assert protocol.choose_tau(flat, "max_tcr_1se", 0.5) == 0.7  # se 0.0116: 0.854 is within, 0.821 is not
+    # at a TCR of 1 the error stays positive: one episode in 100 below is within, three are not
+    top = {"tau": 0.9, "tcr": 1.0, "apc": 2.0, "episodes": 100}
+    assert protocol.choose_tau([top, {"tau": 0.7, "tcr": 0.99, "apc": 1.0, "episodes": 100}], "max_tcr_1se", 0.5) == 0.7
+    assert protocol.choose_tau([top, {"tau": 0.7, "tcr": 0.97, "apc": 1.0, "episodes": 100}], "max_tcr_1se", 0.5) == 0.9
+    tight = [dict(q, episodes=90_000) for q in flat]  # se 0.0012: only the highest is within
+    assert protocol.choose_tau(tight, "max_tcr_1se", 0.5) == 0.8
+    with pytest.raises(ValueError, match="needs each sweep point's 'episodes'"):
+        protocol.choose_tau(sweep, "max_tcr_1se", 0.5)
+    with pytest.raises(ValueError, match="expected one of fixed, max_tcr, max_tcr_1se"):
+        protocol.choose_tau(sweep, "best", 0.5)
+
+
+def test_smoke_results_table(smoke_workdir):
+    from jpg.recipe import load_recipe
+
+    recipe = load_recipe("train/smoke.toml")
+    res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
+    assert res["seeds"] == recipe.test_seeds()
+    assert res["seed_blocks"] == {
+        "train": [1000000, 2999999],
+        "validation": [4000000, 4999999],
+        "test": [3000100, 3999999],
+    }
+    assert set(res["methods"]) == set(recipe.eval.methods)
+    for m in res["methods"].values():
+        assert {"gsr", "tcr", "apc", "psr", "episodes", "ci"} <= set(m)
+        assert m["episodes"] == recipe.eval.num_scenes
+        assert set(m["ci"]) == {"gsr", "tcr", "apc", "psr"}
+    assert res["methods"]["direct"]["apc"] == 0.0
+    assert res["methods"]["heuristic"]["apc"] <= recipe.eval.max_pushes
+    # tau: chosen on the validation scenes by the rule, from the sweep recorded beside it
+    t = res["tau"]
+    assert t["rule"] == "max_tcr" and t["validation_scenes"] == recipe.eval.validation_scenes
+    assert [q["tau"] for q in t["sweep"]] == sorted({*recipe.eval.sweep_taus, recipe.eval.tau_threshold})
+    assert t["value"] == protocol.choose_tau(t["sweep"], "max_tcr", recipe.eval.tau_threshold)
+    eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    val = set(recipe.validation_seeds())
+    assert {e["seed"] for e in eps if e["tau"] != t["value"]} <= val  # the sweep ran on validation scenes only
+    assert not val & set(res["seeds"])
+    # every method saw the same scenes: the first P of each seed is the same for all of them
+    first = {}
+    for e in eps:
+        first.setdefault(e["seed"], set()).add(round(e["p"][0], 5))
+    assert all(len(v) == 1 for v in first.values())
+    # the gated methods stop pushing once P >= tau
+    for e in eps:
+        if e["method"] in ("ours", "heuristic_gsp", "random_gsp"):
+            assert all(p < e["tau"] for p in e["p"][:-1])
+            assert e["pushes"] == len(e["p"]) - 1
+    cal = res["calibration"]  # fitted on the validation split, judged on the test split
+    assert cal["method"] == recipe.gsp.calibration == "temperature"
+    assert 0 <= cal["ece_before"] <= 1 and 0 <= cal["ece_after"] <= 1
+    gsp_metrics = json.loads((smoke_workdir / "gsp" / "metrics.json").read_text())
+    assert (
+        gsp_metrics["calibration"]["temperature"] > 0 and (smoke_workdir / "figures" / "gsp_reliability.png").exists()
+    )
+    assert set(res["paired"]) == set(recipe.eval.methods) - {"ours"}
+    for q in res["paired"].values():
+        assert q["n"] == recipe.eval.num_scenes and 0 <= q["mcnemar_p"] <= 1
+    report = (smoke_workdir / "report.md").read_text()
+    assert "paper: ours" in report and "| GSR |" in report and str(res["seeds"][0]) in report
+    assert "McNemar" in report and "| heuristic_gsp |" in report
+
+
+def test_results_recomputed_from_the_episode_records(smoke_workdir):
+    """Every figure of results.json follows from eval/episodes.jsonl, recomputed here by hand."""
+    from jpg.recipe import load_recipe
+
+    res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
+    eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    for method, m in res["methods"].items():
+        mine = [
+            e for e in eps if e["method"] == method and e["tau"] == res["tau"]["value"] and e["seed"] in res["seeds"]
+        ]
+        assert sorted(e["seed"] for e in mine) == res["seeds"]
+        grasps = [e for e in mine if e["grasped"]]
+        n_succ = sum(1 for e in mine if e["grasp_success"])
+        pushes = [len(e["points"]) for e in mine]
+        rises = sum(1 for e in mine for i in range(len(e["p"]) - 1) if e["p"][i + 1] > e["p"][i])
+        assert m["episodes"] == len(mine) and m["grasps"] == len(grasps) and m["successes"] == n_succ
+        assert m["tcr"] == pytest.approx(n_succ / len(mine))
+        assert m["gsr"] == pytest.approx(n_succ / len(grasps)) if grasps else math.isnan(m["gsr"])
+        assert m["apc"] == pytest.approx(sum(pushes) / len(mine))
+        assert m["psr"] == pytest.approx(rises / sum(pushes)) if sum(pushes) else math.isnan(m["psr"])
+        assert m["out_of_workspace"] == sum(1 for e in mine if not e["grasped"])
+        lo, hi = m["ci"]["tcr"]
+        assert lo <= m["tcr"] <= hi
+    val = set(load_recipe("train/smoke.toml").validation_seeds())
+    for point in res["tau"]["sweep"]:
+        mine = [e for e in eps if e["method"] == "ours" and e["tau"] == point["tau"] and e["seed"] in val]
+        assert len(mine) == res["tau"]["validation_scenes"]
+        assert point["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
+        assert point["apc"] == pytest.approx(sum(len(e["points"]) for e in mine) / len(mine))
