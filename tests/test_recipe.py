@@ -1,8 +1,13 @@
 """jpg.recipe: seed blocks and the checks that span sections."""
 
 import json
+from dataclasses import replace
 
 import pytest
+
+from jpg import train
+from jpg.config import ConfigError
+from jpg.recipe import RECIPES_DIR
 
 
 def test_eval_checks_every_sac_runs_real_seed_range(tmp_path):
@@ -48,3 +53,43 @@ def test_a_stored_recipe_with_removed_options_left_off_still_loads():
     raw["sac_no_gsp"] |= {"still_reward": -1.0}
     with pytest.raises(ConfigError, match=r"used 'sac_no_gsp.still_reward' = -1.0, an option removed on 2026-12-17"):
         from_stored(raw, source="recipe.json")
+
+
+RECIPES = sorted(RECIPES_DIR.glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", RECIPES, ids=[p.stem for p in RECIPES])
+def test_every_committed_recipe_loads_and_passes_its_checks(path):
+    """Each train/*.toml parses into the dataclasses and passes every cross-section rule
+    (disjoint seed blocks among them: jpg.recipe.check, tested on bad recipes elsewhere),
+    and its name is its file's."""
+    recipe = train.load_recipe(path)
+    assert recipe.name == path.stem
+
+
+def test_the_recipes_are_found():
+    assert {"smoke", "default", "paper", "paper_1se"} <= {p.stem for p in RECIPES}
+
+
+def test_a_variant_recipe_is_its_base_with_its_own_keys(tmp_path):
+    """train/seeds3.toml names train/default.toml as its base and three keys of its own; the
+    rest, at every depth, is the default's (jpg.config.read_toml). So for a variant of a variant."""
+    default = train.load_recipe(RECIPES_DIR / "default.toml")
+    seeds3 = train.load_recipe(RECIPES_DIR / "seeds3.toml")
+    assert seeds3 == replace(
+        default, name="seeds3", training_seeds=(0, 1, 2), eval=replace(default.eval, validation_scenes=200)
+    )
+    (tmp_path / "once.toml").write_text(f'base = "{RECIPES_DIR / "seeds3.toml"}"\n[sac]\nckpt_every = 3\n')
+    (tmp_path / "twice.toml").write_text('base = "once.toml"\nname = "twice"\n[sac]\nreward_threshold = 0.7\n')
+    twice = train.load_recipe(tmp_path / "twice.toml")  # once's, itself seeds3's
+    assert (twice.name, twice.sac.ckpt_every, twice.sac.reward_threshold) == ("twice", 3, 0.7)
+    assert replace(twice, name="seeds3", sac=seeds3.sac) == seeds3
+
+
+@pytest.mark.parametrize("name", ["../../elsewhere", "a/b", "/abs", "..", "", ".hidden", "a b"])
+def test_a_recipe_name_must_be_plain(tmp_path, name):
+    text = (RECIPES_DIR / "smoke.toml").read_text().replace('name = "smoke"', f"name = {json.dumps(name)}")
+    text = text.replace('"envs/clutter11.toml"', json.dumps(str(RECIPES_DIR.parent / "envs" / "clutter11.toml")))
+    (tmp_path / "r.toml").write_text(text)
+    with pytest.raises(ConfigError, match="'name' is"):
+        train.load_recipe(tmp_path / "r.toml")

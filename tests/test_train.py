@@ -121,7 +121,6 @@ def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
 
 def test_workdir_of_another_recipe_is_refused(smoke_workdir):
     other = train.load_recipe("train/smoke.toml")
-    from dataclasses import replace
 
     other = replace(other, gsp=replace(other.gsp, epochs=7))
     with pytest.raises(ConfigError, match=r"finished stage 'gsp' used another \[gsp\] section"):
@@ -130,7 +129,6 @@ def test_workdir_of_another_recipe_is_refused(smoke_workdir):
 
 def test_sections_of_unfinished_stages_may_change(tmp_path):
     """Only collect finished: a new [sac] or [eval] is fine, a new [collect] is not."""
-    from dataclasses import replace
 
     recipe = train.load_recipe("train/smoke.toml")
     work = tmp_path / "w"
@@ -165,7 +163,6 @@ def test_bad_workers_flag(tmp_path, capsys):
 def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
     """training_seeds = [0, 7]: two SAC runs per policy on their own scenes, one table per
     seed, and the table's figures the means over the seeds."""
-    from dataclasses import replace
 
     from jpg.recipe import SEED_STRIDE
 
@@ -233,7 +230,6 @@ def test_a_stage_resumed_with_other_code_says_so(tmp_path, capsys):
 def test_a_key_added_since_a_stage_finished_counts_as_its_default(tmp_path):
     """A workdir written before [sac] had overlap_env: its finished sac stage ran with the
     key's default (sequential updates), so that default is accepted and the other is not."""
-    from dataclasses import replace
 
     recipe = train.load_recipe("train/smoke.toml")
     old = replace(recipe, sac=replace(recipe.sac, overlap_env=False))
@@ -246,37 +242,6 @@ def test_a_key_added_since_a_stage_finished_counts_as_its_default(tmp_path):
     train.run(old, work, stages=(), progress=False)  # the same run: accepted
     with pytest.raises(ConfigError, match=r"finished stage 'sac' used another \[sac\]"):
         train.run(replace(old, sac=replace(old.sac, overlap_env=True)), work, stages=(), progress=False)
-
-
-RECIPES = sorted(RECIPES_DIR.glob("*.toml"))
-
-
-@pytest.mark.parametrize("path", RECIPES, ids=[p.stem for p in RECIPES])
-def test_every_committed_recipe_loads_and_passes_its_checks(path):
-    """Each train/*.toml parses into the dataclasses and passes every cross-section rule
-    (disjoint seed blocks among them: jpg.recipe.check, tested on bad recipes elsewhere),
-    and its name is its file's."""
-    recipe = train.load_recipe(path)
-    assert recipe.name == path.stem
-
-
-def test_the_recipes_are_found():
-    assert {"smoke", "default", "paper", "paper_1se"} <= {p.stem for p in RECIPES}
-
-
-def test_a_variant_recipe_is_its_base_with_its_own_keys(tmp_path):
-    """train/seeds3.toml names train/default.toml as its base and three keys of its own; the
-    rest, at every depth, is the default's (jpg.config.read_toml). So for a variant of a variant."""
-    default = train.load_recipe(RECIPES_DIR / "default.toml")
-    seeds3 = train.load_recipe(RECIPES_DIR / "seeds3.toml")
-    assert seeds3 == replace(
-        default, name="seeds3", training_seeds=(0, 1, 2), eval=replace(default.eval, validation_scenes=200)
-    )
-    (tmp_path / "once.toml").write_text(f'base = "{RECIPES_DIR / "seeds3.toml"}"\n[sac]\nckpt_every = 3\n')
-    (tmp_path / "twice.toml").write_text('base = "once.toml"\nname = "twice"\n[sac]\nreward_threshold = 0.7\n')
-    twice = train.load_recipe(tmp_path / "twice.toml")  # once's, itself seeds3's
-    assert (twice.name, twice.sac.ckpt_every, twice.sac.reward_threshold) == ("twice", 3, 0.7)
-    assert replace(twice, name="seeds3", sac=seeds3.sac) == seeds3
 
 
 @pytest.mark.slow
@@ -355,7 +320,6 @@ def test_a_second_process_on_a_busy_workdir_is_refused_naming_the_holder(tmp_pat
 def test_an_unfinished_stage_refuses_a_changed_recipe(tmp_path):
     """A started collect (its start record there, no report) and a recipe with fewer attempts:
     on 2c54bda it went on, kept the old shards, and data.load returned 80 attempts for 40."""
-    from dataclasses import replace
 
     recipe = train.load_recipe("train/smoke.toml")
     work = tmp_path / "w"
@@ -372,7 +336,6 @@ def test_an_unfinished_stage_refuses_a_changed_recipe(tmp_path):
 def test_a_finished_stage_keeps_its_recipe_through_force(smoke_workdir, tmp_path):
     """--force --stages ... rewrote recipe.json on 2c54bda, and the next run took the changed
     recipe for the record. Each stage's report holds its own recipe now."""
-    from dataclasses import replace
 
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
@@ -383,15 +346,6 @@ def test_a_finished_stage_keeps_its_recipe_through_force(smoke_workdir, tmp_path
     with pytest.raises(ConfigError, match=r"finished stage 'gsp' used another \[gsp\]"):
         train.run(changed, work, stages=(), progress=False)
     train.run(recipe, work, stages=(), progress=False)  # the recipe the stages ran with
-
-
-@pytest.mark.parametrize("name", ["../../elsewhere", "a/b", "/abs", "..", "", ".hidden", "a b"])
-def test_a_recipe_name_must_be_plain(tmp_path, name):
-    text = (RECIPES_DIR / "smoke.toml").read_text().replace('name = "smoke"', f"name = {json.dumps(name)}")
-    text = text.replace('"envs/clutter11.toml"', json.dumps(str(RECIPES_DIR.parent / "envs" / "clutter11.toml")))
-    (tmp_path / "r.toml").write_text(text)
-    with pytest.raises(ConfigError, match="'name' is"):
-        train.load_recipe(tmp_path / "r.toml")
 
 
 def test_no_stage_is_an_error(tmp_path, capsys):

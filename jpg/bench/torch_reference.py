@@ -10,37 +10,26 @@ torch): it runs under the python of a venv of its own, for example
     python3 -m venv ~/.cache/jpg-torchref && ~/.cache/jpg-torchref/bin/pip install torch numpy
     ~/.cache/jpg-torchref/bin/python jpg/bench/torch_reference.py [--repeats 30] [--threads 2]
 
-What it builds, at the defaults the benchmarks use (``jpg.autoencoder.AEConfig()``,
-``jpg.gsp.GSPConfig()``, ``jpg.predictor.random_predictor``; tests/test_bench.py checks that
-the constants below agree with them):
+What it builds, at the defaults the benchmarks use (``AEConfig()``, ``GSPConfig()``,
+``random_predictor``'s; tests/test_bench.py checks the constants below against them): the
+encoder's four *patch layers* (2 x 2, stride-2 convolutions: jpg's space-to-depth and dense
+layer) of 32-64-128-256 channels on 64 x 64 x 5 input and its dense layer to the 128-d
+latent; the decoder (a dense layer to 4 x 4 x 256, then four 1 x 1 convolutions to 4C, each
+with a pixel shuffle: jpg's dense layer and depth-to-space, the same products and biases)
+of 128-64-32-5 channels; the autoencoder's success head (128, 1); the GSP, 128-256-256-1
+(dropout 0.1, off at inference), and its sigmoid.
 
-- the encoder: four *patch layers* (a 2 x 2, stride-2 convolution, which is what jpg's
-  space-to-depth followed by a dense layer computes) of 32-64-128-256 channels with ReLU, on
-  64 x 64 x 5 input, then a dense layer from 4 x 4 x 256 to the 128-d latent;
-- the decoder: a dense layer from the latent to 4 x 4 x 256 (ReLU), then four upsampling
-  layers of 128-64-32-5 channels, ReLU between them, each a 1 x 1 convolution to 4C and a
-  pixel shuffle (jpg's dense layer to 4C and depth-to-space: the same products and biases);
-- the autoencoder's success head on the latent (128, ReLU, 1), since ``aux_gsp_weight`` > 0;
-- the GSP: an MLP 128 -> 256 -> 256 -> 1 with ReLU (dropout 0.1, off at inference) and a sigmoid.
-
-What it times, each as jpg.bench does (the same call counts for the same ``--repeats``,
-medians of single calls):
-
-- ``gsp_latency_b1``: one observation as the env gives it (numpy uint8 rgb (64, 64, 3),
-  float32 depth (64, 64), uint8 mask) through what ``jpg.load_gsp``'s predictor does: the
-  input checks (dtypes, shapes, depth within the camera's range, a 0/1 mask), the
-  preprocessing (colour / 255, height above the floor, the mask), the alignment on the
-  target (the mask's centroid and long axis, a bilinear resampling zoomed 1.5x, zeros
-  outside: ``grid_sample``), the encoder, the GSP and its sigmoid, 0 without target pixels,
-  back to a Python float; under ``torch.inference_mode``. ``gsp_latency_b1_spaced``: the
-  same with calls 5 ms apart; ``gsp_network_b1``: the encoder and GSP alone on a prepared
-  input (no checks, preprocessing or alignment), for reading the others;
-- ``gsp_throughput_b256``: the same predictor on a batch of 256 observations;
-- ``train_b128``: one autoencoder training step at batch 128 as jpg's ``ae`` stage makes it
-  (``jpg.autoencoder.make_train_step``): preprocessing, alignment and a random flip of the
-  batch (no gradient), encoder, decoder and head, the losses (squared error on colour and
-  height, the mask's cross-entropy weighted 20 on target pixels, the head's focal loss
-  weighted 3), the backward pass and an AdamW step under a warmup-cosine learning rate.
+What it times, as jpg.bench does (the same call counts for the same ``--repeats``, medians
+of single calls): ``gsp_latency_b1``, one observation as the env gives it (numpy uint8 rgb,
+float32 depth, uint8 mask) through what ``jpg.load_gsp``'s predictor does (the input
+checks, preprocessing, the alignment on the target's mask with ``grid_sample``, encoder,
+GSP, sigmoid, 0 without target pixels, a Python float) under ``inference_mode``;
+``gsp_latency_b1_spaced``, the same 5 ms apart; ``gsp_network_b1``, the encoder and GSP
+alone on a prepared input; ``gsp_throughput_b256``, the predictor on 256 observations;
+``train_b128``, one step of the ``ae`` stage (``jpg.autoencoder.make_train_step``):
+preprocessing, alignment and a random flip without gradient, encoder, decoder and head,
+the losses (squared error on colour and height, the mask's cross-entropy weighted 20 on
+target pixels, the head's focal loss weighted 3), backward, AdamW under a warmup-cosine rate.
 """
 
 from __future__ import annotations

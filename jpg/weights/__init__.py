@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from jpg import ckpt, files
+from jpg.data import DataError
 from jpg.eval.report import paired_table, table
 from jpg.files import BusyError, WorkdirLock
 from jpg.workdir import Workdir
@@ -190,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wrote {out}")
             return 0
         out = export(args.workdir, args.out)
-    except (FileNotFoundError, BusyError, ValueError) as e:
+    except (FileNotFoundError, BusyError, ValueError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"wrote {out}/ae, gsp, policy/ours and CARD.md")
