@@ -21,16 +21,22 @@ def push_action(x, y, z):
     return {"primitive": 0, "point": np.array([x, y, z], np.float32)}
 
 
+def inline(recipe):
+    """``recipe`` with its stages run in this process (``executor = "inline"``), for tests
+    whose results do not depend on where the work runs: no pool to spawn, and the
+    compilations of earlier tests reused."""
+    from dataclasses import replace
+
+    return replace(recipe, run=replace(recipe.run, executor="inline"))
+
+
 @pytest.fixture(scope="session")
 def smoke_workdir(tmp_path_factory):
     """A workdir with every stage of the smoke recipe done (shared by tests: copy it before
     changing it). Its stages run in this process (``executor = "inline"``: no result depends
     on it), so the suite compiles each jitted function once and spawns no pool."""
-    from dataclasses import replace
-
     from jpg.train import load_recipe, run
 
     workdir = tmp_path_factory.mktemp("smoke")
-    recipe = load_recipe("train/smoke.toml")
-    run(replace(recipe, run=replace(recipe.run, executor="inline")), workdir, progress=False)
+    run(inline(load_recipe("train/smoke.toml")), workdir, progress=False)
     return workdir

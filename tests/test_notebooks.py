@@ -16,6 +16,8 @@ from jpg import gsp
 from jpg.ablation import validation_halves
 from jpg.config import from_dict
 
+pytestmark = pytest.mark.slow  # CI runs them all; -m "not slow" skips them
+
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
 # every loss the notebook's introduction names, under the names the notebook gives them

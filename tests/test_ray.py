@@ -17,6 +17,8 @@ from jpg.eval import episodes  # noqa: E402
 from jpg.executor import Executor, RunConfig  # noqa: E402
 from jpg.recipe import load_recipe  # noqa: E402
 
+pytestmark = pytest.mark.slow  # CI runs them all; -m "not slow" skips them
+
 CFG = CollectConfig(num_attempts=24, shard_size=3, push_share=0.5, max_pushes=2)
 
 

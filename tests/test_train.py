@@ -11,6 +11,7 @@ import pytest
 from jpg import ckpt, train
 from jpg.config import ConfigError
 from jpg.recipe import RECIPES_DIR
+from tests.conftest import inline
 
 
 def test_smoke_recipe_produces_every_output(smoke_workdir):
@@ -166,7 +167,7 @@ def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
 
     from jpg.recipe import SEED_STRIDE
 
-    recipe = replace(train.load_recipe("train/smoke.toml"), training_seeds=(0, 7))
+    recipe = replace(inline(train.load_recipe("train/smoke.toml")), training_seeds=(0, 7))
     work = tmp_path / "w"
     # seed 0's finished SAC runs and cached episodes come along (a finished run resumes as
     # itself, a cached episode is the one that would run): only seed 7 trains and plays

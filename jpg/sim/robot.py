@@ -1,6 +1,6 @@
 """The KUKA iiwa with its two-finger gripper (``kuka_iiwa/kuka_with_gripper2.sdf``).
 
-Geometry measured on this model (see ``shared/FACTS.md``):
+Geometry measured on this model:
 
 * link 6 is the wrist; pointing down is the quaternion (0, -1, 0, 0);
 * joint 7 turns the gripper about the wrist axis; at angle ``t`` the jaw closes along

@@ -120,6 +120,9 @@ def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     assert evaluate.main(["--workdir", str(work), "--methods", "ours,ours_resample", "--no-progress"]) == 2
     assert "unknown method 'ours_resample'" in capsys.readouterr().err
     plugin = str(Path(__file__).resolve().parents[2] / "experiments" / "ours_resample.py")
+    spawned = json.loads((work / "recipe.json").read_text())
+    spawned["run"]["executor"] = "local"  # two spawned workers, which must load the plugin themselves
+    (work / "recipe.json").write_text(json.dumps(spawned))
     assert evaluate.main([*argv[:3], "ours,ours_resample", *argv[4:], "--plugin", plugin, "--workers", "2"]) == 0
     assert "ours - ours_resample" in capsys.readouterr().out
     eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]

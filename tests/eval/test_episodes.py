@@ -9,6 +9,7 @@ import pytest
 from jpg.eval import episodes
 from jpg.eval.episodes import Job, Run, runs_of
 from jpg.recipe import Recipe, load_recipe
+from tests.conftest import inline
 
 
 def _jobs(recipe, records):
@@ -40,7 +41,7 @@ def test_runs_are_typed_records_one_per_training_seed():
 
 def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path):
     """Half the cached episodes and a line cut mid-write: the rest run again and equal the originals."""
-    recipe = load_recipe("train/smoke.toml")
+    recipe = inline(load_recipe("train/smoke.toml"))
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
     cache = work / "eval" / "episodes.jsonl"
