@@ -10,6 +10,7 @@ import pytest
 
 from jpg import ckpt, train
 from jpg.config import ConfigError
+from jpg.eval import methods
 from jpg.recipe import RECIPES_DIR
 from tests.conftest import inline
 
@@ -185,11 +186,15 @@ def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
     assert a["heuristic"] == b["heuristic"]  # no training seed: the same episodes for both tables
     for m in res["methods"]:
         assert res["methods"][m]["tcr"] == pytest.approx((a[m]["tcr"] + b[m]["tcr"]) / 2)
-        if m in ("ours", "sac_no_gsp"):  # trained per seed: the mean, its interval across the seeds
+        if methods.get(m).policy:  # trained per seed: the mean, its interval across the seeds
             assert res["methods"][m]["episodes"] == a[m]["episodes"] + b[m]["episodes"]
         else:  # the same episodes for each seed: that one table, with its intervals over the scenes
             assert a[m] == b[m] and res["methods"][m] == a[m]
     assert res["paired"]["heuristic"]["n"] == 2 * recipe.eval.num_scenes
+    for m, q in res["paired"].items():  # over seeds and scenes; a per-seed McNemar only under its own name
+        assert q["ci_scenes"][0] <= q["diff"] <= q["ci_scenes"][1] and 0 < q["p_scenes"] <= 1
+        assert "mcnemar_p" not in q
+        assert q["max_seed_mcnemar_p"] == max(t["paired"][m]["mcnemar_p"] for t in res["per_seed"])
     assert "training seed" in (work / "report.md").read_text()
 
 

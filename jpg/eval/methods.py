@@ -26,6 +26,8 @@ every method):
 * ``ours``: gated; pushes at the SAC policy's mean action.
 * ``heuristic_gsp``, ``random_gsp``: gated exactly like ours; push at the height heuristic's
   point, or a uniform random one. Ours against them tells the learnt push point from the gate.
+* ``sac_no_gsp_gated``: the SAC trained without the predictor, stopping as ours does: ours
+  against it tells the GSP-shaped reward (the paper's second contribution) from the gate.
 * ``heuristic``: the paper's height baseline: the highest point of the depth image inside
   the push box around the target (the target's own pixels excluded), ``eval.max_pushes``
   pushes (the paper's five), then grasp.
@@ -166,6 +168,15 @@ register(
     )
 )
 register(Method("random_gsp", _random, gated=True, doc="a uniform random point, gated like ours"))
+register(
+    Method(
+        "sac_no_gsp_gated",
+        _policy_mean,
+        gated=True,
+        policy="sac_no_gsp",
+        doc="the SAC trained without the GSP, stopping as ours does: the GSP-shaped reward apart from the gate",
+    )
+)
 register(Method("heuristic", _heuristic, settings=_heuristic_settings, doc="the height heuristic's point, every push"))
 register(Method("sac_no_gsp", _policy_mean, policy="sac_no_gsp", doc="the SAC trained without the GSP, every push"))
 register(Method("direct", _never, pushes=False, doc="grasp at once"))

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from jpg.eval import methods as methods_lib
-from jpg.eval.episodes import Job, run_jobs, runs_of
-from jpg.eval.stats import across_seeds, mean_table, metrics, paired_tcr
+from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
+from jpg.eval.stats import across_seeds, at_grasp, mean_table, metrics, paired_scenes, paired_tcr
 from jpg.executor import Executor
 from jpg.recipe import TAU_RULES, Recipe, check_seeds
 
@@ -113,19 +113,87 @@ def seed_tables(
     one table per training seed: each method's metrics (its k-th run's episodes) and
     ``reference`` against every other method, paired by scene (none when ``reference`` is
     not among them)."""
+    return _seed_tables(workdir, recipe, methods, seeds, tau, reference, progress, executor)[0]
+
+
+def _seed_tables(workdir, recipe, methods, seeds, tau, reference, progress, executor) -> tuple[list[dict], dict]:
+    """:func:`seed_tables` and the episodes behind them, ``{method: [per training seed: [per scene]]}``."""
     jobs = [j for m in methods for j in _jobs(recipe, m, seeds, tau)]
     recs = run_jobs(workdir, recipe, list(dict.fromkeys(jobs)), progress, executor)
-    out = []
+    out, by_method = [], {m: [] for m in methods}
     for k, seed in enumerate(recipe.training_seeds):
         eps = {}
         for m in methods:
             run, budget = runs_of(recipe, m)[k], recipe.eval.pushes(m)
             eps[m] = [recs[Job(run, s, tau, budget)] for s in seeds]
+            by_method[m].append(eps[m])
         ref = eps.get(reference)
-        paired = {m: paired_tcr(ref, e) for m, e in eps.items() if m != reference} if ref is not None else {}
+        paired = {}
+        for m, e in eps.items():
+            if ref is not None and m != reference:
+                one = paired_scenes([ref], [e])
+                paired[m] = {**paired_tcr(ref, e), "ci_scenes": one["ci_scenes"], "p_scenes": one["p_scenes"]}
         tables = {m: metrics(e, methods_lib.get(m).gated) for m, e in eps.items()}
         out.append({"training_seed": seed, "methods": tables, "paired": paired})
+    return out, by_method
+
+
+def _distinct(method: str, per_seed: list[list[dict]]) -> list[list[dict]]:
+    return per_seed if methods_lib.get(method).policy else per_seed[:1]
+
+
+def strata(episodes: dict[str, list[list[dict]]], tau: float) -> dict:
+    """Where the methods can differ at all: TCR per method on the scenes whose first P (the
+    same for every method: the GSP on the scene as reset) is below ``tau``, where a gated
+    method pushes, and on the others. ``{"below_tau": {"scenes", method: tcr}, "at_or_above_tau": ...}``,
+    each method's TCR over its training seeds' episodes of those scenes."""
+    first = next(iter(episodes.values()))[0]
+    low = [i for i, e in enumerate(first) if e["p"][0] < tau]
+    high = [i for i in range(len(first)) if i not in set(low)]
+    out = {}
+    for name, idx in (("below_tau", low), ("at_or_above_tau", high)):
+        row = {"scenes": len(idx)}
+        for m, per_seed in episodes.items():
+            eps = [seed_eps[i] for seed_eps in _distinct(m, per_seed) for i in idx]
+            row[m] = float(np.mean([e["grasp_success"] for e in eps])) if eps else math.nan
+        out[name] = row
     return out
+
+
+def models_of(workdir: Path, recipe: Recipe, methods) -> dict:
+    """``{"run", "ae", "gsp", "policies": {run: sha256}}``: the sha256 of every checkpoint
+    payload a table used (the test ledger's ``models``; ``run``: the workdir's name)."""
+    runs = {r for m in methods for r in runs_of(recipe, m)}
+    prov = provenance(workdir, recipe, runs)
+    any_run = next(iter(prov.values()))
+    policies = {r.sac_run: prov[r.name]["policy"] for r in sorted(runs, key=lambda r: r.name) if r.sac_run}
+    return {"run": Path(workdir).name, "ae": any_run["ae"], "gsp": any_run["gsp"], "policies": policies}
+
+
+def commit() -> str | None:
+    """The checkout's commit (with ``+changes`` when jpg/ differs from it), or None outside git."""
+    import subprocess
+
+    from jpg.workdir import PROJECT_ROOT
+
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(
+            ["git", "-C", str(PROJECT_ROOT), "status", "--porcelain", "--", "jpg"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+        return head.stdout.strip() + ("+changes" if dirty.stdout.strip() else "")
+    except (OSError, subprocess.TimeoutExpired):
+        return None
 
 
 def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
@@ -142,7 +210,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
     sweep = validation_sweep(workdir, recipe, progress, executor) if "ours" in cfg.methods else []
     tau = choose_tau(sweep, cfg.tau_rule, cfg.tau_threshold)
-    per_seed = seed_tables(workdir, recipe, list(cfg.methods), test_seeds, tau, "ours", progress, executor)
+    per_seed, eps = _seed_tables(workdir, recipe, list(cfg.methods), test_seeds, tau, "ours", progress, executor)
     if len(per_seed) == 1:
         table, paired = per_seed[0]["methods"], per_seed[0]["paired"]
     else:
@@ -154,17 +222,19 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
             else per_seed[0]["methods"][m]
             for m in cfg.methods
         }
-        paired = {
-            m: {
+        paired = {}
+        for m in per_seed[0]["paired"]:
+            both = paired_scenes(eps["ours"], eps[m])  # seeds and scenes: the interval includes the scenes
+            paired[m] = {
                 "diff": float(np.mean([t["paired"][m]["diff"] for t in per_seed])),
-                "ci": across_seeds([t["paired"][m]["diff"] for t in per_seed])["ci"],
-                "mcnemar_p": max(t["paired"][m]["mcnemar_p"] for t in per_seed),
+                "ci_scenes": both["ci_scenes"],
+                "p_scenes": both["p_scenes"],
+                "ci_across_seeds": across_seeds([t["paired"][m]["diff"] for t in per_seed])["ci"],  # t, scenes fixed
+                "max_seed_mcnemar_p": max(t["paired"][m]["mcnemar_p"] for t in per_seed),
                 "n": sum(t["paired"][m]["n"] for t in per_seed),
-                "ours_only": sum(t["paired"][m]["ours_only"] for t in per_seed),
-                "other_only": sum(t["paired"][m]["other_only"] for t in per_seed),
+                "ours_only_summed": sum(t["paired"][m]["ours_only"] for t in per_seed),
+                "other_only_summed": sum(t["paired"][m]["other_only"] for t in per_seed),
             }
-            for m in per_seed[0]["paired"]
-        }
     return {
         "methods": table,
         "per_seed": per_seed,
@@ -177,6 +247,11 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         "max_pushes": cfg.max_pushes,
         "gated_max_pushes": cfg.pushes("ours"),
         "paper": PAPER,
+        # a method without a trained policy has the same episodes for every seed: counted once
+        "at_grasp": {m: at_grasp([e for per in _distinct(m, eps[m]) for e in per]) for m in cfg.methods},
+        "strata": strata(eps, tau),
+        "models": models_of(workdir, recipe, cfg.methods),
+        "commit": commit(),
     }
 
 

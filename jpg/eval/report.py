@@ -184,16 +184,39 @@ def table(results: dict) -> str:
 
 
 def paired_table(results: dict) -> str:
-    """Markdown: ours against every other method on the same test scenes."""
-    rows = ["| ours vs | TCR difference [95%] | ours only / other only | McNemar p (exact) |", "|---|---|---|---|"]
-    for m in _in_order(results.get("paired", {})):
-        q = results["paired"][m]
-        if q is None:
-            continue
-        lo, hi = q["ci"]
+    """Markdown: ours against every other method on the same test scenes. The interval and
+    p-value include the scenes (over training seeds too, with several: a two-level bootstrap
+    and a sign-flip test of the seed-averaged per-scene difference); a per-seed statistic
+    (the exact McNemar test) is given only in the per-seed lines. Results written before
+    these statistics existed keep their own columns, named as what they are."""
+    paired = results.get("paired", {})
+    if paired and all("p_scenes" in q for q in paired.values()):
+        several = any("max_seed_mcnemar_p" in q for q in paired.values())
+        counts = "ours only / other only" + (" (summed over seeds)" if several else "")
+        exact = "" if several else " McNemar p (exact) |"  # one seed: its own exact test beside it
+        over = "scenes and seeds" if several else "scenes"
+        rows = [
+            f"| ours vs | TCR difference [95%, {over}] | p (scenes) | {counts} |{exact}",
+            "|---|---|---|---|" + ("" if several else "---|"),
+        ]
+        for m in _in_order(paired):
+            q = paired[m]
+            lo, hi = q["ci_scenes"]
+            only = (q["ours_only_summed"], q["other_only_summed"]) if several else (q["ours_only"], q["other_only"])
+            rows.append(
+                f"| {m} | {100 * q['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] points | {q['p_scenes']:.3g} | "
+                f"{only[0]} / {only[1]} |" + ("" if several else f" {q['mcnemar_p']:.3g} |")
+            )
+        return "\n".join(rows)
+    head = "McNemar p (exact)" if not any("max_seed_mcnemar_p" in q for q in paired.values()) else "largest per-seed p"
+    rows = [f"| ours vs | TCR difference [95%] | ours only / other only | {head} |", "|---|---|---|---|"]
+    for m in _in_order(paired):
+        q = paired[m]
+        lo, hi = q.get("ci", q.get("ci_across_seeds", (math.nan, math.nan)))
         rows.append(
             f"| {m} | {100 * q['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] points | "
-            f"{q['ours_only']} / {q['other_only']} | {q['mcnemar_p']:.3g} |"
+            f"{q.get('ours_only', q.get('ours_only_summed'))} / {q.get('other_only', q.get('other_only_summed'))} | "
+            f"{q.get('mcnemar_p', q.get('max_seed_mcnemar_p')):.3g} |"
         )
     return "\n".join(rows)
 
@@ -206,14 +229,62 @@ def _per_seed_lines(results: dict) -> list[str]:
     names = _in_order(results["methods"])
     lines = [
         f"Trained with {len(per)} seeds {results['training_seeds']}: the table gives the means over seeds with "
-        "95% t-intervals across them, the paired rows the mean difference and the largest McNemar p.",
+        "95% t-intervals across them (a trained method) or Wilson intervals over the scenes (the others). Per "
+        "seed, each method's TCR, and ours against each other method with its exact McNemar p (that seed's "
+        "scene pairs):",
         "",
-        "| training seed | " + " | ".join(f"TCR {m}" for m in names) + " |",
-        "|---" * (len(names) + 1) + "|",
+        "| training seed | " + " | ".join(f"TCR {m}" for m in names) + " | ours vs (McNemar p, per seed) |",
+        "|---" * (len(names) + 2) + "|",
     ]
     for t in per:
         cells = [f"{100 * t['methods'][m]['tcr']:.0f}%" for m in names]
-        lines.append(f"| {t['training_seed']} | " + " | ".join(cells) + " |")
+        vs = "; ".join(f"{m} {100 * q['diff']:+.1f} (p {q['mcnemar_p']:.2g})" for m, q in t.get("paired", {}).items())
+        lines.append(f"| {t['training_seed']} | " + " | ".join(cells) + f" | {vs} |")
+    return [*lines, ""]
+
+
+def _diagnostics(results: dict) -> list[str]:
+    """How the episodes ended, the GSP at the grasp (``at_grasp``) and the scenes where the
+    methods can differ (``strata``), for the methods of the table; none for older results."""
+    names = _in_order(results["methods"])
+    lines = [
+        "How the test episodes ended (P >= tau: the gated methods' stop; the counts add up over training seeds):",
+        "",
+        "| method | stopped (lifted / all) | pushes used up (lifted / all) | target out |",
+        "|---|---|---|---|",
+    ]
+    for m in names:
+        v = results["methods"][m]
+        if "stopped" in v:
+            lines.append(
+                f"| {m} | {v['stopped_success']} / {v['stopped']} | {v['pushes_used_up_success']} / "
+                f"{v['pushes_used_up']} | {v['out_of_workspace']} |"
+            )
+    if "at_grasp" in results:
+        lines += [
+            "",
+            "Is the gate fooled? P just before the grasp against what the grasp did (a pusher that raises P without "
+            "raising success shows as a mean P above the success rate):",
+            "",
+            "| method | grasps | mean P | success rate | ECE |",
+            "|---|---:|---:|---:|---:|",
+        ]
+        for m in names:
+            a = results["at_grasp"].get(m)
+            if a:
+                lines.append(f"| {m} | {a['grasps']} | {a['mean_p']:.3f} | {a['success_rate']:.3f} | {a['ece']:.3f} |")
+    if "strata" in results:
+        st = results["strata"]
+        lines += [
+            "",
+            f"TCR where the methods can differ: the {st['below_tau']['scenes']} test scenes whose first P is below "
+            f"tau (a gated method pushes there), and the {st['at_or_above_tau']['scenes']} others:",
+            "",
+            "| scenes | " + " | ".join(names) + " |",
+            "|---" * (len(names) + 1) + "|",
+        ]
+        for key, label in (("below_tau", "first P < tau"), ("at_or_above_tau", "first P >= tau")):
+            lines.append(f"| {label} | " + " | ".join(f"{100 * st[key][m]:.1f}%" for m in names) + " |")
     return [*lines, ""]
 
 
@@ -247,11 +318,13 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "the GSP), not ours. heuristic_gsp and random_gsp push at the heuristic's or random points but stop like",
         "ours (P >= tau), so ours against them isolates the learnt push point from the gate.",
         "",
-        "Paired on the same test scenes (the bootstrap interval and the exact McNemar test use the scene pairs):",
+        "Paired on the same test scenes (the interval and p-value resample the scenes, and the training seeds "
+        "where there are several):",
         "",
         paired_table(results),
         "",
         *_per_seed_lines(results),
+        *_diagnostics(results),
         f"Test scenes: seeds {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])}); seed "
         f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked).",
         "",

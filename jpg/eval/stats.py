@@ -1,5 +1,8 @@
 """Statistics of evaluation episodes: rates with Wilson intervals, bootstrap intervals,
-the exact McNemar test, paired differences and means across training seeds."""
+the exact McNemar test, paired differences and means across training seeds, and the
+intervals that include the scenes (:func:`paired_scenes`: a two-level bootstrap over
+training seeds and scenes, a sign-flip test over scenes), PSR's interval over episodes and
+the GSP's calibration at the moment of the grasp (:func:`at_grasp`)."""
 
 from __future__ import annotations
 
@@ -110,7 +113,7 @@ def metrics(episodes: list[dict], gated: bool = False) -> dict:
             "gsr": wilson(succ, grasps),
             "tcr": wilson(succ, n),
             "apc": bootstrap_mean(pushes),
-            "psr": wilson(rises, total_pushes),
+            "psr": psr_interval(episodes),  # resampling episodes: an episode's pushes are not independent
         },
     }
 
@@ -132,3 +135,90 @@ def mean_table(tables: list[dict]) -> dict:
     for k in ("episodes", "grasps", "successes", "pushes", *OUTCOMES):
         out[k] = sum(t[k] for t in tables)
     return out
+
+
+# ------------------------------------------------------------------ intervals that include the scenes
+def _success(episodes: list[dict]) -> np.ndarray:
+    return np.array([e["grasp_success"] for e in episodes], float)
+
+
+def sign_flip_p(d, n_perm: int = 20_000, seed: int = 0) -> float:
+    """Two-sided p-value of a mean per-scene difference ``d`` (n,) against 0: a sign-flip
+    permutation test over scenes (each scene's difference keeps its size and takes a random
+    sign), with the observed one counted among the permutations."""
+    d = np.asarray(d, float)
+    if len(d) == 0 or not np.any(d):
+        return 1.0
+    rng = np.random.default_rng(seed)
+    observed = abs(d.mean())
+    count = 0
+    for start in range(0, n_perm, 2_000):  # in blocks: a (n_perm, n) array of signs can be large
+        k = min(2_000, n_perm - start)
+        signs = rng.integers(0, 2, (k, len(d))) * 2 - 1
+        count += int(np.sum(np.abs((signs * d).mean(axis=1)) >= observed - 1e-12))
+    return (count + 1) / (n_perm + 1)
+
+
+def paired_scenes(ours: list[list[dict]], other: list[list[dict]], n_boot: int = 2000, seed: int = 0) -> dict:
+    """Ours against another method over scenes and training seeds (``[seed][scene]`` episode
+    lists; the same scenes in the same order for every seed and both methods): the mean
+    difference in TCR, ``ci_scenes`` from a two-level bootstrap (training seeds, then scenes:
+    both sources of variance) and ``p_scenes`` from a sign-flip test of the seed-averaged
+    per-scene difference. With one training seed the bootstrap is over scenes alone."""
+    for a, b in zip(ours, other, strict=True):
+        if [e["seed"] for e in a] != [e["seed"] for e in b] or [e["seed"] for e in a] != [e["seed"] for e in ours[0]]:
+            raise ValueError("paired statistics need the same scenes in the same order for both methods")
+    d = np.stack([_success(a) - _success(b) for a, b in zip(ours, other)])  # (seeds, scenes)
+    k, n = d.shape
+    if n == 0:
+        return {"diff": math.nan, "ci_scenes": (math.nan, math.nan), "p_scenes": 1.0, "n_scenes": 0, "n_seeds": k}
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, k, (n_boot, k)) if k > 1 else np.zeros((n_boot, 1), int)
+    scenes = rng.integers(0, n, (n_boot, n))
+    means = np.array([d[s][:, c].mean() for s, c in zip(seeds, scenes)])
+    return {
+        "diff": float(d.mean()),
+        "ci_scenes": (float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))),
+        "p_scenes": sign_flip_p(d.mean(axis=0), seed=seed),
+        "n_scenes": n,
+        "n_seeds": k,
+    }
+
+
+def psr_interval(episodes: list[dict], n_boot: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """PSR's 95% interval resampling episodes (a push's success is not independent of the
+    other pushes of its episode): the percentile bootstrap of sum(rises) / sum(pushes)."""
+    rises = np.array([sum(b > a for a, b in zip(e["p"][:-1], e["p"][1:])) for e in episodes], float)
+    pushes = np.array([e["pushes"] for e in episodes], float)
+    if pushes.sum() == 0:
+        return (math.nan, math.nan)
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, len(episodes), (n_boot, len(episodes)))
+    tot = pushes[idx].sum(axis=1)
+    ratio = np.where(tot > 0, rises[idx].sum(axis=1) / np.maximum(tot, 1), np.nan)
+    return (float(np.nanquantile(ratio, 0.025)), float(np.nanquantile(ratio, 0.975)))
+
+
+def at_grasp(episodes: list[dict], bins: int = 10) -> dict:
+    """Is the gate fooled? The GSP's calibration at the moment of the grasp: P just before
+    each grasp (the episode's last P) against whether it lifted the target. ``ece``, the
+    mean P and the success rate, and the reliability ``bins`` (equal widths of P; each
+    ``[low, high, n, mean P, success rate]``). A pusher that raises P without raising
+    success shows here as a mean P above the success rate."""
+    p = np.array([e["p"][-1] for e in episodes if e["grasped"]], float)
+    y = np.array([e["grasp_success"] for e in episodes if e["grasped"]], float)
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
+    table, ece = [], 0.0
+    for b in range(bins):
+        m = which == b
+        if m.any():
+            ece += m.mean() * abs(p[m].mean() - y[m].mean())
+            table.append([float(edges[b]), float(edges[b + 1]), int(m.sum()), float(p[m].mean()), float(y[m].mean())])
+    return {
+        "grasps": len(p),
+        "mean_p": float(p.mean()) if len(p) else math.nan,
+        "success_rate": float(y.mean()) if len(y) else math.nan,
+        "ece": float(ece) if len(p) else math.nan,
+        "bins": table,
+    }

@@ -17,11 +17,20 @@ PLUGIN = Path(__file__).resolve().parents[2] / "experiments" / "ours_resample.py
 
 
 def test_the_registry_says_how_each_table_i_method_behaves():
-    assert methods.TABLE_I == ("ours", "heuristic_gsp", "random_gsp", "heuristic", "sac_no_gsp", "direct")
+    assert methods.TABLE_I == (
+        "ours",
+        "heuristic_gsp",
+        "random_gsp",
+        "sac_no_gsp_gated",
+        "heuristic",
+        "sac_no_gsp",
+        "direct",
+    )
     gated = [m for m in methods.TABLE_I if methods.get(m).gated]
-    assert gated == ["ours", "heuristic_gsp", "random_gsp"]
+    assert gated == ["ours", "heuristic_gsp", "random_gsp", "sac_no_gsp_gated"]
     assert {m: methods.get(m).policy for m in methods.TABLE_I if methods.get(m).policy} == {
         "ours": "ours",
+        "sac_no_gsp_gated": "sac_no_gsp",
         "sac_no_gsp": "sac_no_gsp",
     }
     assert [m for m in methods.TABLE_I if not methods.get(m).pushes] == ["direct"]
@@ -30,7 +39,7 @@ def test_the_registry_says_how_each_table_i_method_behaves():
     assert methods.get("ours").settings(cfg) == {} == methods.get("direct").settings(cfg)
     # the budgets follow the registry: gated methods get gated_max_pushes
     cfg = EvalConfig(max_pushes=5, gated_max_pushes=8)
-    assert [cfg.pushes(m) for m in methods.TABLE_I] == [8, 8, 8, 5, 5, 5]
+    assert [cfg.pushes(m) for m in methods.TABLE_I] == [8, 8, 8, 8, 5, 5, 5]
     assert EvalConfig(max_pushes=5).pushes("ours") == 5
 
 

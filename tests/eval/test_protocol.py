@@ -71,7 +71,7 @@ def test_smoke_results_table(smoke_workdir):
     assert all(len(v) == 1 for v in first.values())
     # the gated methods stop pushing once P >= tau
     for e in eps:
-        if e["method"] in ("ours", "heuristic_gsp", "random_gsp"):
+        if e["method"] in ("ours", "heuristic_gsp", "random_gsp", "sac_no_gsp_gated"):
             assert all(p < e["tau"] for p in e["p"][:-1])
             assert e["pushes"] == len(e["p"]) - 1
     cal = res["calibration"]  # fitted on the validation split, judged on the test split
@@ -84,6 +84,34 @@ def test_smoke_results_table(smoke_workdir):
     assert set(res["paired"]) == set(recipe.eval.methods) - {"ours"}
     for q in res["paired"].values():
         assert q["n"] == recipe.eval.num_scenes and 0 <= q["mcnemar_p"] <= 1
+        lo, hi = q["ci_scenes"]  # resampling scenes (one training seed: the scenes alone)
+        assert lo <= q["diff"] <= hi and 0 < q["p_scenes"] <= 1
+    # the checkpoints the table used, and the code: what the test ledger records
+    from jpg import ckpt
+
+    models = res["models"]
+    assert models["ae"] == ckpt.metadata(smoke_workdir / "ckpt" / "ae")["sha256"]
+    assert models["gsp"] == ckpt.metadata(smoke_workdir / "ckpt" / "gsp")["sha256"]
+    assert set(models["policies"]) == {"ours", "sac_no_gsp"} and res["commit"]
+    assert models["policies"]["ours"] == ckpt.metadata(smoke_workdir / "ckpt" / "policy" / "ours")["sha256"]
+    # sac_no_gsp_gated: the SAC without the GSP, stopping as ours does
+    gated = [e for e in eps if e["method"] == "sac_no_gsp_gated" and e["tau"] == t["value"]]
+    free = {e["seed"]: e for e in eps if e["method"] == "sac_no_gsp" and e["seed"] in res["seeds"]}
+    assert len(gated) == recipe.eval.num_scenes
+    for e in gated:  # the same policy: its pushes are the ungated one's until it stops
+        assert e["points"] == free[e["seed"]]["points"][: e["pushes"]]
+    # at the grasp: over the grasps, the mean P before each and the outcome
+    for m, a in res["at_grasp"].items():
+        mine = [e for e in eps if e["method"] == m and e["tau"] == t["value"] and e["seed"] in res["seeds"]]
+        grasped = [e for e in mine if e["grasped"]]
+        assert a["grasps"] == len(grasped) and sum(b[2] for b in a["bins"]) == len(grasped)
+        if grasped:
+            assert a["mean_p"] == pytest.approx(sum(e["p"][-1] for e in grasped) / len(grasped))
+    # where the methods can differ: the scenes whose first P is below tau
+    st = res["strata"]
+    first_p = {e["seed"]: e["p"][0] for e in eps if e["seed"] in res["seeds"]}
+    assert st["below_tau"]["scenes"] == sum(p < t["value"] for p in first_p.values())
+    assert st["below_tau"]["scenes"] + st["at_or_above_tau"]["scenes"] == recipe.eval.num_scenes
     report = (smoke_workdir / "report.md").read_text()
     assert "paper: ours" in report and "| GSR |" in report and str(res["seeds"][0]) in report
     assert "McNemar" in report and "| heuristic_gsp |" in report

@@ -95,3 +95,55 @@ def test_across_seeds_and_mean_table():
     eps = [{**_ep(1, [0.2, 0.6], True, k % 2 == 0), "out_of_workspace": False} for k in range(4)]
     t = stats.mean_table([stats.metrics(eps[:2], True), stats.metrics(eps[2:], True)])
     assert t["tcr"] == 0.5 and t["episodes"] == 4 and t["ci"]["tcr"] == t["across"]["tcr"]["ci"]
+
+
+def test_sign_flip_p_and_the_two_level_interval():
+    rng = np.random.default_rng(1)
+    assert stats.sign_flip_p(np.zeros(50)) == 1.0
+    # a clear lead: 30 scenes won, 2 lost; about the exact binomial's 2 * P(X <= 2 | 32, 1/2) = 2.5e-7
+    d = np.array([1.0] * 30 + [-1.0] * 2 + [0.0] * 68)
+    assert stats.sign_flip_p(d, n_perm=20_000) == pytest.approx(1 / 20_001)
+    tie = np.array([1.0] * 10 + [-1.0] * 10 + [0.0] * 80)
+    assert stats.sign_flip_p(tie) > 0.9
+    assert stats.sign_flip_p(d) == stats.sign_flip_p(d)  # seeded
+
+    def eps(success):
+        return [{"seed": i, "grasp_success": bool(s)} for i, s in enumerate(success)]
+
+    base = rng.random(200) < 0.7
+    better = base | (rng.random(200) < 0.3)
+    one = stats.paired_scenes([eps(better)], [eps(base)])
+    assert one["diff"] == pytest.approx(better.mean() - base.mean()) and one["n_seeds"] == 1
+    assert one["ci_scenes"][0] < one["diff"] < one["ci_scenes"][1] and one["p_scenes"] < 0.01
+    # three seeds that disagree: the interval widens with the seeds' spread, the mean stays
+    worse = base & (rng.random(200) < 0.8)
+    three = stats.paired_scenes([eps(better), eps(base), eps(worse)], [eps(base)] * 3)
+    assert three["diff"] == pytest.approx(np.mean([better.mean(), base.mean(), worse.mean()]) - base.mean())
+    assert three["ci_scenes"][1] - three["ci_scenes"][0] > one["ci_scenes"][1] - one["ci_scenes"][0]
+    with pytest.raises(ValueError, match="same scenes"):
+        stats.paired_scenes([eps(better)], [eps(base)[::-1]])
+
+
+def test_psr_interval_resamples_episodes_not_pushes():
+    # 20 episodes of 5 pushes each: all rise in half the episodes, none in the others. Pushes as
+    # independent trials (Wilson over 100) would give about [0.40, 0.60]; episodes give a wider one
+    eps = [{"p": [0.1, 0.2, 0.3, 0.4, 0.5, 0.6] if k % 2 else [0.6] * 6, "pushes": 5} for k in range(20)]
+    lo, hi = stats.psr_interval(eps)
+    wlo, whi = stats.wilson(50, 100)
+    assert lo < 0.5 < hi and hi - lo > 1.5 * (whi - wlo)
+    assert all(math.isnan(v) for v in stats.psr_interval([{"p": [0.5], "pushes": 0}]))
+
+
+def test_at_grasp_compares_p_before_the_grasp_with_the_outcome():
+    eps = [
+        {"p": [0.2, 0.95], "grasped": True, "grasp_success": True},
+        {"p": [0.3, 0.92], "grasped": True, "grasp_success": False},
+        {"p": [0.1, 0.15], "grasped": True, "grasp_success": False},
+        {"p": [0.4, 0.0], "grasped": False, "grasp_success": False},  # pushed out: no grasp, not counted
+    ]
+    a = stats.at_grasp(eps)
+    assert a["grasps"] == 3 and a["mean_p"] == pytest.approx((0.95 + 0.92 + 0.15) / 3)
+    assert a["success_rate"] == pytest.approx(1 / 3)
+    # bins: [0.1, 0.2) holds 0.15 (success 0), [0.9, 1.0] holds 0.95 and 0.92 (success 1/2)
+    assert [b[:3] for b in a["bins"]] == [[pytest.approx(0.1), pytest.approx(0.2), 1], [pytest.approx(0.9), 1.0, 2]]
+    assert a["ece"] == pytest.approx((1 / 3) * 0.15 + (2 / 3) * abs(0.935 - 0.5))
