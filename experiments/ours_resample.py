@@ -19,7 +19,11 @@ STILL_P = 0.01  # a push that moved P by less than this is taken to have changed
 
 
 def _start(worker, run, seed):
-    point = worker.cached(("ours_resample", run), lambda: (lambda pol, actor: pol.point(actor))(*worker.policy(run)))
+    def make():
+        pol, actor = worker.policy(run)
+        return pol.point(actor)  # the mean action, or with a key a sample
+
+    point = worker.cached(("ours_resample", run), make)
     ps = []
 
     def push(obs, info, z, p):

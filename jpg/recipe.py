@@ -28,7 +28,7 @@ from jpg.data import CollectConfig
 from jpg.eval import methods as methods_lib
 from jpg.executor import RunConfig
 from jpg.gsp import GSPConfig
-from jpg.rollout import GSP_REWARDS, SACStageConfig
+from jpg.rollout import GSP_REWARDS, REMOVED_OFF, SACStageConfig
 from jpg.sim.config import load_scene, resolve_scene
 from jpg.workdir import Workdir
 
@@ -167,8 +167,7 @@ class Recipe:
 # Options removed from the code on 2026-12-17 (measured, not adopted: docs/results/; their code
 # is in commit cd9d882), with the values that left them off. A recipe that a run stored
 # (recipe.json, a stage record) with them off still loads; one that used them is refused.
-_SAC_OFF = {"heuristic_share": 0.0, "still_reward": None, "skip_threshold": None}
-REMOVED = {"sac": _SAC_OFF, "sac_no_gsp": _SAC_OFF, "eval": {"critic_candidates": any, "contact_candidates": any}}
+REMOVED = {"sac": REMOVED_OFF, "sac_no_gsp": REMOVED_OFF, "eval": {"critic_candidates": any, "contact_candidates": any}}
 
 
 def from_stored(raw: dict, source: str | None = None) -> Recipe:

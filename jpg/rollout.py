@@ -82,11 +82,12 @@ METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q")
 # settings measured and not adopted, {key: why it is gone}: a config naming one is refused
 # (jpg.config.from_dict). The reward "gsp_gain" went with them. Findings: docs/results/.
 _GONE = "was removed on 2026-12-17 (not adopted; docs/results; its code is in commit cd9d882)"
-REMOVED = {
-    "heuristic_share": _GONE,  # a share of the pushes at the height heuristic's point
-    "still_reward": _GONE,  # another value for a push that moved nothing
-    "skip_threshold": _GONE,  # the bar for skipping a scene (now always tau_threshold)
+REMOVED_OFF = {  # each one's value that left it off: what a run stored by the code before wrote
+    "heuristic_share": 0.0,  # a share of the pushes at the height heuristic's point
+    "still_reward": None,  # another value for a push that moved nothing
+    "skip_threshold": None,  # the bar for skipping a scene (now always tau_threshold)
 }
+REMOVED = dict.fromkeys(REMOVED_OFF, _GONE)
 
 
 @dataclass(frozen=True)

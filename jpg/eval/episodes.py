@@ -60,7 +60,11 @@ class Job:
 
     def index(self) -> tuple:
         """What a cached record must match besides the settings and the models."""
-        return (self.run.name, int(self.seed), f"{self.tau:.4f}", int(self.max_pushes))
+        return _index(self.run.name, self.seed, self.tau, self.max_pushes)
+
+
+def _index(name: str, seed: int, tau: float, max_pushes: int) -> tuple:
+    return (name, int(seed), f"{tau:.4f}", int(max_pushes))
 
 
 def runs_of(recipe: Recipe, method: str) -> list[Run]:
@@ -108,7 +112,12 @@ class Worker:
 
     def greedy(self, sac_run: str):
         """The jitted ``(z, p, mask) -> point`` of the SAC run's mean action."""
-        return self.cached(("greedy", sac_run), lambda: (lambda pol, actor: pol.greedy(actor))(*self.policy(sac_run)))
+
+        def make():
+            pol, actor = self.policy(sac_run)
+            return pol.greedy(actor)
+
+        return self.cached(("greedy", sac_run), make)
 
     def episode(self, run: Run, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
         """One episode's record (the module docstring); ``frames``: also the observations
@@ -214,8 +223,9 @@ def absolute_scene(recipe: Recipe) -> Recipe:
     return replace(recipe, collect=replace(recipe.collect, scene=str(resolve_scene(recipe.collect.scene))))
 
 
-def _matches(rec: dict, job: Job, settings: dict, prov: dict) -> bool:
-    return rec.get("provenance") == prov and all(rec.get(k) == _json(v) for k, v in settings.items())
+def _matches(rec: dict, settings: dict, prov: dict) -> bool:
+    """Whether a cached record ran under ``settings`` (as JSON keeps them) with the models ``prov``."""
+    return rec.get("provenance") == prov and all(rec.get(k) == v for k, v in settings.items())
 
 
 def read_cache(path: Path) -> dict[tuple, list[dict]]:
@@ -226,7 +236,7 @@ def read_cache(path: Path) -> dict[tuple, list[dict]]:
         for line in path.read_text().splitlines():
             try:
                 rec = json.loads(line)
-                index = (rec["method"], int(rec["seed"]), f"{rec['tau']:.4f}", int(rec["max_pushes"]))
+                index = _index(rec["method"], rec["seed"], rec["tau"], rec["max_pushes"])
             except (json.JSONDecodeError, KeyError, TypeError, ValueError):
                 continue
             out.setdefault(index, []).append(rec)
@@ -247,7 +257,7 @@ def run_jobs(
     settings = {m: _json(settings_of(m, recipe)) for m in {j.run.method for j in jobs}}
     done: dict[Job, dict] = {}
     for j in jobs:
-        hit = [r for r in cached.get(j.index(), ()) if _matches(r, j, settings[j.run.method], prov[j.run.name])]
+        hit = [r for r in cached.get(j.index(), ()) if _matches(r, settings[j.run.method], prov[j.run.name])]
         if hit:
             done[j] = hit[-1]
     todo = list(dict.fromkeys(j for j in jobs if j not in done))

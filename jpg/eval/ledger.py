@@ -131,13 +131,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.command == "append":
             print(append(args.workdir, args.reason, args.entry, args.ledger))
             return 0
-        bad = problems(read(args.ledger))
+        lines = read(args.ledger)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    bad = problems(lines)
     for b in bad:
         print(b)
-    print(f"{len(read(args.ledger))} lines, {len(bad)} problems")
+    print(f"{len(lines)} lines, {len(bad)} problems")
     return 1 if bad else 0
 
 

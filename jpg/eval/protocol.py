@@ -14,6 +14,7 @@ scenes and the exact McNemar p-value (:func:`jpg.eval.stats.paired_tcr`).
 from __future__ import annotations
 
 import math
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
 from jpg.eval.stats import across_seeds, at_grasp, mean_table, metrics, paired_scenes, paired_tcr
 from jpg.executor import Executor
 from jpg.recipe import TAU_RULES, Recipe, check_seeds
+from jpg.workdir import PROJECT_ROOT
 
 PAPER = {  # the paper's Table I, as reported there (its baseline: height heuristic + SAC without GSP)
     "ours": {"gsr": 0.88, "tcr": 0.81, "apc": 1.9, "psr": 0.86},
@@ -128,11 +130,7 @@ def _seed_tables(workdir, recipe, methods, seeds, tau, reference, progress, exec
             eps[m] = [recs[Job(run, s, tau, budget)] for s in seeds]
             by_method[m].append(eps[m])
         ref = eps.get(reference)
-        paired = {}
-        for m, e in eps.items():
-            if ref is not None and m != reference:
-                one = paired_scenes([ref], [e])
-                paired[m] = {**paired_tcr(ref, e), "ci_scenes": one["ci_scenes"], "p_scenes": one["p_scenes"]}
+        paired = {m: paired_tcr(ref, e) for m, e in eps.items() if m != reference} if ref is not None else {}
         tables = {m: metrics(e, methods_lib.get(m).gated) for m, e in eps.items()}
         out.append({"training_seed": seed, "methods": tables, "paired": paired})
     return out, by_method
@@ -149,7 +147,7 @@ def strata(episodes: dict[str, list[list[dict]]], tau: float) -> dict:
     each method's TCR over its training seeds' episodes of those scenes."""
     first = next(iter(episodes.values()))[0]
     low = [i for i, e in enumerate(first) if e["p"][0] < tau]
-    high = [i for i in range(len(first)) if i not in set(low)]
+    high = [i for i, e in enumerate(first) if e["p"][0] >= tau]
     out = {}
     for name, idx in (("below_tau", low), ("at_or_above_tau", high)):
         row = {"scenes": len(idx)}
@@ -172,10 +170,6 @@ def models_of(workdir: Path, recipe: Recipe, methods) -> dict:
 
 def commit() -> str | None:
     """The checkout's commit (with ``+changes`` when jpg/ differs from it), or None outside git."""
-    import subprocess
-
-    from jpg.workdir import PROJECT_ROOT
-
     try:
         head = subprocess.run(
             ["git", "-C", str(PROJECT_ROOT), "rev-parse", "--short=12", "HEAD"],

@@ -56,9 +56,12 @@ def paired_tcr(ours: list[dict], other: list[dict], n_boot: int = 2000, seed: in
     a = np.array([e["grasp_success"] for e in ours], float)
     b = np.array([e["grasp_success"] for e in other], float)
     d = a - b
+    ci = bootstrap_mean(d, n_boot, seed)
     return {
         "diff": float(d.mean()) if len(d) else math.nan,
-        "ci": bootstrap_mean(d, n_boot, seed),
+        "ci": ci,
+        "ci_scenes": ci,  # one training seed: the bootstrap over scenes is the interval over scenes
+        "p_scenes": sign_flip_p(d, seed=seed),
         "mcnemar_p": mcnemar_exact(int(np.sum((a == 1) & (b == 0))), int(np.sum((a == 0) & (b == 1)))),
         "n": len(d),
         "ours_only": int(np.sum((a == 1) & (b == 0))),
@@ -175,7 +178,7 @@ def paired_scenes(ours: list[list[dict]], other: list[list[dict]], n_boot: int =
     rng = np.random.default_rng(seed)
     seeds = rng.integers(0, k, (n_boot, k)) if k > 1 else np.zeros((n_boot, 1), int)
     scenes = rng.integers(0, n, (n_boot, n))
-    means = np.array([d[s][:, c].mean() for s, c in zip(seeds, scenes)])
+    means = d[seeds[:, :, None], scenes[:, None, :]].mean(axis=(1, 2))  # (n_boot,): seeds, then scenes
     return {
         "diff": float(d.mean()),
         "ci_scenes": (float(np.quantile(means, 0.025)), float(np.quantile(means, 0.975))),
