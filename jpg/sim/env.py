@@ -204,6 +204,20 @@ class PushGraspEnv(gym.Env):
             info["grasp_success"] = self._last_grasp.success
         return info
 
+    def target_visibility(self, mask: np.ndarray) -> float:
+        """The share of the target that the camera sees: the visible pixels of ``mask`` (the
+        observation's) over those the target would cover with nothing in front of it
+        (:meth:`Camera.box_silhouette`, from its pose and size: the scene is not touched),
+        at most 1. NaN once the target is gone."""
+        if self._target is None:
+            return math.nan
+        world = self.world
+        dims = world.pb.getCollisionShapeData(self._target, -1)[0][3]  # a box's full extents
+        pos, quat = world.pose(self._target)
+        whole = int(world.camera.box_silhouette(pos, quat, np.asarray(dims) / 2).sum())
+        seen = int(np.count_nonzero(mask))
+        return 1.0 if whole == 0 else min(1.0, seen / whole)
+
     def render(self):
         if self.render_mode == "rgb_array":
             return self.world.render()

@@ -1,5 +1,7 @@
 """The gymnasium surface of jpg/PushGrasp-v0: spaces, determinism, episode rules, bad input."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -294,3 +296,18 @@ def test_a_masked_array_point_is_refused_not_counted(env):
     point = np.ma.masked_array(np.array([np.nan, 0.0, 0.0], np.float32), mask=[True, False, False])
     with pytest.raises(TypeError, match="numpy float32 array"):
         env.step({"primitive": 0, "point": point})
+
+
+def test_target_visibility_is_one_alone_and_falls_under_a_cover(env):
+    from tests.sim.test_physics import block
+
+    target = block((0.015, 0.025, 0.012), (0.02, 0.0, 0.012))
+    obs, _ = env.reset(seed=0, options={"scene": [target], "target": 0})
+    assert env.target_visibility(obs["mask"]) == 1.0
+    cover = block((0.03, 0.02, 0.01), (0.02, 0.0, 0.034))  # resting across the target's middle
+    obs, _ = env.reset(seed=0, options={"scene": [target, cover], "target": 0})
+    share = env.target_visibility(obs["mask"])
+    assert 0.0 < share < 0.5 and obs["mask"].sum() > 0
+    obs, _, _, _, info = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+    if info["grasp_success"]:
+        assert math.isnan(env.target_visibility(obs["mask"]))
