@@ -91,7 +91,10 @@ class EvalConfig:
     ``sac_no_gsp``: the paper's five); ``gated_max_pushes`` is the budget of the methods that
     push only while P < tau (``gated`` in :mod:`jpg.eval.methods`), unset: ``max_pushes``
     (:meth:`pushes`). ``methods``: Table I's columns, registered methods (checked when the
-    recipe is loaded, so a plugin's method needs its plugin loaded first).
+    recipe is loaded, so a plugin's method needs its plugin loaded first). ``budgets``: the
+    gated methods again at these push budgets, each at its own tau, on the validation
+    scenes (results.json's ``budgets``). ``case_variants``: how many variants of each
+    hand-built case every method plays (``cases``; 0: none).
     """
 
     num_scenes: int = field(default=200, metadata=bounds(1, 1_000_000))  # test scenes: the block's first
@@ -103,6 +106,8 @@ class EvalConfig:
     methods: tuple[str, ...] = methods_lib.TABLE_I
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
+    budgets: tuple[int, ...] = field(default=(), metadata=bounds(1, 50))  # other gated budgets, on validation
+    case_variants: int = field(default=12, metadata=bounds(0, 1000))  # per hand-built case (jpg.eval.cases)
 
     def _check(self) -> str | None:
         unknown = [m for m in self.methods if m not in methods_lib.names()]

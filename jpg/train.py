@@ -232,6 +232,8 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     results["seconds"] = time.perf_counter() - t0
     files_lib.write_json(wd.results, results)
     eval_report.plot_sweep(results, wd.figure("threshold_sweep"))
+    eval_report.plot_results_frontier(results, wd.figure("frontier"))
+    eval_report.plot_at_grasp(results, wd.figure("at_grasp"))
     film = eval_report.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
     extra = {}
     for name in (r.name for r in recipe.sac_runs()):

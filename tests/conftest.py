@@ -35,8 +35,14 @@ def smoke_workdir(tmp_path_factory):
     """A workdir with every stage of the smoke recipe done (shared by tests: copy it before
     changing it). Its stages run in this process (``executor = "inline"``: no result depends
     on it), so the suite compiles each jitted function once and spawns no pool."""
+    import os
+    import shutil
+
     from jpg.train import load_recipe, run
 
     workdir = tmp_path_factory.mktemp("smoke")
+    built = os.environ.get("JPG_TEST_SMOKE_WORKDIR")  # development only: a smoke run made earlier by this code
+    if built:
+        shutil.copytree(built, workdir, dirs_exist_ok=True)
     run(inline(load_recipe("train/smoke.toml")), workdir, progress=False)
     return workdir

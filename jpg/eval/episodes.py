@@ -28,6 +28,7 @@ from jpg import ckpt
 from jpg import executor as executor_lib
 from jpg import policy as policy_lib
 from jpg.config import config_hash
+from jpg.eval import cases as cases_lib
 from jpg.eval import methods as methods_lib
 from jpg.executor import Executor
 from jpg.predictor import load_gsp
@@ -51,20 +52,23 @@ class Run:
 
 @dataclass(frozen=True)
 class Job:
-    """One episode to run: ``run`` on scene ``seed``, at ``tau``, with at most ``max_pushes``."""
+    """One episode to run: ``run`` on scene ``seed``, at ``tau``, with at most ``max_pushes``;
+    with ``case``, on variant ``seed`` of that hand-built scene (:mod:`jpg.eval.cases`)."""
 
     run: Run
     seed: int
     tau: float
     max_pushes: int
+    case: str | None = None
 
     def index(self) -> tuple:
         """What a cached record must match besides the settings and the models."""
-        return _index(self.run.name, self.seed, self.tau, self.max_pushes)
+        return _index(self.run.name, self.seed, self.tau, self.max_pushes, self.case)
 
 
-def _index(name: str, seed: int, tau: float, max_pushes: int) -> tuple:
-    return (name, int(seed), f"{tau:.4f}", int(max_pushes))
+def _index(name: str, seed: int, tau: float, max_pushes: int, case: str | None = None) -> tuple:
+    key = (name, int(seed), f"{tau:.4f}", int(max_pushes))
+    return key if case is None else (*key, case, cases_lib.digest(case, seed))
 
 
 def runs_of(recipe: Recipe, method: str) -> list[Run]:
@@ -92,8 +96,8 @@ class Worker:
         self.workdir = Workdir(workdir)
         self.recipe = recipe
         scene = load_scene(recipe.collect.scene)
-        budget = max(recipe.eval.max_pushes, recipe.eval.gated_max_pushes or 0)
-        if budget > scene.max_pushes:  # the gated methods' budget (eval.gated_max_pushes) is the eval's own
+        budget = max(recipe.eval.max_pushes, recipe.eval.gated_max_pushes or 0, *recipe.eval.budgets)
+        if budget > scene.max_pushes:  # the gated methods' budgets (eval.gated_max_pushes, budgets) are the eval's own
             scene = replace(scene, max_pushes=budget)
         self.env = PushGraspEnv(scene)
         self.predictor = load_gsp(self.workdir.root)
@@ -119,13 +123,17 @@ class Worker:
 
         return self.cached(("greedy", sac_run), make)
 
-    def episode(self, run: Run, seed: int, tau: float, max_pushes: int, frames: bool = False) -> dict:
+    def episode(
+        self, run: Run, seed: int, tau: float, max_pushes: int, frames: bool = False, case: str | None = None
+    ) -> dict:
         """One episode's record (the module docstring); ``frames``: also the observations
-        before each push and around the grasp (the filmstrip)."""
+        before each push and around the grasp (the filmstrip); ``case``: on variant ``seed``
+        of that hand-built scene."""
         method = methods_lib.get(run.method)
         env, pred = self.env, self.predictor
         env.rebuild()  # the episode is the same whatever this worker ran before
-        obs, info = env.reset(seed=seed)
+        obs, info = env.reset(seed=seed, options=None if case is None else cases_lib.scene(case, seed))
+        visible = env.target_visibility(obs["mask"])
         z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
         ps, points, shots, extras = [p], [], [], {}
         in_ws = True
@@ -165,8 +173,11 @@ class Worker:
             "grasped": in_ws,
             "grasp_success": success,
             "out_of_workspace": not in_ws,
+            "visible": visible,  # the target's visible share at the start
             **extras,
         }
+        if case is not None:
+            rec["case"] = case
         if frames:
             rec["frames"] = shots
         return rec
@@ -190,7 +201,7 @@ def _init_worker(files: dict[str, bytes], recipe: Recipe, plugins: tuple[str, ..
 
 
 def _job(job: Job) -> dict:
-    rec = _WORKER.episode(job.run, job.seed, job.tau, job.max_pushes)
+    rec = _WORKER.episode(job.run, job.seed, job.tau, job.max_pushes, case=job.case)
     rec["max_pushes"] = job.max_pushes
     rec.update(settings_of(job.run.method, _WORKER.recipe))
     return rec
@@ -236,7 +247,7 @@ def read_cache(path: Path) -> dict[tuple, list[dict]]:
         for line in path.read_text().splitlines():
             try:
                 rec = json.loads(line)
-                index = _index(rec["method"], rec["seed"], rec["tau"], rec["max_pushes"])
+                index = _index(rec["method"], rec["seed"], rec["tau"], rec["max_pushes"], rec.get("case"))
             except (json.JSONDecodeError, KeyError, TypeError, ValueError):
                 continue
             out.setdefault(index, []).append(rec)
@@ -274,6 +285,8 @@ def run_jobs(
             with open(cache_path, "a") as f:
                 for job, rec in zip(todo, executor.map(_job, todo, _init_worker, init_args)):
                     rec["provenance"] = prov[job.run.name]
+                    if job.case is not None:  # what the cache is read by (Job.index)
+                        rec["case"] = job.case
                     f.write(json.dumps(rec) + "\n")
                     f.flush()
                     done[job] = rec

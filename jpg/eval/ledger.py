@@ -27,7 +27,7 @@ from jpg import files as files_lib
 from jpg.workdir import PROJECT_ROOT, Workdir
 
 LEDGER = PROJECT_ROOT / "docs" / "results" / "test_ledger.jsonl"
-KEYS = ("date", "entry", "recipe", "models", "scenes", "n", "rule", "tau", "commit", "reason")
+KEYS = ("date", "entry", "recipe", "models", "scenes", "n", "rule", "tau", "commit", "reason", "episodes")
 
 
 def read(path: str | Path = LEDGER) -> list[dict]:
@@ -94,7 +94,35 @@ def line_of(results: dict, recipe: str, entry: str | None = None, reason: str | 
         "tau": results["tau"]["value"],
         "commit": results["commit"],
         "reason": reason,
+        "episodes": results.get("episodes_digest"),  # protocol.episodes_digest (None: older code)
     }
+
+
+def reproduction(results: dict, lines: list[dict] | None = None) -> str | None:
+    """What the ledger says of a finished Table I: None when no line has its models on its
+    scenes (a first look); else which line it reproduces and whether the episodes are
+    identical (by ``episodes_digest``), or that the line has no digest to compare."""
+    try:
+        line = line_of(results, "")
+    except (ValueError, KeyError, IndexError):  # older results: nothing to look up
+        return None
+    lines = read() if lines is None else lines
+    for i, before in enumerate(lines, 1):
+        if (before["models"], before["scenes"], before["rule"], before["tau"]) != (
+            line["models"],
+            line["scenes"],
+            line["rule"],
+            line["tau"],
+        ):
+            continue
+        if not before.get("episodes") or not line["episodes"]:
+            return f"a rerun of the models and scenes of test ledger line {i} ({before['date']}): no digest to compare"
+        same = before["episodes"] == line["episodes"]
+        verdict = (
+            "its episodes are identical" if same else "**its episodes differ** (digest " + line["episodes"][:12] + ")"
+        )
+        return f"a reproduction of test ledger line {i} ({before['date']}): {verdict}"
+    return None
 
 
 def append(workdir: str | Path, reason: str | None = None, entry: str | None = None, path: str | Path = LEDGER) -> str:

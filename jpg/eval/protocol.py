@@ -1,24 +1,29 @@
-"""The protocol of Table I (:class:`jpg.recipe.SeedBlocks`): tau is chosen on the
-validation scenes (a sweep of ``ours`` over ``eval.sweep_taus``, the rule
-``eval.tau_rule``); then every method of ``eval.methods`` runs once on the test scenes
-with that tau. Comparisons of methods, or of two runs, are made on validation scenes only.
+"""The protocol of Table I (:class:`jpg.recipe.SeedBlocks`): each gated method is swept over
+``eval.sweep_taus`` on the validation scenes and gets its own tau by the rule
+``eval.tau_rule`` (ours' is the table's ``tau``); then every method of ``eval.methods``
+runs once on the test scenes, a gated one at its own tau and, for comparison, at ours'.
+Comparisons of methods, or of two runs, are made on validation scenes only.
 
 Metrics (:func:`jpg.eval.stats.metrics`): GSR = successful grasps / grasp attempts; TCR =
 episodes ending with the target grasped / episodes; APC = mean pushes per episode; PSR =
 pushes after which P (the same GSP for every method) rose / pushes. 95% intervals: Wilson
 for the rates, a percentile bootstrap (2,000 resamples, fixed seed) for APC. Ours against
 each other method, paired by scene: the difference in TCR with a bootstrap interval over
-scenes and the exact McNemar p-value (:func:`jpg.eval.stats.paired_tcr`).
+scenes and the exact McNemar p-value (:func:`jpg.eval.stats.paired_tcr`); over several
+training seeds, a two-level bootstrap and a sign-flip test (:func:`jpg.eval.stats.paired_scenes`).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import subprocess
 from pathlib import Path
 
 import numpy as np
 
+from jpg.eval import cases as cases_lib
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
 from jpg.eval.stats import across_seeds, at_grasp, mean_table, metrics, paired_scenes, paired_tcr
@@ -60,45 +65,58 @@ def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
     raise ValueError(f"unknown tau rule {rule!r}; expected one of {', '.join(TAU_RULES)}")
 
 
-def _jobs(recipe: Recipe, method: str, seeds: list[int], tau: float) -> list[Job]:
-    budget = recipe.eval.pushes(method)
+def _jobs(recipe: Recipe, method: str, seeds: list[int], tau: float, budget: int | None = None) -> list[Job]:
+    budget = recipe.eval.pushes(method) if budget is None else budget
     return [Job(r, s, tau, budget) for r in runs_of(recipe, method) for s in seeds]
 
 
-def validation_sweep(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> list:
-    """``ours`` on the validation scenes at every tau of ``eval.sweep_taus`` (and
-    ``eval.tau_threshold``): ``[{"tau", "tcr", "apc", "gsr", "ci", "per_seed_tcr",
-    "episodes"}]``, the figures averaged over the training seeds' policies (``episodes``:
-    scenes times seeds). Tau is chosen on it; the test scenes are not touched."""
-    return _sweep(workdir, recipe, progress, executor)[0]
+def _tau_of(tau: float | dict, method: str) -> float:
+    return tau[method] if isinstance(tau, dict) else tau
 
 
-def _sweep(workdir: Path, recipe: Recipe, progress: bool, executor: Executor | None) -> tuple[list, dict]:
+def validation_sweep(
+    workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None, method: str = "ours"
+) -> list:
+    """A gated ``method`` (default ``ours``) on the validation scenes at every tau of
+    ``eval.sweep_taus`` (and ``eval.tau_threshold``): ``[{"tau", "tcr", "apc", "gsr", "ci",
+    "per_seed_tcr", "episodes"}]``, the figures averaged over the training seeds' policies
+    (``episodes``: scenes times seeds). Tau is chosen on it; the test scenes are not touched."""
+    return _sweep(workdir, recipe, progress, executor, method)[0]
+
+
+def _sweep(
+    workdir: Path, recipe: Recipe, progress: bool, executor: Executor | None, method: str = "ours"
+) -> tuple[list, dict]:
     """:func:`validation_sweep` and its episode records (:func:`run_jobs`' dict)."""
+    return _sweeps(workdir, recipe, [method], progress, executor)[method]
+
+
+def _sweeps(workdir: Path, recipe: Recipe, methods: list[str], progress: bool, executor) -> dict:
+    """``{method: (sweep, records)}`` for gated methods, their episodes run in one batch."""
     cfg = recipe.eval
     val_seeds = recipe.validation_seeds()
     if not val_seeds:
-        return [], {}
+        return {m: ([], {}) for m in methods}
     taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
-    runs = runs_of(recipe, "ours")
-    budget = cfg.pushes("ours")
-    recs = run_jobs(
-        workdir, recipe, [Job(r, s, t, budget) for r in runs for t in taus for s in val_seeds], progress, executor
-    )
-    sweep = []
-    for t in taus:
-        per = [metrics([recs[Job(r, s, t, budget)] for s in val_seeds], gated=True) for r in runs]
-        point = {k: float(np.mean([m[k] for m in per])) for k in ("tcr", "apc", "gsr")}
-        sweep.append(
-            {
-                "tau": t,
-                **point,
-                "ci": per[0]["ci"] if len(per) == 1 else None,
-                "per_seed_tcr": [m["tcr"] for m in per],
-                "episodes": len(val_seeds) * len(runs),
-            }
-        )
-    return sweep, recs
+    jobs = [Job(r, s, t, cfg.pushes(m)) for m in methods for r in runs_of(recipe, m) for t in taus for s in val_seeds]
+    recs = run_jobs(workdir, recipe, list(dict.fromkeys(jobs)), progress, executor)
+    out = {}
+    for m in methods:
+        runs, budget, sweep = _distinct(m, runs_of(recipe, m)), cfg.pushes(m), []
+        for t in taus:
+            per = [metrics([recs[Job(r, s, t, budget)] for s in val_seeds], gated=True) for r in runs]
+            point = {k: float(np.mean([q[k] for q in per])) for k in ("tcr", "apc", "gsr")}
+            sweep.append(
+                {
+                    "tau": t,
+                    **point,
+                    "ci": per[0]["ci"] if len(per) == 1 else None,
+                    "per_seed_tcr": [q["tcr"] for q in per],
+                    "episodes": len(val_seeds) * len(runs),
+                }
+            )
+        out[m] = (sweep, recs)
+    return out
 
 
 def seed_tables(
@@ -106,28 +124,28 @@ def seed_tables(
     recipe: Recipe,
     methods: list[str],
     seeds: list[int],
-    tau: float,
+    tau: float | dict[str, float],
     reference: str,
     progress: bool = True,
     executor: Executor | None = None,
 ) -> list[dict]:
-    """Run every method's episodes on ``seeds`` at ``tau`` (cached, :func:`run_jobs`) and make
-    one table per training seed: each method's metrics (its k-th run's episodes) and
-    ``reference`` against every other method, paired by scene (none when ``reference`` is
-    not among them)."""
+    """Run every method's episodes on ``seeds`` at ``tau`` (one for all, or ``{method: tau}``;
+    cached, :func:`run_jobs`) and make one table per training seed: each method's metrics
+    (its k-th run's episodes) and ``reference`` against every other method, paired by scene
+    (none when ``reference`` is not among them)."""
     return _seed_tables(workdir, recipe, methods, seeds, tau, reference, progress, executor)[0]
 
 
 def _seed_tables(workdir, recipe, methods, seeds, tau, reference, progress, executor) -> tuple[list[dict], dict]:
     """:func:`seed_tables` and the episodes behind them, ``{method: [per training seed: [per scene]]}``."""
-    jobs = [j for m in methods for j in _jobs(recipe, m, seeds, tau)]
+    jobs = [j for m in methods for j in _jobs(recipe, m, seeds, _tau_of(tau, m))]
     recs = run_jobs(workdir, recipe, list(dict.fromkeys(jobs)), progress, executor)
     out, by_method = [], {m: [] for m in methods}
     for k, seed in enumerate(recipe.training_seeds):
         eps = {}
         for m in methods:
             run, budget = runs_of(recipe, m)[k], recipe.eval.pushes(m)
-            eps[m] = [recs[Job(run, s, tau, budget)] for s in seeds]
+            eps[m] = [recs[Job(run, s, _tau_of(tau, m), budget)] for s in seeds]
             by_method[m].append(eps[m])
         ref = eps.get(reference)
         paired = {m: paired_tcr(ref, e) for m, e in eps.items() if m != reference} if ref is not None else {}
@@ -136,25 +154,41 @@ def _seed_tables(workdir, recipe, methods, seeds, tau, reference, progress, exec
     return out, by_method
 
 
-def _distinct(method: str, per_seed: list[list[dict]]) -> list[list[dict]]:
+def _distinct(method: str, per_seed: list) -> list:
+    """A method without a trained policy ran the same episodes for every training seed: once."""
     return per_seed if methods_lib.get(method).policy else per_seed[:1]
 
 
 def strata(episodes: dict[str, list[list[dict]]], tau: float) -> dict:
-    """Where the methods can differ at all: TCR per method on the scenes whose first P (the
-    same for every method: the GSP on the scene as reset) is below ``tau``, where a gated
-    method pushes, and on the others. ``{"below_tau": {"scenes", method: tcr}, "at_or_above_tau": ...}``,
-    each method's TCR over its training seeds' episodes of those scenes."""
+    """Where the methods differ. TCR per method on the scenes whose first P (the same for
+    every method: the GSP on the scene as reset) is below ``tau`` (ours'), where a gated
+    method pushes, and on the others; and by terciles of the target's visible share at the
+    start (``visible``: :meth:`jpg.sim.env.PushGraspEnv.target_visibility`, the same for
+    every method), the tercile edges being that share's quantiles over the scenes.
+    ``{"below_tau": {"scenes", method: tcr}, "at_or_above_tau": ..., "visible_terciles":
+    {"edges", "low", "mid", "high"}}``, each TCR over the method's training seeds' episodes."""
     first = next(iter(episodes.values()))[0]
-    low = [i for i, e in enumerate(first) if e["p"][0] < tau]
-    high = [i for i, e in enumerate(first) if e["p"][0] >= tau]
-    out = {}
-    for name, idx in (("below_tau", low), ("at_or_above_tau", high)):
-        row = {"scenes": len(idx)}
+
+    def row(idx):
+        out = {"scenes": len(idx)}
         for m, per_seed in episodes.items():
             eps = [seed_eps[i] for seed_eps in _distinct(m, per_seed) for i in idx]
-            row[m] = float(np.mean([e["grasp_success"] for e in eps])) if eps else math.nan
-        out[name] = row
+            out[m] = float(np.mean([e["grasp_success"] for e in eps])) if eps else math.nan
+        return out
+
+    out = {
+        "below_tau": row([i for i, e in enumerate(first) if e["p"][0] < tau]),
+        "at_or_above_tau": row([i for i, e in enumerate(first) if e["p"][0] >= tau]),
+    }
+    if first and all("visible" in e for e in first):  # records of older code lack it
+        vis = np.array([e["visible"] for e in first], float)
+        lo, hi = (float(q) for q in np.quantile(vis, [1 / 3, 2 / 3]))
+        out["visible_terciles"] = {
+            "edges": [lo, hi],
+            "low": row([i for i, v in enumerate(vis) if v <= lo]),
+            "mid": row([i for i, v in enumerate(vis) if lo < v <= hi]),
+            "high": row([i for i, v in enumerate(vis) if v > hi]),
+        }
     return out
 
 
@@ -191,44 +225,37 @@ def commit() -> str | None:
 
 
 def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
-    """Choose tau on the validation scenes, then run every method once on the test scenes;
-    returns results.json's dict.
+    """Choose each gated method's tau on the validation scenes, then run every method once
+    on the test scenes; returns results.json's dict.
 
-    With several training seeds, tau is chosen on the validation TCR averaged over the
-    seeds' policies; each seed's table is in ``per_seed``; ``methods`` and ``paired``
-    are then the means over seeds, each with a 95% t-interval across seeds (``across``),
-    and ``paired[m]["mcnemar_p"]`` is the largest of the seeds' p-values.
+    Every gated method is swept over the same taus on the validation scenes (``frontier``)
+    and gets its own tau by the recipe's rule (``tau_per_method``); ``tau`` is ours'.
+    ``methods`` and ``paired`` show each method at its own tau, ``at_ours_tau`` the other
+    gated methods at ours' tau (where ours' sweep alone would have put them). With several
+    training seeds, tau is chosen on the validation TCR averaged over the seeds' policies;
+    each seed's table is in ``per_seed``; ``methods`` are then the means over seeds, each
+    with a 95% t-interval across seeds, and ``paired`` the mean difference with an interval
+    and a p-value over seeds and scenes (``ci_scenes``, ``p_scenes``). ``budgets`` holds the
+    gated methods at other push budgets on the validation scenes, ``cases`` every method on
+    the hand-built scenes of :mod:`jpg.eval.cases`.
     """
     cfg = recipe.eval
     check_seeds(recipe, workdir, require_sac=any(methods_lib.get(m).policy for m in cfg.methods))
     val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
-    sweep = validation_sweep(workdir, recipe, progress, executor) if "ours" in cfg.methods else []
-    tau = choose_tau(sweep, cfg.tau_rule, cfg.tau_threshold)
-    per_seed, eps = _seed_tables(workdir, recipe, list(cfg.methods), test_seeds, tau, "ours", progress, executor)
-    if len(per_seed) == 1:
-        table, paired = per_seed[0]["methods"], per_seed[0]["paired"]
-    else:
-        # a trained policy: the mean over its seeds with a t-interval across them; a method
-        # without a training seed ran the same episodes for every seed: its one table
-        table = {
-            m: mean_table([t["methods"][m] for t in per_seed])
-            if methods_lib.get(m).policy
-            else per_seed[0]["methods"][m]
-            for m in cfg.methods
-        }
-        paired = {}
-        for m in per_seed[0]["paired"]:
-            both = paired_scenes(eps["ours"], eps[m])  # seeds and scenes: the interval includes the scenes
-            paired[m] = {
-                "diff": float(np.mean([t["paired"][m]["diff"] for t in per_seed])),
-                "ci_scenes": both["ci_scenes"],
-                "p_scenes": both["p_scenes"],
-                "ci_across_seeds": across_seeds([t["paired"][m]["diff"] for t in per_seed])["ci"],  # t, scenes fixed
-                "max_seed_mcnemar_p": max(t["paired"][m]["mcnemar_p"] for t in per_seed),
-                "n": sum(t["paired"][m]["n"] for t in per_seed),
-                "ours_only_summed": sum(t["paired"][m]["ours_only"] for t in per_seed),
-                "other_only_summed": sum(t["paired"][m]["other_only"] for t in per_seed),
-            }
+    gated = [m for m in cfg.methods if methods_lib.get(m).gated]
+    sweeps = {m: sw for m, (sw, _) in _sweeps(workdir, recipe, gated, progress, executor).items()}
+    own = {m: choose_tau(sw, cfg.tau_rule, cfg.tau_threshold) for m, sw in sweeps.items()}
+    tau = own.get("ours", choose_tau([], "fixed", cfg.tau_threshold))
+    taus = {m: own.get(m, tau) for m in cfg.methods}  # an ungated method never stops at tau: ours' for its record
+    per_seed, eps = _seed_tables(workdir, recipe, list(cfg.methods), test_seeds, taus, "ours", progress, executor)
+    table, paired = _aggregate(per_seed, eps, cfg.methods)
+    others = [m for m in gated if m != "ours"]
+    at_ours = {}
+    if "ours" in cfg.methods and others:
+        both = ["ours", *others]
+        per_ours, eps_ours = _seed_tables(workdir, recipe, both, test_seeds, tau, "ours", progress, executor)
+        t_ours, p_ours = _aggregate(per_ours, eps_ours, both)
+        at_ours = {"tau": tau, "methods": {m: t_ours[m] for m in others}, "paired": p_ours}
     return {
         "methods": table,
         "per_seed": per_seed,
@@ -236,17 +263,113 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         "seeds": test_seeds,
         "seed_blocks": recipe.seeds.as_dict(),
         "validation_seeds": [val_seeds[0], val_seeds[-1]] if val_seeds else [],
-        "tau": {"value": tau, "rule": cfg.tau_rule, "validation_scenes": len(val_seeds), "sweep": sweep},
+        "tau": {
+            "value": tau,
+            "rule": cfg.tau_rule,
+            "validation_scenes": len(val_seeds),
+            "sweep": sweeps.get("ours", []),
+        },
+        "tau_per_method": {m: {"value": v, "rule": cfg.tau_rule} for m, v in own.items()},
+        "frontier": {
+            m: [{"tau": q["tau"], "tcr": q["tcr"], "apc": q["apc"], "n": q["episodes"]} for q in sw]
+            for m, sw in sweeps.items()
+        },
+        "at_ours_tau": at_ours,
         "paired": paired,
         "max_pushes": cfg.max_pushes,
         "gated_max_pushes": cfg.pushes("ours"),
+        "budgets": _budgets(workdir, recipe, gated, own, progress, executor),
         "paper": PAPER,
         # a method without a trained policy has the same episodes for every seed: counted once
         "at_grasp": {m: at_grasp([e for per in _distinct(m, eps[m]) for e in per]) for m in cfg.methods},
         "strata": strata(eps, tau),
+        "cases": cases_table(workdir, recipe, taus, progress, executor),
         "models": models_of(workdir, recipe, cfg.methods),
         "commit": commit(),
+        "episodes_digest": episodes_digest(eps),
     }
+
+
+def episodes_digest(eps: dict[str, list[list[dict]]]) -> str:
+    """A sha256 of Table I's test episodes (each method's, per training seed and scene: its
+    scene, tau, P after every push, push points and outcome). The pipeline is
+    deterministic, so a rerun of the same models on the same scenes, on one machine, gives
+    the same digest: the test ledger tells a reproduction from a new look by it."""
+    keys = ("method", "seed", "tau", "p", "points", "grasp_success")
+    body = {m: [[{k: e[k] for k in keys} for e in per] for per in per_seed] for m, per_seed in sorted(eps.items())}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+def cases_table(workdir: Path, recipe: Recipe, taus: dict, progress: bool = True, executor=None) -> dict:
+    """``{case: {method: {"tcr", "n"}}}``: every method of ``eval.methods`` on
+    ``eval.case_variants`` variants of each hand-built case (:mod:`jpg.eval.cases`), at its
+    tau in ``taus`` and its budget; a trained method over its training seeds' policies."""
+    cfg = recipe.eval
+    variants = range(cfg.case_variants)
+    if not variants:
+        return {}
+    jobs = {
+        (c, m): [Job(r, k, taus[m], cfg.pushes(m), c) for r in _distinct(m, runs_of(recipe, m)) for k in variants]
+        for c in cases_lib.CASES
+        for m in cfg.methods
+    }
+    recs = run_jobs(workdir, recipe, [j for js in jobs.values() for j in js], progress, executor)
+    out: dict = {c: {} for c in cases_lib.CASES}
+    for (c, m), js in jobs.items():
+        out[c][m] = {"tcr": float(np.mean([recs[j]["grasp_success"] for j in js])), "n": len(js)}
+    return out
+
+
+def _aggregate(per_seed: list[dict], eps: dict, methods) -> tuple[dict, dict]:
+    """Table I's ``methods`` and ``paired`` from the per-seed tables (one seed: its table)."""
+    if len(per_seed) == 1:
+        return per_seed[0]["methods"], per_seed[0]["paired"]
+    # a trained policy: the mean over its seeds with a t-interval across them; a method
+    # without a training seed ran the same episodes for every seed: its one table
+    table = {
+        m: mean_table([t["methods"][m] for t in per_seed]) if methods_lib.get(m).policy else per_seed[0]["methods"][m]
+        for m in methods
+    }
+    paired = {}
+    for m in per_seed[0]["paired"]:
+        both = paired_scenes(eps["ours"], eps[m])  # seeds and scenes: the interval includes the scenes
+        paired[m] = {
+            "diff": float(np.mean([t["paired"][m]["diff"] for t in per_seed])),
+            "ci_scenes": both["ci_scenes"],
+            "p_scenes": both["p_scenes"],
+            "ci_across_seeds": across_seeds([t["paired"][m]["diff"] for t in per_seed])["ci"],  # t, scenes fixed
+            "max_seed_mcnemar_p": max(t["paired"][m]["mcnemar_p"] for t in per_seed),
+            "n": sum(t["paired"][m]["n"] for t in per_seed),
+            "ours_only_summed": sum(t["paired"][m]["ours_only"] for t in per_seed),
+            "other_only_summed": sum(t["paired"][m]["other_only"] for t in per_seed),
+        }
+    return table, paired
+
+
+def _budgets(workdir: Path, recipe: Recipe, gated: list[str], taus: dict, progress, executor) -> dict:
+    """``{budget: {method: {"tau", "tcr", "apc", "n"}}}``: each gated method at its own tau with
+    each push budget of ``eval.budgets``, on the validation scenes (a diagnostic of the
+    operating point: does a method catch up with more pushes?)."""
+    seeds = recipe.validation_seeds()
+    budgets = recipe.eval.budgets
+    if not (seeds and budgets and gated):
+        return {}
+    jobs = [j for b in budgets for m in gated for j in _jobs(recipe, m, seeds, taus[m], b)]
+    recs = run_jobs(workdir, recipe, list(dict.fromkeys(jobs)), progress, executor)
+    out = {}
+    for b in budgets:
+        row = {}
+        for m in gated:
+            runs = _distinct(m, runs_of(recipe, m))
+            per = [metrics([recs[Job(r, s, taus[m], b)] for s in seeds], gated=True) for r in runs]
+            row[m] = {
+                "tau": taus[m],
+                "tcr": float(np.mean([q["tcr"] for q in per])),
+                "apc": float(np.mean([q["apc"] for q in per])),
+                "n": len(seeds) * len(per),
+            }
+        out[str(b)] = row
+    return out
 
 
 # ------------------------------------------------------------------ comparisons on validation

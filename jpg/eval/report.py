@@ -9,6 +9,7 @@ from pathlib import Path
 
 from jpg import files as files_lib
 from jpg import plots
+from jpg.eval import ledger
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Worker, runs_of
 from jpg.eval.protocol import PAPER, choose_tau
@@ -127,12 +128,13 @@ def plot_sweep(results: dict, path: Path) -> None:
     plots.save(fig, path)
 
 
-def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scenes: int) -> None:
+def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scenes: int, what: str = "ours") -> None:
     """Validation sweeps as task completion against pushes per episode, one curve per
     ``(label, sweep, chosen tau)``, each point named by its tau and the chosen one ringed:
     where two runs, or two budgets, trade pushes for completed tasks."""
     fig, ax = plots.subplots(figsize=(6, 4.5))
-    for (label, sweep, chosen), color in zip(curves, ("tab:blue", "tab:orange", "tab:green", "tab:red")):
+    colors = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:gray")
+    for (label, sweep, chosen), color in zip(curves, colors):
         apc, tcr = [q["apc"] for q in sweep], [q["tcr"] for q in sweep]
         ax.plot(apc, tcr, "o-", color=color, label=label)
         for q in sweep:
@@ -141,9 +143,41 @@ def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scene
                 ax.plot(q["apc"], q["tcr"], "o", ms=13, mfc="none", mec=color)
     ax.set_xlabel("average push count (APC)")
     ax.set_ylabel("task completion rate (TCR)")
-    ax.set_title(f"Validation sweeps of ours on {scenes} scenes (tau at each point; ringed: chosen)", fontsize=10)
+    ax.set_title(f"Validation sweeps of {what} on {scenes} scenes (tau at each point; ringed: chosen)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
+    plots.save(fig, path)
+
+
+def plot_results_frontier(results: dict, path: Path) -> None:
+    """Every gated method's validation sweep as TCR against APC (``frontier``), each one's
+    own tau ringed."""
+    fr = results.get("frontier") or {}
+    if not any(fr.values()):
+        return
+    own = results.get("tau_per_method", {})
+    curves = [(m, fr[m], own.get(m, {}).get("value")) for m in _in_order(fr) if fr[m]]
+    plot_frontier(curves, path, results["tau"]["validation_scenes"], "every gated method")
+
+
+def plot_at_grasp(results: dict, path: Path) -> None:
+    """Reliability at the grasp: for each method, the success rate of its grasps against the
+    mean P just before them, per bin of P (``at_grasp``); the diagonal is a calibrated GSP."""
+    ag = {m: a for m, a in (results.get("at_grasp") or {}).items() if a and a.get("grasps")}
+    if not ag:
+        return
+    fig, ax = plots.subplots(figsize=(5.5, 5))
+    ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":")
+    for m in _in_order(ag):
+        bins = ag[m]["bins"]  # the non-empty ones: [low, high, grasps, mean P, success rate]
+        ax.plot([b[3] for b in bins], [b[4] for b in bins], "o-", ms=4, label=f"{m} (ECE {ag[m]['ece']:.2f})")
+    ax.set_xlabel("P just before the grasp (bin mean)")
+    ax.set_ylabel("grasp success rate")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.set_title("Is the gate fooled? The GSP at the grasp, test scenes", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
     plots.save(fig, path)
 
 
@@ -208,8 +242,17 @@ def paired_table(results: dict) -> str:
                 f"{only[0]} / {only[1]} |" + ("" if several else f" {q['mcnemar_p']:.3g} |")
             )
         return "\n".join(rows)
-    head = "McNemar p (exact)" if not any("max_seed_mcnemar_p" in q for q in paired.values()) else "largest per-seed p"
-    rows = [f"| ours vs | TCR difference [95%] | ours only / other only | {head} |", "|---|---|---|---|"]
+    # older results: with several training seeds, their 'mcnemar_p' was the largest of the seeds' and the
+    # interval a t-interval across the seeds' differences on the same scenes
+    several = len(results.get("training_seeds", [0])) > 1 or any("max_seed_mcnemar_p" in q for q in paired.values())
+    if several:
+        rows = [
+            "| ours vs | TCR difference [95%, t across seeds, scenes fixed] | ours only / other only (summed over "
+            "seeds) | largest per-seed McNemar p (exact) |",
+            "|---|---|---|---|",
+        ]
+    else:
+        rows = ["| ours vs | TCR difference [95%] | ours only / other only | McNemar p (exact) |", "|---|---|---|---|"]
     for m in _in_order(paired):
         q = paired[m]
         lo, hi = q.get("ci", q.get("ci_across_seeds", (math.nan, math.nan)))
@@ -284,8 +327,94 @@ def _diagnostics(results: dict) -> list[str]:
             "|---" * (len(names) + 1) + "|",
         ]
         for key, label in (("below_tau", "first P < tau"), ("at_or_above_tau", "first P >= tau")):
-            lines.append(f"| {label} | " + " | ".join(f"{100 * st[key][m]:.1f}%" for m in names) + " |")
+            cells = [f"{100 * st[key][m]:.1f}%" if st[key]["scenes"] else "-" for m in names]
+            lines.append(f"| {label} ({st[key]['scenes']}) | " + " | ".join(cells) + " |")
+        vt = st.get("visible_terciles")
+        if vt:
+            lo, hi = vt["edges"]
+            for key, label in (
+                ("low", f"visible <= {lo:.2f}"),
+                ("mid", f"{lo:.2f} < visible <= {hi:.2f}"),
+                ("high", f"visible > {hi:.2f}"),
+            ):
+                cells = [f"{100 * vt[key][m]:.1f}%" if vt[key]["scenes"] else "-" for m in names]
+                lines.append(f"| {label} ({vt[key]['scenes']}) | " + " | ".join(cells) + " |")
     return [*lines, ""]
+
+
+def _operating_points(results: dict) -> list[str]:
+    """Each gated method's own tau (``tau_per_method``), the others at ours' tau
+    (``at_ours_tau``), and the gated methods at other budgets (``budgets``)."""
+    own = results.get("tau_per_method") or {}
+    if not own:
+        return []
+    lines = [
+        "Each gated method at its own tau, chosen by the same rule on its own validation sweep (the table above), "
+        "and at ours' tau (where ours' sweep alone would have put it):",
+        "",
+        "| method | own tau | TCR at own tau | APC | TCR at ours' tau | APC | ours vs it at ours' tau [95%] | p |",
+        "|---|---:|---:|---:|---:|---:|---|---:|",
+    ]
+    at = results.get("at_ours_tau") or {}
+    for m in _in_order(own):
+        v = results["methods"][m]
+        row = f"| {m} | {own[m]['value']:g} | {100 * v['tcr']:.1f}% | {v['apc']:.2f} |"
+        if m in at.get("methods", {}):
+            w, q = at["methods"][m], at["paired"][m]
+            lo, hi = q["ci_scenes"]
+            row += (
+                f" {100 * w['tcr']:.1f}% | {w['apc']:.2f} | {100 * q['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]"
+                f" | {q['p_scenes']:.3g} |"
+            )
+        else:
+            row += " | | | |"
+        lines.append(row)
+    budgets = results.get("budgets") or {}
+    if budgets:
+        names = _in_order(next(iter(budgets.values())))
+        n = next(iter(next(iter(budgets.values())).values()))["n"]
+        lines += [
+            "",
+            f"The gated methods at other push budgets, each at its own tau, on the validation scenes ({n} episodes "
+            "each): TCR / APC",
+            "",
+            "| budget | " + " | ".join(names) + " |",
+            "|---" * (len(names) + 1) + "|",
+        ]
+        for b, row in budgets.items():
+            lines.append(
+                f"| {b} | " + " | ".join(f"{100 * row[m]['tcr']:.1f}% / {row[m]['apc']:.2f}" for m in names) + " |"
+            )
+    return [*lines, ""]
+
+
+def _cases(results: dict) -> list[str]:
+    """TCR of every method on the hand-built cases (``cases``)."""
+    cases = results.get("cases") or {}
+    if not cases:
+        return []
+    names = _in_order(next(iter(cases.values())))
+    lines = [
+        "Hand-built cases (jpg/eval/cases.py; TCR over the variants, and over training seeds for a trained method; "
+        "'lone' is the control, where a direct grasp should succeed):",
+        "",
+        "| case | " + " | ".join(names) + " |",
+        "|---" * (len(names) + 1) + "|",
+    ]
+    for c, row in cases.items():
+        lines.append(f"| {c} | " + " | ".join(f"{100 * row[m]['tcr']:.0f}% ({row[m]['n']})" for m in names) + " |")
+    return [*lines, ""]
+
+
+def _own_taus(results: dict) -> str:
+    own = {m: v["value"] for m, v in (results.get("tau_per_method") or {}).items() if m != "ours"}
+    if not own:
+        return ""
+    return (
+        "each other gated method at its own, by the same rule on its own sweep ("
+        + ", ".join(f"{m} {t:g}" for m, t in own.items())
+        + "). "
+    )
 
 
 def _budget_sentence(results: dict) -> str:
@@ -312,8 +441,9 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "",
         "Metrics: GSR = successful grasps / grasp attempts; TCR = episodes that end with the target grasped /",
         "episodes; APC = pushes per episode; PSR = pushes after which P rose / pushes (the same GSP for every",
-        f"method). tau = {results['tau']['value']:g}, chosen by the rule '{results['tau']['rule']}' on "
-        f"{results['tau']['validation_scenes']} validation scenes. {_budget_sentence(results)}The",
+        f"method). tau = {results['tau']['value']:g} for ours, chosen by the rule '{results['tau']['rule']}' on "
+        f"{results['tau']['validation_scenes']} validation scenes; {_own_taus(results)}"
+        f"{_budget_sentence(results)}The",
         "paper's columns are its reported figures (its baseline is a height heuristic with a SAC trained without",
         "the GSP), not ours. heuristic_gsp and random_gsp push at the heuristic's or random points but stop like",
         "ours (P >= tau), so ours against them isolates the learnt push point from the gate.",
@@ -324,9 +454,18 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         paired_table(results),
         "",
         *_per_seed_lines(results),
+        *_operating_points(results),
         *_diagnostics(results),
+        *_cases(results),
         f"Test scenes: seeds {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])}); seed "
-        f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked).",
+        f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked). "
+        + (
+            f"This table is {again}."
+            if (again := ledger.reproduction(results))
+            else "No line of the test ledger "
+            "(docs/results/test_ledger.jsonl) has these models on these scenes: a first look "
+            "(`python -m jpg.eval.ledger append` records it)."
+        ),
         "",
     ]
     for k, v in extra.items():
@@ -335,7 +474,9 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "",
         "Figures: `figures/gsp_accuracy.png` (Fig. 3), `figures/sac_reward.png` (Fig. 4),",
         "`figures/filmstrip.png` (Fig. 5), `figures/grasp_success_training.png` (Fig. 6),",
-        "`figures/threshold_sweep.png` (TCR and APC against tau, validation scenes).",
+        "`figures/threshold_sweep.png` (TCR and APC against tau, validation scenes), `figures/frontier.png`",
+        "(every gated method's TCR against APC on the validation scenes), `figures/at_grasp.png` (the GSP's",
+        "reliability at the grasp, test scenes).",
         "",
     ]
     path = Workdir(workdir).report

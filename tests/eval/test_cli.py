@@ -98,12 +98,15 @@ def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
     out = tmp_path / "cmp.json"
+    recipe = json.loads((work / "recipe.json").read_text())
+    test_block = range(recipe["seeds"]["test"][0], recipe["seeds"]["test"][1] + 1)
+    cached = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    before_test = sum(e["seed"] in test_block for e in cached)
     argv = ["--workdir", str(work), "--methods", "ours,heuristic_gsp,random_gsp", "--scenes", "2", "--no-progress"]
     assert evaluate.main([*argv, "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "ours - heuristic_gsp" in text and "ours - random_gsp" in text
     res = json.loads(out.read_text())
-    recipe = json.loads((work / "recipe.json").read_text())
     first = recipe["seeds"]["validation"][0]
     assert res["scenes"] == [first, first + 1] and res["block"] == "validation"
     assert res["tau"] == json.loads((work / "eval" / "results.json").read_text())["tau"]["value"]
@@ -111,10 +114,16 @@ def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     assert {m: v["episodes"] for m, v in table["methods"].items()} == {"ours": 2, "heuristic_gsp": 2, "random_gsp": 2}
     assert table["paired"]["heuristic_gsp"]["n"] == 2
     eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
-    test_block = range(recipe["seeds"]["test"][0], recipe["seeds"]["test"][1] + 1)
-    here = [e for e in eps if e["tau"] == res["tau"] and first <= e["seed"] <= first + 1]
-    assert sorted(e["method"] for e in here) == sorted(["ours", "heuristic_gsp", "random_gsp"] * 2)
-    assert not any(e["seed"] in test_block for e in here)
+    budget = res["gated_max_pushes"]
+    here = [
+        (e["method"], e["seed"])
+        for e in eps
+        if e["tau"] == res["tau"] and e["max_pushes"] == budget and "case" not in e and first <= e["seed"] <= first + 1
+    ]
+    want = {(m, s) for m in ("ours", "heuristic_gsp", "random_gsp") for s in (first, first + 1)}
+    assert want <= set(here) and len(set(here)) == len(here)  # one record per method and scene
+    # the comparison played no test scene: the test block's records are the eval stage's
+    assert sum(e["seed"] in test_block for e in eps) == before_test
 
     # a plugin's method: loaded with --plugin, here and in the workers
     assert evaluate.main(["--workdir", str(work), "--methods", "ours,ours_resample", "--no-progress"]) == 2

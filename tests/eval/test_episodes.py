@@ -15,7 +15,7 @@ from tests.conftest import inline
 def _jobs(recipe, records):
     """The jobs of cached records (their runs looked up among the recipe's)."""
     runs = {r.name: r for m in recipe.eval.methods for r in runs_of(recipe, m)}
-    return [Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"]) for e in records]
+    return [Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"], e.get("case")) for e in records]
 
 
 class Recording:
@@ -37,6 +37,14 @@ def test_runs_are_typed_records_one_per_training_seed():
     assert runs_of(recipe, "sac_no_gsp")[1] == Run("sac_no_gsp", "sac_no_gsp-seed7", "sac_no_gsp-seed7")
     assert runs_of(recipe, "heuristic") == [Run("heuristic", "heuristic")] * 2  # no policy: one run for all
     assert Job(Run("ours", "ours", "ours"), 5, 0.8, 3).index() == ("ours", 5, "0.8000", 3)
+    from jpg.eval import cases  # a hand-built case's variant: the case and its layout's hash too
+
+    case = Job(Run("ours", "ours", "ours"), 5, 0.8, 3, "covered").index()
+    assert (
+        case
+        == ("ours", 5, "0.8000", 3, "covered", cases.digest("covered", 5))
+        != Job(Run("ours", "ours", "ours"), 5, 0.8, 3).index()
+    )
 
 
 def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path):

@@ -2,6 +2,7 @@
 scenes without a reason, and a rerun of the same models on the same scenes is a reproduction."""
 
 import json
+import re
 
 import pytest
 
@@ -21,6 +22,7 @@ def _line(run, scenes, reason=None, tau=0.8, date="2026-12-17"):
         "tau": tau,
         "commit": "abc",
         "reason": reason,
+        "episodes": None,
     }
 
 
@@ -28,12 +30,17 @@ def test_the_committed_ledger_keeps_its_rule():
     lines = ledger.read()
     assert len(lines) >= 15 and all(list(x) == list(ledger.KEYS) for x in lines)
     assert ledger.problems(lines) == []
-    # the README's headline table (the second paper run's models, max_tcr_1se, 1,000 scenes)
-    # is on scenes that no other models were reported on
-    head = [x for x in lines if x["scenes"] == [3000700, 3001699]]
-    assert len(head) == 1 and head[0]["models"]["run"] == "paper2"
-    others = [x for x in lines if x["models"] != head[0]["models"]]
-    assert not any(x["scenes"][0] <= 3001699 and 3000700 <= x["scenes"][1] for x in others)
+    # every test table the README reports names its scenes ("test scenes A-B"): each is in the
+    # ledger, under one set of models, and no other models were reported on any of those scenes
+    readme = (ledger.PROJECT_ROOT / "README.md").read_text()
+    ranges = [[int(a), int(b)] for a, b in re.findall(r"test scenes\s+(\d{7})-(\d{7})", readme)]
+    assert ranges, "the README names no test table's scenes"
+    for scenes in ranges:
+        mine = [x for x in lines if x["scenes"] == scenes]
+        assert mine and len({json.dumps(x["models"], sort_keys=True) for x in mine}) == 1, scenes
+        others = [x for x in lines if x["models"] != mine[0]["models"]]
+        clash = [x for x in others if x["scenes"][0] <= scenes[1] and scenes[0] <= x["scenes"][1]]
+        assert not clash, (scenes, clash)
 
 
 def test_shared_test_scenes_without_a_reason_are_caught():
@@ -74,3 +81,26 @@ def test_append_adds_a_new_look_and_records_no_reproduction(tmp_path, capsys):
     (work / "eval" / "results.json").write_text(json.dumps({"seeds": [1], "tau": {}}))
     assert ledger.main(["append", "--workdir", str(work), "--ledger", str(path)]) == 2
     assert "lacks 'models'" in capsys.readouterr().err
+
+
+def test_a_rerun_of_the_same_models_on_the_same_scenes_is_told_a_reproduction(tmp_path):
+    models = {"run": "r", "ae": "1" * 64, "gsp": "2" * 64, "policies": {"ours": "3" * 64}}
+    results = {
+        "models": models,
+        "commit": "abc",
+        "seeds": [3000100, 3000101],
+        "tau": {"rule": "max_tcr", "value": 0.8},
+        "episodes_digest": "d" * 64,
+    }
+    assert ledger.reproduction(results, []) is None  # a first look
+    line = ledger.line_of(results, "train/x.toml")
+    assert line["episodes"] == "d" * 64 and list(line) == list(ledger.KEYS)
+    assert (
+        ledger.reproduction(results, [line])
+        == f"a reproduction of test ledger line 1 ({line['date']}): its episodes are identical"
+    )
+    changed = dict(results, episodes_digest="e" * 64)
+    assert "**its episodes differ**" in ledger.reproduction(changed, [line])
+    assert "no digest to compare" in ledger.reproduction(results, [dict(line, episodes=None)])
+    assert ledger.reproduction(dict(results, models=dict(models, gsp="4" * 64)), [line]) is None  # other models
+    assert ledger.reproduction({"seeds": [1]}, [line]) is None  # results of older code

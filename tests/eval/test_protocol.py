@@ -60,9 +60,21 @@ def test_smoke_results_table(smoke_workdir):
     assert t["rule"] == "max_tcr" and t["validation_scenes"] == recipe.eval.validation_scenes
     assert [q["tau"] for q in t["sweep"]] == sorted({*recipe.eval.sweep_taus, recipe.eval.tau_threshold})
     assert t["value"] == protocol.choose_tau(t["sweep"], "max_tcr", recipe.eval.tau_threshold)
-    eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    every = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    eps = [e for e in every if "case" not in e]  # the scenes of the seed blocks (not the hand-built cases)
     val = set(recipe.validation_seeds())
-    assert {e["seed"] for e in eps if e["tau"] != t["value"]} <= val  # the sweep ran on validation scenes only
+    own = {m: v["value"] for m, v in res["tau_per_method"].items()}
+    gated = [m for m in recipe.eval.methods if m in ("ours", "heuristic_gsp", "random_gsp", "sac_no_gsp_gated")]
+    assert set(own) == set(gated) and own["ours"] == t["value"]
+    for m in gated:  # each gated method's tau: the same rule on its own validation sweep
+        assert [q["tau"] for q in res["frontier"][m]] == [q["tau"] for q in t["sweep"]]
+        assert own[m] == protocol.choose_tau(res["frontier"][m], "max_tcr", recipe.eval.tau_threshold)
+        assert all(q["n"] == recipe.eval.validation_scenes for q in res["frontier"][m])
+    assert res["frontier"]["ours"] == [
+        {"tau": q["tau"], "tcr": q["tcr"], "apc": q["apc"], "n": q["episodes"]} for q in t["sweep"]
+    ]
+    # on the test scenes, a method plays at its own tau, or (a gated one) at ours' too: all else is validation
+    assert {e["seed"] for e in eps if e["tau"] not in (own.get(e["method"], t["value"]), t["value"])} <= val
     assert not val & set(res["seeds"])
     # every method saw the same scenes: the first P of each seed is the same for all of them
     first = {}
@@ -95,14 +107,19 @@ def test_smoke_results_table(smoke_workdir):
     assert set(models["policies"]) == {"ours", "sac_no_gsp"} and res["commit"]
     assert models["policies"]["ours"] == ckpt.metadata(smoke_workdir / "ckpt" / "policy" / "ours")["sha256"]
     # sac_no_gsp_gated: the SAC without the GSP, stopping as ours does
-    gated = [e for e in eps if e["method"] == "sac_no_gsp_gated" and e["tau"] == t["value"]]
+    stops = [
+        e
+        for e in eps
+        if e["method"] == "sac_no_gsp_gated" and e["tau"] == own["sac_no_gsp_gated"] and e["seed"] in res["seeds"]
+    ]
     free = {e["seed"]: e for e in eps if e["method"] == "sac_no_gsp" and e["seed"] in res["seeds"]}
-    assert len(gated) == recipe.eval.num_scenes
-    for e in gated:  # the same policy: its pushes are the ungated one's until it stops
+    assert len(stops) == recipe.eval.num_scenes
+    for e in stops:  # the same policy: its pushes are the ungated one's until it stops
         assert e["points"] == free[e["seed"]]["points"][: e["pushes"]]
     # at the grasp: over the grasps, the mean P before each and the outcome
     for m, a in res["at_grasp"].items():
-        mine = [e for e in eps if e["method"] == m and e["tau"] == t["value"] and e["seed"] in res["seeds"]]
+        tau_m = own.get(m, t["value"])
+        mine = [e for e in eps if e["method"] == m and e["tau"] == tau_m and e["seed"] in res["seeds"]]
         grasped = [e for e in mine if e["grasped"]]
         assert a["grasps"] == len(grasped) and sum(b[2] for b in a["bins"]) == len(grasped)
         if grasped:
@@ -112,9 +129,44 @@ def test_smoke_results_table(smoke_workdir):
     first_p = {e["seed"]: e["p"][0] for e in eps if e["seed"] in res["seeds"]}
     assert st["below_tau"]["scenes"] == sum(p < t["value"] for p in first_p.values())
     assert st["below_tau"]["scenes"] + st["at_or_above_tau"]["scenes"] == recipe.eval.num_scenes
+    vt = st["visible_terciles"]  # by the target's visible share at the start, the same for every method
+    visible = sorted({e["seed"]: e["visible"] for e in eps if e["seed"] in res["seeds"]}.values())
+    assert vt["edges"][0] <= vt["edges"][1] and vt["edges"][0] >= visible[0] and vt["edges"][1] <= visible[-1]
+    assert sum(vt[k]["scenes"] for k in ("low", "mid", "high")) == recipe.eval.num_scenes
+    assert all(0.0 < v <= 1.0 for v in visible)
+    # the other gated methods at ours' tau too, paired with ours on the same scenes
+    at = res["at_ours_tau"]
+    assert at["tau"] == t["value"] and set(at["methods"]) == set(gated) - {"ours"}
+    for m, v in at["methods"].items():
+        mine = [e for e in eps if e["method"] == m and e["tau"] == t["value"] and e["seed"] in res["seeds"]]
+        assert len(mine) == v["episodes"] == recipe.eval.num_scenes
+        assert v["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
+        assert at["paired"][m]["n"] == recipe.eval.num_scenes
+    # other push budgets, on the validation scenes, each gated method at its own tau
+    for b in recipe.eval.budgets:
+        for m, v in res["budgets"][str(b)].items():
+            mine = [e for e in eps if e["method"] == m and e["max_pushes"] == b and e["tau"] == own[m]]
+            assert {e["seed"] for e in mine} == val and v["n"] == len(mine) and v["tau"] == own[m]
+            assert v["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
+            assert max(e["pushes"] for e in mine) <= b
+    # the hand-built cases: every method on every variant of every case
+    from jpg.eval import cases
+
+    assert list(res["cases"]) == list(cases.CASES)
+    for c, row in res["cases"].items():
+        assert set(row) == set(recipe.eval.methods)
+        for m, v in row.items():
+            mine = [e for e in every if e.get("case") == c and e["method"] == m]
+            assert v["n"] == len(mine) == recipe.eval.case_variants
+            assert v["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
     report = (smoke_workdir / "report.md").read_text()
     assert "paper: ours" in report and "| GSR |" in report and str(res["seeds"][0]) in report
     assert "McNemar" in report and "| heuristic_gsp |" in report
+    assert "a first look" in report or "a reproduction of test ledger line" in report
+    assert len(res["episodes_digest"]) == 64
+    assert "at ours' tau" in report and "| sandwiched |" in report and "| budget |" in report
+    for fig in ("frontier", "at_grasp"):
+        assert (smoke_workdir / "figures" / f"{fig}.png").stat().st_size > 1000
 
 
 def test_results_recomputed_from_the_episode_records(smoke_workdir):
@@ -123,10 +175,10 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
 
     res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
     eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    eps = [e for e in eps if "case" not in e]
     for method, m in res["methods"].items():
-        mine = [
-            e for e in eps if e["method"] == method and e["tau"] == res["tau"]["value"] and e["seed"] in res["seeds"]
-        ]
+        tau = res["tau_per_method"].get(method, res["tau"])["value"]  # a gated method at its own
+        mine = [e for e in eps if e["method"] == method and e["tau"] == tau and e["seed"] in res["seeds"]]
         assert sorted(e["seed"] for e in mine) == res["seeds"]
         grasps = [e for e in mine if e["grasped"]]
         n_succ = sum(1 for e in mine if e["grasp_success"])
@@ -141,8 +193,14 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
         lo, hi = m["ci"]["tcr"]
         assert lo <= m["tcr"] <= hi
     val = set(load_recipe("train/smoke.toml").validation_seeds())
-    for point in res["tau"]["sweep"]:
-        mine = [e for e in eps if e["method"] == "ours" and e["tau"] == point["tau"] and e["seed"] in val]
-        assert len(mine) == res["tau"]["validation_scenes"]
-        assert point["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
-        assert point["apc"] == pytest.approx(sum(len(e["points"]) for e in mine) / len(mine))
+    budget = res["gated_max_pushes"]
+    for method, sweep in res["frontier"].items():
+        for point in sweep:
+            mine = [
+                e
+                for e in eps
+                if e["method"] == method and e["tau"] == point["tau"] and e["seed"] in val and e["max_pushes"] == budget
+            ]
+            assert len(mine) == res["tau"]["validation_scenes"] == point["n"]
+            assert point["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
+            assert point["apc"] == pytest.approx(sum(len(e["points"]) for e in mine) / len(mine))

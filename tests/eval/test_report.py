@@ -1,5 +1,8 @@
 """jpg.eval.report: the sentences and tables of report.md."""
 
+from pathlib import Path
+
+import jpg.weights
 from jpg.eval import report
 
 
@@ -30,3 +33,29 @@ def test_sweep_text_names_what_each_rule_picks():
     ]
     text = report.sweep_text(bare, "fixed", 0.5)
     assert "picks tau = 0.5" in text and "max_tcr would pick 0.8" in text and "max_tcr_1se" not in text
+
+
+def test_an_older_several_seed_table_names_its_statistics_for_what_they_are():
+    """Results written before p_scenes existed: with three training seeds, 'mcnemar_p' was the
+    largest of the seeds' p-values beside counts summed over the seeds (the card's 108 / 74
+    is not one test's counts: McNemar on them gives 0.014, not 0.532)."""
+    old = {
+        "training_seeds": [0, 1, 2],
+        "paired": {
+            "heuristic_gsp": {
+                "diff": 0.038,
+                "ci": [-0.001, 0.077],
+                "ours_only": 108,
+                "other_only": 74,
+                "mcnemar_p": 0.532,
+                "n": 900,
+            }
+        },
+    }
+    text = report.paired_table(old)
+    assert "largest per-seed McNemar p" in text and "summed over seeds" in text and "scenes fixed" in text
+    assert "| heuristic_gsp | +3.8 [-0.1, +7.7] points | 108 / 74 | 0.532 |" in text
+    one = {"training_seeds": [0], "paired": {"direct": {**old["paired"]["heuristic_gsp"]}}}
+    assert "| McNemar p (exact) |" in report.paired_table(one)
+    card = (Path(jpg.weights.__file__).parent / "CARD.md").read_text()
+    assert "largest per-seed McNemar p (exact)" in card and "| ours vs | TCR difference [95%] |" not in card
