@@ -52,9 +52,12 @@ resumed run gives the same result as an uninterrupted one.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import time
+import weakref
+from collections import OrderedDict
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -175,18 +178,67 @@ def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array)
     )
 
 
+_CHUNKS: OrderedDict = OrderedDict()  # compiled chunks by what their computation depends on
+_MAX_CHUNKS = 8
+_HOSTS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()  # the hosts the chunks call, by index
+_NEXT_HOST = itertools.count()
+
+
+def _host_call(i, *args):
+    return _HOSTS[int(i)](*args)
+
+
+def _host_start(i, *args):
+    return _HOSTS[int(i)].start(*args)
+
+
+def _host_finish(i, *args):
+    return _HOSTS[int(i)].finish(*args)
+
+
 def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob):
     """``chunk(carry, ae_params, gsp_params) -> carry``: ``cfg.chunk_ticks`` ticks, jitted.
 
     ``encode(ae_params, rgb, depth, mask) -> (B, latent)`` and ``prob(gsp_params, z) -> (B,)``
     are the frozen predictor's pure functions; ``policy`` says what the agent sees and in
     which frame it pushes (:func:`make_policy`).
+
+    The compiled chunk is kept (the last few, in this process) and reused by a later run
+    whose computation is the same: the same settings but for the scene seeds, the length
+    of the run and the agent's initial seed, the same policy settings and latent
+    standardisation, the same predictor functions and observation shapes. A resumed run, or
+    another training seed in the same process, then compiles nothing again. The host is
+    not part of the computation: the chunk calls the host whose index it is given.
     """
+    index = next(_NEXT_HOST)
+    _HOSTS[index] = host
+    key = (
+        json.dumps(to_dict(replace(cfg, first_seed=0, total_steps=1, ckpt_every=1, agent=replace(cfg.agent, seed=0)))),
+        policy.uses_p,
+        policy.action_frame,
+        policy.aligned,
+        policy.z_mean.tobytes(),
+        policy.z_std.tobytes(),
+        encode,
+        prob,
+        tuple((s.shape, str(s.dtype)) for s in host.shapes),
+    )
+    if key not in _CHUNKS:
+        _CHUNKS[key] = _compile_chunk(cfg, policy, host.shapes, encode, prob)
+        while len(_CHUNKS) > _MAX_CHUNKS:
+            _CHUNKS.popitem(last=False)
+    _CHUNKS.move_to_end(key)
+    compiled, i = _CHUNKS[key], jnp.asarray(index, jnp.int32)
+    return lambda c, ae_params, gsp_params: compiled(c, ae_params, gsp_params, i)
+
+
+def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
+    """The jitted ``chunk(carry, ae_params, gsp_params, host_index) -> carry``."""
     agent = policy.agent
     sac_cfg = cfg.agent
     use_p = cfg.reward in GSP_REWARDS
 
-    def tick(c: Carry, key, ae_params, gsp_params) -> tuple[Carry, None]:
+    def tick(c: Carry, key, ae_params, gsp_params, host) -> tuple[Carry, None]:
         k_rand, k_act, k_upd = jax.random.split(key, 3)
         is_push = c.mode == PUSH
         o = policy.features(c.z, c.p)
@@ -212,11 +264,11 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
             )
 
         if cfg.overlap_env:  # the updates run while the host's thread works the env
-            ready = io_callback(host.start, _READY, c.mode, world_a, grasp_after, stats, ordered=True)
+            ready = io_callback(_host_start, _READY, host, c.mode, world_a, grasp_after, stats, ordered=True)
             sac_state, metrics = learn_from(c.buf, jax.random.fold_in(k_upd, ready))
-            reply = io_callback(host.finish, host.shapes, ready, metrics["alpha"], ordered=True)
+            reply = io_callback(_host_finish, shapes, host, ready, metrics["alpha"], ordered=True)
         else:
-            reply = io_callback(host, host.shapes, c.mode, world_a, grasp_after, stats, ordered=True)
+            reply = io_callback(_host_call, shapes, host, c.mode, world_a, grasp_after, stats, ordered=True)
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
         out = reply.left_workspace
@@ -256,9 +308,9 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         )
         return new, None
 
-    def chunk(c: Carry, ae_params, gsp_params) -> Carry:
+    def chunk(c: Carry, ae_params, gsp_params, host) -> Carry:
         key, sub = jax.random.split(c.key)
-        body = lambda carry, k: tick(carry, k, ae_params, gsp_params)
+        body = lambda carry, k: tick(carry, k, ae_params, gsp_params, host)
         c, _ = jax.lax.scan(body, c, jax.random.split(sub, cfg.chunk_ticks))
         return c.replace(key=key)
 
