@@ -88,7 +88,7 @@ def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "episodes.jsonl"))
     local = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
     runs = {r.name: r for m in recipe.eval.methods for r in episodes.runs_of(recipe, m)}
-    jobs = [episodes.Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"]) for e in local]
+    jobs = [episodes.Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"], e.get("case")) for e in local]
     got = episodes.run_jobs(work, recipe, jobs, progress=False, executor=ray_executor)
     assert list(got.values()) == local
 

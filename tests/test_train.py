@@ -11,7 +11,6 @@ import pytest
 from jpg import ckpt, train
 from jpg.config import ConfigError
 from jpg.eval import methods
-from jpg.recipe import RECIPES_DIR
 from tests.conftest import inline
 
 
@@ -250,27 +249,17 @@ def test_a_key_added_since_a_stage_finished_counts_as_its_default(tmp_path):
         train.run(replace(old, sac=replace(old.sac, overlap_env=True)), work, stages=(), progress=False)
 
 
-@pytest.mark.slow
-def test_the_readme_command_as_written_finishes(tmp_path):
+def test_the_readme_command_as_written_finishes(readme_smoke_run):
     """`python -m jpg.train --recipe train/smoke.toml` with no --workdir, from a fresh folder
-    holding a copy of the recipes and scenes: the default, relative workdir runs/smoke must
-    reach the end (on 2c54bda the eval stage's workers got empty models and it hung)."""
-    import subprocess
-    import sys
-
-    root = RECIPES_DIR.parent
-    shutil.copytree(root / "train", tmp_path / "train")
-    shutil.copytree(root / "envs", tmp_path / "envs")
-    proc = subprocess.run(
-        [sys.executable, "-m", "jpg.train", "--recipe", "train/smoke.toml", "--no-progress"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=900,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    results = json.loads((tmp_path / "runs" / "smoke" / "eval" / "results.json").read_text())
-    assert results["methods"]["ours"]["episodes"] > 0
+    holding a copy of the recipes and scenes (the suite's smoke workdir is that run): the
+    default, relative workdir runs/smoke must reach the end with the recipe's local pool
+    (on 2c54bda the eval stage's workers got empty models and it hung)."""
+    root, rc, out, _ = readme_smoke_run
+    assert rc == 0 and "[eval] done" in out
+    work = root / "runs" / "smoke"
+    results = json.loads((work / "eval" / "results.json").read_text())
+    assert results["methods"]["ours"]["episodes"] > 0 and (work / "report.md").is_file()
+    assert json.loads((work / "recipe.json").read_text())["run"]["executor"] == "local"
 
 
 def test_an_eval_worker_that_cannot_start_stops_the_command_with_its_error(smoke_workdir, tmp_path, capsys):
