@@ -53,7 +53,8 @@ def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
     cache = work / "eval" / "episodes.jsonl"
-    lines = cache.read_text().splitlines()
+    test = set(recipe.test_seeds())  # the test scenes' episodes: every method, a few scenes each
+    lines = [x for x in cache.read_text().splitlines() if (r := json.loads(x))["seed"] in test and "case" not in r]
     keep = lines[: len(lines) // 2]
     cache.write_text("\n".join(keep) + "\n" + lines[len(keep)][:25])
     original = [json.loads(x) for x in lines]
