@@ -1,16 +1,11 @@
 import os
 from pathlib import Path
 
-# The tests compile with LLVM's optimisation off: XLA's CPU compiles take a third less time
-# and the suite's small models run about as fast; every comparison a test makes is between
-# runs under the same flags (spawned workers inherit them). Benchmarks run without them.
-os.environ.setdefault("XLA_FLAGS", "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
+import gymnasium as gym
+import numpy as np
+import pytest
 
-import gymnasium as gym  # noqa: E402
-import numpy as np  # noqa: E402
-import pytest  # noqa: E402
-
-import jpg  # noqa: E402
+import jpg
 
 
 @pytest.fixture
