@@ -21,6 +21,7 @@ case and succeeds on the control.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -86,6 +87,7 @@ def scene(case: str, variant: int) -> dict:
     return {"scene": blocks, "target": 0}
 
 
+@functools.lru_cache(maxsize=4096)
 def digest(case: str, variant: int) -> str:
     """A short hash of the variant's layout: a cached episode is reused only on the same one."""
     return hashlib.sha256(json.dumps(scene(case, variant), sort_keys=True).encode()).hexdigest()[:16]

@@ -176,8 +176,6 @@ class Worker:
             "visible": visible,  # the target's visible share at the start
             **extras,
         }
-        if case is not None:
-            rec["case"] = case
         if frames:
             rec["frames"] = shots
         return rec

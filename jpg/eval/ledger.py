@@ -98,6 +98,11 @@ def line_of(results: dict, recipe: str, entry: str | None = None, reason: str | 
     }
 
 
+def _look(line: dict) -> tuple:
+    """What makes two lines the same look: the same models on the same scenes, rule and tau."""
+    return (line["models"], line["scenes"], line["rule"], line["tau"])
+
+
 def reproduction(results: dict, lines: list[dict] | None = None) -> str | None:
     """What the ledger says of a finished Table I: None when no line has its models on its
     scenes (a first look); else which line it reproduces and whether the episodes are
@@ -108,12 +113,7 @@ def reproduction(results: dict, lines: list[dict] | None = None) -> str | None:
         return None
     lines = read() if lines is None else lines
     for i, before in enumerate(lines, 1):
-        if (before["models"], before["scenes"], before["rule"], before["tau"]) != (
-            line["models"],
-            line["scenes"],
-            line["rule"],
-            line["tau"],
-        ):
+        if _look(before) != _look(line):
             continue
         if not before.get("episodes") or not line["episodes"]:
             return f"a rerun of the models and scenes of test ledger line {i} ({before['date']}): no digest to compare"
@@ -134,8 +134,7 @@ def append(workdir: str | Path, reason: str | None = None, entry: str | None = N
     line = line_of(results, f"train/{recipe}.toml", entry, reason)
     lines = read(path)
     for before in lines:
-        same = (before["models"], before["scenes"], before["rule"], before["tau"])
-        if same == (line["models"], line["scenes"], line["rule"], line["tau"]):
+        if _look(before) == _look(line):
             return f"a reproduction of line {lines.index(before) + 1} ({before['date']}): nothing added"
     bad = problems([*lines, line])
     if bad:
