@@ -419,15 +419,23 @@ def load_gsp(path: str | Path | None = None, own_client: bool = True) -> GraspPr
 
 
 def random_predictor(
-    seed: int = 0, image_shape=(64, 64), eye_height_m: float = 0.6, far_m: float = 0.65, own_client: bool = True
+    seed: int = 0,
+    image_shape=(64, 64),
+    eye_height_m: float = 0.6,
+    far_m: float = 0.65,
+    own_client: bool = True,
+    ae_cfg: ae_lib.AEConfig | None = None,
+    gsp_cfg: gsp_lib.GSPConfig | None = None,
 ):
-    """A predictor with untrained weights (default configs): for benchmarks and tests of code
-    around the predictor, where the cost matters and the predictions do not."""
-    ae_cfg, gsp_cfg = ae_lib.AEConfig(), gsp_lib.GSPConfig()
+    """A predictor with untrained weights (by default the default configs): for benchmarks
+    and tests of code around the predictor, where the cost matters and the predictions do
+    not. Smaller ``ae_cfg`` / ``gsp_cfg`` make one that compiles in a fraction of the time."""
+    ae_cfg, gsp_cfg = ae_cfg or ae_lib.AEConfig(), gsp_cfg or gsp_lib.GSPConfig()
     k_ae, k_gsp = jax.random.split(jax.random.key(seed))
     x = jnp.zeros((1, *image_shape, ae_lib.IN_CHANNELS))
     ae_params = jax.jit(ae_lib.make_model(ae_cfg, tuple(image_shape)).init)(k_ae, x)["params"]
-    g_params = gsp_lib.make_model(gsp_cfg).init(k_gsp, jnp.zeros((1, ae_cfg.latent_dim)))["params"]
+    # jitted, as the autoencoder's: run eagerly, every initialiser compiles on its own
+    g_params = jax.jit(gsp_lib.make_model(gsp_cfg).init)(k_gsp, jnp.zeros((1, ae_cfg.latent_dim)))["params"]
     return GraspPredictor(
         ae_cfg, ae_params, gsp_cfg, g_params, image_shape, eye_height_m, (0.0, far_m), own_client=own_client
     )

@@ -24,6 +24,18 @@ def push_action(x, y, z):
     return {"primitive": 0, "point": np.array([x, y, z], np.float32)}
 
 
+def tiny_predictor(seed: int = 0, **kw):
+    """An untrained predictor with a small autoencoder (latent 8, two conv layers) and GSP:
+    for tests of the code around the predictor, where its size changes nothing but the time
+    (the default autoencoder's jitted chunk takes some ten seconds to compile)."""
+    from jpg.autoencoder import AEConfig
+    from jpg.gsp import GSPConfig
+    from jpg.predictor import random_predictor
+
+    ae_cfg, gsp_cfg = AEConfig(latent_dim=8, channels=(8, 16)), GSPConfig(hidden=(16,))
+    return random_predictor(seed, ae_cfg=ae_cfg, gsp_cfg=gsp_cfg, **kw)
+
+
 def inline(recipe):
     """``recipe`` with its stages run in this process (``executor = "inline"``), for tests
     whose results do not depend on where the work runs: no pool to spawn, and the
@@ -34,75 +46,125 @@ def inline(recipe):
 
 
 _SMOKE_FIXTURES = {"readme_smoke_run", "smoke_workdir"}
-_README_RUN: dict = {}  # the README's smoke run, started when the tests are collected
+_LAUNCHED: list = []
+_ONE_GROUP_PER_TEST = {"tests/test_bench.py"}
+_SMOKE_DIR = "readme-smoke"  # in the session's shared base folder (pytest-xdist's workers' parent)
+
+# The README's command, run by a small launcher that writes its return code when it ends: under
+# pytest-xdist the worker that did not start it waits for that file, not for a process handle.
+_LAUNCHER = """
+import subprocess, sys
+from pathlib import Path
+root = Path(sys.argv[1])
+with open(root / "stdout.txt", "w") as out, open(root / "stderr.txt", "w") as err:
+    rc = subprocess.call(sys.argv[2:], cwd=root, stdout=out, stderr=err)
+(root / "rc.tmp").write_text(str(rc))
+(root / "rc.tmp").rename(root / "rc.txt")
+"""
 
 
-def _start_readme_smoke_run(root: Path) -> None:
-    """``python -m jpg.train --recipe train/smoke.toml`` in ``root``, a fresh folder holding
-    copies of the recipes and scenes, in the background (its output to files)."""
+def _shared_base(config) -> Path:
+    """The folder every process of this session can see: pytest's base temporary folder, or,
+    in a pytest-xdist worker, its parent (the controller's), which holds each worker's own."""
+    base = Path(config._tmp_path_factory.getbasetemp())
+    return base.parent if hasattr(config, "workerinput") else base
+
+
+def _start_readme_smoke_run(base: Path) -> bool:
+    """``python -m jpg.train --recipe train/smoke.toml`` in ``base/readme-smoke``, a fresh
+    folder holding copies of the recipes and scenes, in the background (its output to files),
+    unless another process of this session started it already (the folder exists): True if
+    this call started it."""
     import shutil
     import subprocess
     import sys
 
+    root = base / _SMOKE_DIR
+    try:
+        root.mkdir(parents=True)  # atomic: one process of the session wins
+    except FileExistsError:
+        return False
     repo = Path(__file__).resolve().parents[1]
     shutil.copytree(repo / "train", root / "train")
     shutil.copytree(repo / "envs", root / "envs")
     built = os.environ.get("JPG_TEST_SMOKE_WORKDIR")  # development only: a smoke run made earlier by this code
     if built:
         shutil.copytree(built, root / "runs" / "smoke")
-    out, err = open(root / "stdout.txt", "w"), open(root / "stderr.txt", "w")  # closed by the fixture
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "jpg.train", "--recipe", "train/smoke.toml", "--no-progress"],
-        cwd=root,
-        stdout=out,
-        stderr=err,
-        text=True,
-    )
-    _README_RUN.update(root=root, proc=proc, files=(out, err))
+    command = [sys.executable, "-m", "jpg.train", "--recipe", "train/smoke.toml", "--no-progress"]
+    proc = subprocess.Popen([sys.executable, "-c", _LAUNCHER, str(root), *command], start_new_session=True)
+    _LAUNCHED.append(proc)  # kept: reaped by this process, not collected while it runs
+    (root / "pid.txt").write_text(str(proc.pid))
+    return True
 
 
 def pytest_collection_modifyitems(session, config, items):
     """The tests that need the README's smoke run go last, and the run starts now, in the
-    background: the tests before them run while it works (it spends much of its time in
-    its two pool workers, and the suite in one process)."""
+    background: the tests before them run while it works. Under pytest-xdist (``-n``, with
+    ``--dist loadgroup``) each test file is one group, run by one worker (its compiled code
+    shared), and the tests of a file that need the smoke run a group of their own, at the end."""
     needs = [i for i in items if _SMOKE_FIXTURES & set(getattr(i, "fixturenames", ()))]
+    if hasattr(config, "workerinput"):
+        for item in items:
+            path = item.nodeid.split("::")[0]
+            # the benchmarks' tests share no compiled code: each is a group, to balance the workers
+            group = item.nodeid if path in _ONE_GROUP_PER_TEST else path + ("::smoke" if item in needs else "")
+            item.add_marker(pytest.mark.xdist_group(group))
     if not needs or config.option.collectonly:
         return
     items[:] = [i for i in items if i not in needs] + needs
-    base = Path(config._tmp_path_factory.getbasetemp()) if hasattr(config, "_tmp_path_factory") else None
-    root = (base or Path(__import__("tempfile").mkdtemp())) / "readme-smoke"
-    root.mkdir(parents=True)
-    _start_readme_smoke_run(root)
+    _start_readme_smoke_run(_shared_base(config))
 
 
 def pytest_sessionfinish(session, exitstatus):
-    """A run that no test waited for (the session stopped early) is stopped, not left behind."""
-    proc = _README_RUN.get("proc")
-    if proc is not None and proc.poll() is None:
-        proc.terminate()
-        proc.wait(timeout=60)
+    """A run that no test waited for (the session stopped early) is stopped, not left behind:
+    by the one process that outlives the others (pytest-xdist's controller, or the only one)."""
+    import signal
+
+    config = session.config
+    if hasattr(config, "workerinput"):
+        return
+    root = _shared_base(config) / _SMOKE_DIR
+    if (root / "pid.txt").is_file() and not (root / "rc.txt").is_file():
+        try:
+            os.killpg(int((root / "pid.txt").read_text()), signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
 
 
 @pytest.fixture(scope="session")
-def readme_smoke_run(tmp_path_factory):
-    """The smoke run as the README gives it, made once for the suite:
-    ``python -m jpg.train --recipe train/smoke.toml`` in a fresh folder holding copies of
-    the recipes and scenes, with the default (relative) workdir ``runs/smoke`` and the
-    recipe's own executor (a local pool of spawned workers). ``(folder, return code,
-    stdout, stderr)``; on 2c54bda this command's eval stage hung."""
-    if not _README_RUN:  # not started at collection (a test asked for it some other way)
-        root = tmp_path_factory.mktemp("readme-smoke")
-        _start_readme_smoke_run(root)
-    run = _README_RUN
-    try:
-        rc = run["proc"].wait(timeout=900)
-    finally:
-        for f in run["files"]:
-            f.close()
-    out, err = ((run["root"] / f).read_text() for f in ("stdout.txt", "stderr.txt"))
+def readme_smoke_run(request):
+    """The smoke run as the README gives it, made once for the session (for all of
+    pytest-xdist's workers): ``python -m jpg.train --recipe train/smoke.toml`` in a fresh
+    folder holding copies of the recipes and scenes, with the default (relative) workdir
+    ``runs/smoke`` and the recipe's own executor (a local pool of spawned workers).
+    ``(folder, return code, stdout, stderr)``; on 2c54bda this command's eval stage hung."""
+    import time
+
+    base = _shared_base(request.config)
+    root = base / _SMOKE_DIR
+    if not root.exists():  # not started at collection (a test asked for it some other way)
+        _start_readme_smoke_run(base)
+    deadline = time.monotonic() + 900
+    while not (root / "rc.txt").is_file():
+        pid = (root / "pid.txt").read_text() if (root / "pid.txt").is_file() else ""
+        if pid and not _alive(int(pid)) and not (root / "rc.txt").is_file():
+            pytest.fail("the README's smoke command's launcher ended without a return code")
+        if time.monotonic() > deadline:
+            pytest.fail("the README's smoke command did not finish in 900 s")
+        time.sleep(0.5)
+    rc = int((root / "rc.txt").read_text())
+    out, err = ((root / f).read_text() for f in ("stdout.txt", "stderr.txt"))
     if rc != 0:
         pytest.fail(f"the README's smoke command failed ({rc}):\n{err[-3000:]}")
-    return run["root"], rc, out, err
+    return root, rc, out, err
 
 
 @pytest.fixture(scope="session")

@@ -73,9 +73,9 @@ def test_aux_head_and_same_seed_same_result():
     tx = ae.make_optimizer(cfg, 10)
     rgb, depth, mask, y = _batch()
     runs = []
+    step = ae.make_train_step(cfg, model, tx, 0.6)  # one compilation: the seeds are the question
     for _ in range(2):
         state = ae.init_state(cfg, model, tx)
-        step = ae.make_train_step(cfg, model, tx, 0.6)
         for _ in range(3):
             state, m = step(state, rgb, depth, mask, y)
         assert "aux_focal" in m
@@ -108,7 +108,11 @@ def test_patch_order_makes_space_to_depth_a_reshape():
 
 @pytest.mark.parametrize("mode", ["align", "centre", "plain"])
 def test_patch_ordered_input_gives_the_same_latent(mode):
-    cfg = ae.AEConfig(align_to_target=mode == "align", centre_on_target=mode == "centre")
+    """Four levels, as the default encoder has (the patch order depends on their number),
+    with narrow layers; jitted, as the predictor runs it."""
+    cfg = ae.AEConfig(
+        latent_dim=8, channels=(4, 4, 8, 8), align_to_target=mode == "align", centre_on_target=mode == "centre"
+    )
     rng = np.random.default_rng(1)
     n = 20
     rgb = rng.integers(0, 256, (n, 64, 64, 3), dtype=np.uint8)
@@ -124,7 +128,8 @@ def test_patch_ordered_input_gives_the_same_latent(mode):
     assert patches(rgb, depth, mask).shape == (n, 64 * 64, ae.IN_CHANNELS)
 
     def encode(inputs, *obs):
-        return np.asarray(model.apply({"params": params}, inputs(*obs), method=ae.AutoEncoder.encode))
+        run = jax.jit(lambda *o: model.apply({"params": params}, inputs(*o), method=ae.AutoEncoder.encode))
+        return np.asarray(run(*obs))
 
     z = encode(image, rgb, depth, mask)
     assert np.ptp(z, axis=0).max() > 1e-3  # the views differ, so a wrong pixel order would show

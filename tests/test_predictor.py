@@ -138,9 +138,9 @@ def test_missing_checkpoints(tmp_path):
 
 def test_a_view_without_the_target_has_p_zero():
     """P of a view with no target pixel is 0 (defined, not the GSP's guess); any pixel restores it."""
-    from jpg.predictor import random_predictor
+    from tests.conftest import tiny_predictor
 
-    pred = random_predictor(0)
+    pred = tiny_predictor(0)
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, (2, 64, 64, 3), dtype=np.uint8)
     depth = rng.uniform(0.55, 0.6, (2, 64, 64)).astype(np.float32)

@@ -8,9 +8,9 @@ import pytest
 
 from jpg import rollout
 from jpg.config import ConfigError, from_dict
-from jpg.predictor import random_predictor
 from jpg.sac import SACConfig
 from jpg.sim.env import PushGraspEnv
+from tests.conftest import tiny_predictor
 
 
 def _cfg(**kw):
@@ -22,7 +22,7 @@ def _cfg(**kw):
 
 @pytest.fixture(scope="module")
 def predictor():
-    return random_predictor(0)
+    return tiny_predictor(0)
 
 
 def _run(cfg, predictor, out, **kw):
@@ -74,13 +74,14 @@ def test_threshold_zero_skips_every_scene(tmp_path, predictor):
     """tau = 0: every scene already has P >= tau, so nothing is pushed; the loop stops at chunk end."""
     cfg = _cfg(tau_threshold=0.0, total_steps=1)
     env = PushGraspEnv()
-    policy = rollout.make_policy(cfg, 128)
+    latent = predictor.ae_cfg.latent_dim
+    policy = rollout.make_policy(cfg, latent)
     host = rollout.PushHost(env, cfg.first_seed, cfg.max_pushes)
     enc, prob = predictor.pure_functions()
     chunk = rollout.make_chunk(cfg, policy, host, enc, prob)
     import jax
 
-    carry = rollout.init_carry(cfg, policy.agent, 128, jax.random.PRNGKey(0))
+    carry = rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0))
     carry = chunk(carry, predictor.ae_params, predictor.gsp_params)
     env.close()
     assert int(carry.env_steps) == 0
@@ -92,7 +93,7 @@ def test_latent_reward_adds_grasp_bonus(tmp_path, predictor):
     cfg = _cfg(reward="latent", grasp_reward=7.0, total_steps=9)
     res = _run(cfg, predictor, tmp_path / "l")
     d = {k: np.asarray(v)[: int(res.carry.buf.size)] for k, v in res.carry.buf.data.items()}
-    assert d["obs"].shape[1] == 128  # no P for the baseline
+    assert d["obs"].shape[1] == predictor.ae_cfg.latent_dim  # no P for the baseline
     base = np.isin(d["reward"], [-1.0, 1.0])
     bonus = np.isin(d["reward"], [6.0, 8.0])
     assert np.all(base | bonus)

@@ -19,11 +19,26 @@ from jpg.predictor import random_predictor
 SPACED_MS = 5.0  # the gap between calls of the "spaced" latency, as in a control loop
 
 
-def _gsp_one_observation_ms(repeats: int = 30, pred=None, own_client: bool = True) -> dict[str, float]:
+def _predictor(configs: dict | None = None, own_client: bool = True):
+    """Random weights; ``configs`` (``{"ae": {...}, "gsp": {...}}``, JSON-able, so that a child
+    process can be given them) change the models' settings from their defaults."""
+    from jpg.autoencoder import AEConfig
+    from jpg.config import from_dict
+    from jpg.gsp import GSPConfig
+
+    configs = configs or {}
+    ae_cfg = from_dict(AEConfig, configs["ae"]) if "ae" in configs else None
+    gsp_cfg = from_dict(GSPConfig, configs["gsp"]) if "gsp" in configs else None
+    return random_predictor(own_client=own_client, ae_cfg=ae_cfg, gsp_cfg=gsp_cfg)
+
+
+def _gsp_one_observation_ms(
+    repeats: int = 30, pred=None, own_client: bool = True, configs: dict | None = None
+) -> dict[str, float]:
     """Median ms of ``jpg.load_gsp``'s predictor (default: random weights, ``own_client`` as
-    given) on one observation: calls back to back (``one_observation_ms``), and ``SPACED_MS``
-    apart (``..._spaced_ms``)."""
-    pred = pred or random_predictor(own_client=own_client)
+    given, the models' ``configs``) on one observation: calls back to back
+    (``one_observation_ms``), and ``SPACED_MS`` apart (``..._spaced_ms``)."""
+    pred = pred or _predictor(configs, own_client)
     rgb, depth, mask, _ = _fake_batch(256)
     for i in range(20):
         pred(rgb[i], depth[i], mask[i])
@@ -44,7 +59,7 @@ def _gsp_one_observation_ms(repeats: int = 30, pred=None, own_client: bool = Tru
     return out
 
 
-def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
+def bench_gsp(repeats: int = 30, progress: bool = True, configs: dict | None = None) -> dict[str, float]:
     """``jpg.load_gsp``'s predictor (input checks, alignment, encoder and MLP): latency of
     one observation and throughput at batch 256. Random weights: the cost is the same.
 
@@ -55,12 +70,16 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     process that runs it without async dispatch (``_sync``:
     ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` before JAX's first
     computation; :func:`jpg.bench.sync_dispatch` refuses if it cannot).
+
+    ``configs`` (``{"ae": {...}, "gsp": {...}}``: AEConfig and GSPConfig fields) time models of
+    other settings than the defaults (the tests run it on small ones).
     """
-    pred = random_predictor()
+    configs = dict(configs or {})
+    pred = _predictor(configs)
     rgb, depth, mask, _ = _fake_batch(256)
     pred(rgb, depth, mask)
     out = _gsp_one_observation_ms(repeats, pred)
-    on_jax = _gsp_one_observation_ms(repeats, own_client=False)
+    on_jax = _gsp_one_observation_ms(repeats, own_client=False, configs=configs)
     out["one_observation_jax_client_ms"] = on_jax["one_observation_ms"]
     out["one_observation_spaced_jax_client_ms"] = on_jax["one_observation_spaced_ms"]
     batch = []
@@ -75,7 +94,8 @@ def bench_gsp(repeats: int = 30, progress: bool = True) -> dict[str, float]:
         "import json\n"
         "from jpg.bench.gsp import _gsp_one_observation_ms as f\n"
         "from jpg.bench.process import sync_dispatch\n"
-        f"sync_dispatch(); print(json.dumps(f({int(repeats)}, own_client=False)))"
+        f"configs = json.loads({json.dumps(configs)!r})\n"
+        f"sync_dispatch(); print(json.dumps(f({int(repeats)}, own_client=False, configs=configs)))"
     )
     child = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     sync = json.loads(child.stdout.strip().splitlines()[-1])

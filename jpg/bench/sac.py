@@ -34,8 +34,9 @@ def _updates(out: dict[str, float], repeats: int) -> None:
         {k: jnp.asarray(v) for k, v in data.items()}, jnp.asarray(0, jnp.int32), jnp.asarray(10_000, jnp.int32)
     )
     for k, name in ((1, "updates_per_s_1_per_call"), (10, "updates_per_s")):
-        fn = jax.jit(lambda s, b, key, k=k: agent.update_many(s, b, key, k))
         key = jax.random.PRNGKey(1)
+        # compiled once, ahead of time: the same executable is timed and cost-analysed
+        fn = jax.jit(lambda s, b, key, k=k: agent.update_many(s, b, key, k)).lower(state, buf, key).compile()
         state, _ = fn(state, buf, key)
         jax.block_until_ready(state)
         times = []
@@ -47,7 +48,7 @@ def _updates(out: dict[str, float], repeats: int) -> None:
             times.append((time.perf_counter() - t0) / k)
         out[name] = 1.0 / float(np.median(times))
         if k == 1:  # XLA's own count of one update's floating-point work, and the rate it ran at
-            cost = fn.lower(state, buf, key).compile().cost_analysis()
+            cost = fn.cost_analysis()
             flops = (cost[0] if isinstance(cost, list) else cost or {}).get("flops")
             if flops:
                 out["update_gflop"] = flops / 1e9
@@ -77,9 +78,10 @@ def _loops(out: dict[str, float], repeats: int) -> None:
             agent=replace(recipe_sac.agent, buffer_size=2000, learning_starts=0),
         )
         host = rollout.PushHost(PushGraspEnv(), 900_000, cfg.max_pushes)
-        policy = rollout.make_policy(cfg, 128)
+        latent = pred.ae_cfg.latent_dim
+        policy = rollout.make_policy(cfg, latent)
         chunk = rollout.make_chunk(cfg, policy, host, enc, prob)
-        carry = rollout.init_carry(cfg, policy.agent, 128, jax.random.PRNGKey(0))
+        carry = rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0))
         carry = chunk(carry, pred.ae_params, pred.gsp_params)  # compile + first scene
         int(carry.env_steps)
         loops[name] = {"chunk": chunk, "carry": carry, "host": host, "ratios": [], "per_push": []}
