@@ -219,13 +219,12 @@ def test_the_command_lines_help_runs_without_torch():
     assert "--repeats" in out and "--threads" in out
 
 
-def test_sac_bench_reports_every_figure(tmp_path, monkeypatch):
-    """Every figure; the loops' encoder and GSP made small (their cost is the bench's to
-    report, the figures' plumbing the test's), the updates at the bench's own size."""
+def test_sac_bench_reports_every_figure(monkeypatch):
+    """Every figure; the loops' encoder and GSP made small and their chunks short (their cost
+    is the bench's to report, the figures' plumbing the test's), the updates at the bench's
+    own size."""
     monkeypatch.setattr(bench_sac, "random_predictor", tiny_predictor)
-    out = tmp_path / "s.json"
-    assert bench.main(["sac", "--repeats", "3", "--no-progress", "--json", str(out)]) == 0
-    f = json.loads(out.read_text())["sac"]
+    f = bench_sac.bench_sac(3, progress=False, chunk_ticks=4)
     assert set(f) == {
         "updates_per_s_1_per_call",
         "updates_per_s",

@@ -55,8 +55,9 @@ def _updates(out: dict[str, float], repeats: int) -> None:
                 out["update_gflop_per_s"] = flops / 1e9 * out[name]
 
 
-def _loops(out: dict[str, float], repeats: int) -> None:
-    """``bare_push_ms`` and the sequential and overlapped loops' figures into ``out``."""
+def _loops(out: dict[str, float], repeats: int, chunk_ticks: int = 12) -> None:
+    """``bare_push_ms`` and the sequential and overlapped loops' figures into ``out``, from
+    chunks of ``chunk_ticks`` ticks."""
     env = PushGraspEnv()
     pushes = []
     for i in range(max(repeats // 3, 5)):
@@ -73,7 +74,7 @@ def _loops(out: dict[str, float], repeats: int) -> None:
     for name in ("sequential", "overlapped"):
         cfg = rollout.SACStageConfig(
             tau_threshold=1.01,
-            chunk_ticks=12,
+            chunk_ticks=chunk_ticks,
             overlap_env=name == "overlapped",
             agent=replace(recipe_sac.agent, buffer_size=2000, learning_starts=0),
         )
@@ -102,7 +103,7 @@ def _loops(out: dict[str, float], repeats: int) -> None:
         out[f"{name}_loop_overhead_pct"] = 100 * (float(np.median(lp["ratios"])) - 1)
 
 
-def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
+def bench_sac(repeats: int = 30, progress: bool = True, chunk_ticks: int = 12) -> dict[str, float]:
     """SAC updates/s ([256, 256], batch 256, observation 129, action 3): one update per jitted
     call, and 10 per call in a ``lax.scan`` (``updates_per_s``). Then the whole training loop
     at the default recipe's updates per push (jitted chunks of ticks, env through
@@ -113,8 +114,9 @@ def bench_sac(repeats: int = 30, progress: bool = True) -> dict[str, float]:
     ``bare_push_ms`` the env's push alone. Untrained encoder and GSP weights (the cost is
     the same); tau > 1 so every episode makes 5 pushes. ``update_gflop`` is one update's
     floating-point work as XLA counts it, ``update_gflop_per_s`` the rate one update per call
-    ran at: with them, the least time the recipe's updates can add to a push in sequence."""
+    ran at: with them, the least time the recipe's updates can add to a push in sequence.
+    ``chunk_ticks``: the loops' ticks per chunk (fewer: a quicker, noisier figure; the tests')."""
     out: dict[str, float] = {}
     _updates(out, repeats)
-    _loops(out, repeats)
+    _loops(out, repeats, chunk_ticks)
     return out
