@@ -121,6 +121,8 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
     lat = encode_splits(workdir, progress)
     wd.latents.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(wd.latents, **lat)
+    mean, std = latent_norm_of(lat["z_train"])
+    np.savez(wd.latent_norm, mean=mean, std=std)
     cfg = recipe.gsp
     params, hist = gsp_lib.train(cfg, lat["z_train"], lat["y_train"], lat["z_val"], lat["y_val"], progress=progress)
     logits = gsp_lib.make_logits(gsp_lib.make_model(cfg))
@@ -154,10 +156,24 @@ def stage_gsp(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
     return result
 
 
+def latent_norm_of(z_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std (+ 1e-3) of the training split's latents: the policies' input standardisation."""
+    return z_train.mean(axis=0).astype(np.float32), (z_train.std(axis=0) + 1e-3).astype(np.float32)
+
+
 def _latent_norm(wd: Workdir) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std of the training split's latents (the policies' input standardisation)."""
-    z = np.load(wd.latents)["z_train"]
-    return z.mean(axis=0).astype(np.float32), (z.std(axis=0) + 1e-3).astype(np.float32)
+    """The policies' input standardisation: from ``gsp/latents.npz``, or where a workdir holds
+    only the small ``gsp/latent_norm.npz`` that the gsp stage writes beside it (a run's trained
+    stages carried to another machine without the latents), from that."""
+    if wd.latents.is_file():
+        return latent_norm_of(np.load(wd.latents)["z_train"])
+    if wd.latent_norm.is_file():
+        with np.load(wd.latent_norm) as f:
+            return f["mean"], f["std"]
+    raise FileNotFoundError(
+        f"{wd.root}: neither {wd.latents.name} nor {wd.latent_norm.name} in {wd.latents.parent}: "
+        "the gsp stage writes them; run it first (--stages gsp)"
+    )
 
 
 def _train_policy(job: tuple) -> dict:

@@ -12,6 +12,7 @@
     ckpt/ae/                  the trained autoencoder's parameters
     ckpt/gsp/                 the trained GSP's parameters; with ckpt/ae: jpg.load_gsp(DIR)
     gsp/latents.npz           the latents and labels of every split (for notebooks)
+    gsp/latent_norm.npz       their training split's mean and std (the policies' standardisation)
     gsp/metrics.json          test-split accuracy, F1, AUC, ECE and the training history
     ckpt/sac/<policy>/        SAC state, buffer and RNG every few chunks (for resuming)
     ckpt/policy/<policy>/     the trained push policy: actor parameters, its config and the
@@ -130,6 +131,10 @@ class Workdir:
     @property
     def latents(self) -> Path:
         return self.root / "gsp" / "latents.npz"
+
+    @property
+    def latent_norm(self) -> Path:
+        return self.root / "gsp" / "latent_norm.npz"
 
     @property
     def gsp_metrics(self) -> Path:

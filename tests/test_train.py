@@ -376,3 +376,25 @@ def test_a_damaged_checkpoint_found_by_the_driver_is_a_one_line_error(smoke_work
     rc = train.main(["--recipe", "train/smoke.toml", "--workdir", str(work), "--stages", "eval", "--no-progress"])
     err = capsys.readouterr().err
     assert rc == 2 and err.startswith("error: ") and "sha256" in err and "Traceback" not in err
+
+
+def test_the_policies_standardisation_needs_only_the_small_norm_file(smoke_workdir, tmp_path):
+    """The gsp stage writes the training latents' mean and std beside the latents: a workdir
+    carried without gsp/latents.npz (15 MB at the paper's scale) standardises the SAC's input
+    with the same bits; with neither file, the error names both."""
+    from jpg.workdir import Workdir
+
+    base = Workdir(smoke_workdir)
+    assert base.latent_norm.is_file()
+    want = train._latent_norm(base)
+    z = np.load(base.latents)["z_train"]
+    np.testing.assert_array_equal(want[0], z.mean(axis=0).astype(np.float32))
+    wd = Workdir(tmp_path / "w")
+    wd.latent_norm.parent.mkdir(parents=True)
+    shutil.copy2(base.latent_norm, wd.latent_norm)
+    for a, b in zip(train._latent_norm(wd), want, strict=True):
+        assert a.dtype == np.float32
+        np.testing.assert_array_equal(a, b)
+    wd.latent_norm.unlink()
+    with pytest.raises(FileNotFoundError, match="neither latents.npz nor latent_norm.npz"):
+        train._latent_norm(wd)
