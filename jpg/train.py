@@ -162,14 +162,14 @@ def latent_norm_of(z_train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _latent_norm(wd: Workdir) -> tuple[np.ndarray, np.ndarray]:
-    """The policies' input standardisation: from ``gsp/latents.npz``, or where a workdir holds
-    only the small ``gsp/latent_norm.npz`` that the gsp stage writes beside it (a run's trained
-    stages carried to another machine without the latents), from that."""
-    if wd.latents.is_file():
-        return latent_norm_of(np.load(wd.latents)["z_train"])
+    """The policies' input standardisation: the small ``gsp/latent_norm.npz`` that the gsp
+    stage writes beside the latents (all a workdir carried without the latents needs), or, in
+    a workdir made before the gsp stage wrote it, computed from ``gsp/latents.npz``."""
     if wd.latent_norm.is_file():
         with np.load(wd.latent_norm) as f:
             return f["mean"], f["std"]
+    if wd.latents.is_file():
+        return latent_norm_of(np.load(wd.latents)["z_train"])
     raise FileNotFoundError(
         f"{wd.root}: neither {wd.latents.name} nor {wd.latent_norm.name} in {wd.latents.parent}: "
         "the gsp stage writes them; run it first (--stages gsp)"

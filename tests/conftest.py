@@ -70,11 +70,10 @@ def _shared_base(config) -> Path:
     return base.parent if hasattr(config, "workerinput") else base
 
 
-def _start_readme_smoke_run(base: Path) -> bool:
+def _start_readme_smoke_run(base: Path) -> None:
     """``python -m jpg.train --recipe train/smoke.toml`` in ``base/readme-smoke``, a fresh
     folder holding copies of the recipes and scenes, in the background (its output to files),
-    unless another process of this session started it already (the folder exists): True if
-    this call started it."""
+    unless another process of this session started it already (the folder exists)."""
     import shutil
     import subprocess
     import sys
@@ -83,7 +82,7 @@ def _start_readme_smoke_run(base: Path) -> bool:
     try:
         root.mkdir(parents=True)  # atomic: one process of the session wins
     except FileExistsError:
-        return False
+        return
     repo = Path(__file__).resolve().parents[1]
     shutil.copytree(repo / "train", root / "train")
     shutil.copytree(repo / "envs", root / "envs")
@@ -94,7 +93,6 @@ def _start_readme_smoke_run(base: Path) -> bool:
     proc = subprocess.Popen([sys.executable, "-c", _LAUNCHER, str(root), *command], start_new_session=True)
     _LAUNCHED.append(proc)  # kept: reaped by this process, not collected while it runs
     (root / "pid.txt").write_text(str(proc.pid))
-    return True
 
 
 def pytest_collection_modifyitems(session, config, items):
@@ -102,7 +100,7 @@ def pytest_collection_modifyitems(session, config, items):
     background: the tests before them run while it works. Under pytest-xdist (``-n``, with
     ``--dist loadgroup``) each test file is one group, run by one worker (its compiled code
     shared), and the tests of a file that need the smoke run a group of their own, at the end."""
-    needs = [i for i in items if _SMOKE_FIXTURES & set(getattr(i, "fixturenames", ()))]
+    needs = {i for i in items if _SMOKE_FIXTURES & set(getattr(i, "fixturenames", ()))}
     if hasattr(config, "workerinput"):
         for item in items:
             path = item.nodeid.split("::")[0]
@@ -111,7 +109,7 @@ def pytest_collection_modifyitems(session, config, items):
             item.add_marker(pytest.mark.xdist_group(group))
     if not needs or config.option.collectonly:
         return
-    items[:] = [i for i in items if i not in needs] + needs
+    items[:] = [i for i in items if i not in needs] + [i for i in items if i in needs]
     _start_readme_smoke_run(_shared_base(config))
 
 

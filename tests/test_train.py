@@ -396,5 +396,9 @@ def test_the_policies_standardisation_needs_only_the_small_norm_file(smoke_workd
         assert a.dtype == np.float32
         np.testing.assert_array_equal(a, b)
     wd.latent_norm.unlink()
+    shutil.copy2(base.latents, wd.latents)  # a workdir from before the norm file: computed from the latents
+    for a, b in zip(train._latent_norm(wd), want, strict=True):
+        np.testing.assert_array_equal(a, b)
+    wd.latents.unlink()
     with pytest.raises(FileNotFoundError, match="neither latents.npz nor latent_norm.npz"):
         train._latent_norm(wd)

@@ -74,7 +74,7 @@ def bench_gsp(repeats: int = 30, progress: bool = True, configs: dict | None = N
     ``configs`` (``{"ae": {...}, "gsp": {...}}``: AEConfig and GSPConfig fields) time models of
     other settings than the defaults (the tests run it on small ones).
     """
-    configs = dict(configs or {})
+    configs = configs or {}
     pred = _predictor(configs)
     rgb, depth, mask, _ = _fake_batch(256)
     pred(rgb, depth, mask)
