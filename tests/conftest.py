@@ -1,11 +1,29 @@
 import os
+import tempfile
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
-import pytest
+# One compilation cache for the whole session, set before JAX starts: pytest-xdist's workers
+# and every process the tests start (pools, the smoke run, the notebook's kernel) inherit it, so
+# a computation compiled once (the same program, shapes and flags) is read back, not compiled
+# again; much of the suite's time is XLA compiling the same small programs. Entries are exact
+# executables, so results do not change. Its own folder, made by the first process (the one
+# that owns it removes it at the end). No size limit: with one, JAX locks the folder and lists it
+# at every write, which cost more system time than the cache saved; an entry read while another
+# process writes it fails to decompress, and JAX then compiles (with a warning).
+if "JPG_TEST_JAX_CACHE" not in os.environ:
+    os.environ["JPG_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="jpg-test-jax-cache-")
+    os.environ["JPG_TEST_JAX_CACHE_OWNER"] = str(os.getpid())
+os.environ.update(
+    JAX_COMPILATION_CACHE_DIR=os.environ["JPG_TEST_JAX_CACHE"],
+    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+)
 
-import jpg
+import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import jpg  # noqa: E402
 
 
 @pytest.fixture
@@ -121,6 +139,10 @@ def pytest_sessionfinish(session, exitstatus):
     config = session.config
     if hasattr(config, "workerinput"):
         return
+    if os.environ.get("JPG_TEST_JAX_CACHE_OWNER") == str(os.getpid()):
+        import shutil
+
+        shutil.rmtree(os.environ["JPG_TEST_JAX_CACHE"], ignore_errors=True)
     root = _shared_base(config) / _SMOKE_DIR
     if (root / "pid.txt").is_file() and not (root / "rc.txt").is_file():
         try:

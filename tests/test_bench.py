@@ -220,11 +220,11 @@ def test_the_command_lines_help_runs_without_torch():
 
 
 def test_sac_bench_reports_every_figure(monkeypatch):
-    """Every figure; the loops' encoder and GSP made small and their chunks short (their cost
-    is the bench's to report, the figures' plumbing the test's), the updates at the bench's
-    own size."""
+    """Every figure; the loops' encoder, GSP and agent made small and their chunks short
+    (their cost is the bench's to report, the figures' plumbing the test's), the updates
+    timed apart at the bench's own size."""
     monkeypatch.setattr(bench_sac, "random_predictor", tiny_predictor)
-    f = bench_sac.bench_sac(3, progress=False, chunk_ticks=4)
+    f = bench_sac.bench_sac(3, progress=False, chunk_ticks=4, loop_hidden=(16, 16))
     assert set(f) == {
         "updates_per_s_1_per_call",
         "updates_per_s",

@@ -55,9 +55,9 @@ def _updates(out: dict[str, float], repeats: int) -> None:
                 out["update_gflop_per_s"] = flops / 1e9 * out[name]
 
 
-def _loops(out: dict[str, float], repeats: int, chunk_ticks: int = 12) -> None:
+def _loops(out: dict[str, float], repeats: int, chunk_ticks: int = 12, hidden: tuple[int, ...] | None = None) -> None:
     """``bare_push_ms`` and the sequential and overlapped loops' figures into ``out``, from
-    chunks of ``chunk_ticks`` ticks."""
+    chunks of ``chunk_ticks`` ticks, the agent's layers ``hidden`` wide (default: the recipe's)."""
     env = PushGraspEnv()
     pushes = []
     for i in range(max(repeats // 3, 5)):
@@ -68,6 +68,9 @@ def _loops(out: dict[str, float], repeats: int, chunk_ticks: int = 12) -> None:
     out["bare_push_ms"] = _median_ms(pushes)
     env.close()
     recipe_sac = load_recipe("train/default.toml").sac  # the loop as the default recipe runs it
+    agent = replace(recipe_sac.agent, buffer_size=2000, learning_starts=0)
+    if hidden is not None:
+        agent = replace(agent, hidden=tuple(hidden))
     pred = random_predictor()
     enc, prob = pred.pure_functions()
     loops = {}  # the sequential and the overlapped loop, their chunks alternating
@@ -76,7 +79,7 @@ def _loops(out: dict[str, float], repeats: int, chunk_ticks: int = 12) -> None:
             tau_threshold=1.01,
             chunk_ticks=chunk_ticks,
             overlap_env=name == "overlapped",
-            agent=replace(recipe_sac.agent, buffer_size=2000, learning_starts=0),
+            agent=agent,
         )
         host = rollout.PushHost(PushGraspEnv(), 900_000, cfg.max_pushes)
         latent = pred.ae_cfg.latent_dim
@@ -103,7 +106,9 @@ def _loops(out: dict[str, float], repeats: int, chunk_ticks: int = 12) -> None:
         out[f"{name}_loop_overhead_pct"] = 100 * (float(np.median(lp["ratios"])) - 1)
 
 
-def bench_sac(repeats: int = 30, progress: bool = True, chunk_ticks: int = 12) -> dict[str, float]:
+def bench_sac(
+    repeats: int = 30, progress: bool = True, chunk_ticks: int = 12, loop_hidden: tuple[int, ...] | None = None
+) -> dict[str, float]:
     """SAC updates/s ([256, 256], batch 256, observation 129, action 3): one update per jitted
     call, and 10 per call in a ``lax.scan`` (``updates_per_s``). Then the whole training loop
     at the default recipe's updates per push (jitted chunks of ticks, env through
@@ -115,8 +120,11 @@ def bench_sac(repeats: int = 30, progress: bool = True, chunk_ticks: int = 12) -
     the same); tau > 1 so every episode makes 5 pushes. ``update_gflop`` is one update's
     floating-point work as XLA counts it, ``update_gflop_per_s`` the rate one update per call
     ran at: with them, the least time the recipe's updates can add to a push in sequence.
-    ``chunk_ticks``: the loops' ticks per chunk (fewer: a quicker, noisier figure; the tests')."""
+    ``chunk_ticks``: the loops' ticks per chunk (fewer: a quicker, noisier figure; the tests').
+    ``loop_hidden``: the loops' agent's layer widths, default the recipe's (the tests' are
+    small: a loop's chunk compiles in seconds at [256, 256], and its figures' plumbing is the
+    same at any width)."""
     out: dict[str, float] = {}
     _updates(out, repeats)
-    _loops(out, repeats, chunk_ticks)
+    _loops(out, repeats, chunk_ticks, loop_hidden)
     return out
