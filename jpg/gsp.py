@@ -9,7 +9,6 @@ impure part: it loops over epochs, keeps the best parameters, and records the cu
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -186,17 +185,10 @@ def _trainer(cfg: GSPConfig, steps_per_epoch: int, y_train: np.ndarray):
     return made
 
 
-@functools.lru_cache(maxsize=16)
-def _jitted_init(model: GSP):
-    """``model.init`` jitted, once per model in a process: the same parameters, bit for bit, as
-    running it op by op, which compiles each small operation apart."""
-    return jax.jit(model.init)
-
-
 def init_state(cfg: GSPConfig, model: GSP, tx, latent_dim: int) -> GSPState:
     key = jax.random.key(cfg.seed)
     k_init, k_run = jax.random.split(key)
-    params = _jitted_init(model)(k_init, jnp.zeros((1, latent_dim)))["params"]
+    params = model.init(k_init, jnp.zeros((1, latent_dim)))["params"]
     return GSPState(
         step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rng=jax.random.key_data(k_run)
     )

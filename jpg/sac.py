@@ -23,9 +23,8 @@ from explicit keys.
 
 from __future__ import annotations
 
-import functools
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 import jax
@@ -162,13 +161,6 @@ class SAC:
         return -float(self.action_dim) if te is None else float(te)
 
     def init(self, key: jax.Array) -> SACState:
-        """Fresh networks (the target a copy of the critic) and optimiser states from ``key``.
-        One jitted call, compiled once per agent in a process: bit for bit what running it op
-        by op gives (``tests/test_sac.py``), which compiled each of its many small operations
-        apart, some seconds an agent."""
-        return _jitted_init(replace(self, cfg=replace(self.cfg, hidden=tuple(self.cfg.hidden))))(key)
-
-    def _init(self, key: jax.Array) -> SACState:
         ka, kc = jax.random.split(key)
         obs = jnp.zeros((1, self.obs_dim))
         act = jnp.zeros((1, self.action_dim))
@@ -289,8 +281,3 @@ def transition_example(obs_dim: int, action_dim: int) -> dict:
         "next_obs": jnp.zeros(obs_dim, jnp.float32),
         "done": jnp.zeros((), jnp.float32),
     }
-
-
-@functools.lru_cache(maxsize=16)
-def _jitted_init(agent: SAC):
-    return jax.jit(agent._init)

@@ -77,19 +77,3 @@ def test_a_second_training_with_the_same_settings_reuses_the_compiled_code_and_g
     # other labels (another class weight for weighted BCE) get their own functions
     other = gsp._trainer(cfg, len(zt) // cfg.batch_size, 1 - yt)
     assert other is not gsp._trainer(cfg, len(zt) // cfg.batch_size, yt)
-
-
-def test_init_state_is_compiled_and_gives_what_op_by_op_gives():
-    """The jitted init gives the parameters of the model's init run op by op, bit for bit."""
-    import jax
-
-    cfg = gsp.GSPConfig(hidden=(16, 8), seed=4)
-    model = gsp.make_model(cfg)
-    tx = gsp.make_optimizer(cfg, 10)
-    state = gsp.init_state(cfg, model, tx, 12)
-    k_init = jax.random.split(jax.random.key(cfg.seed))[0]  # as init_state splits its seed
-    eager = model.init(k_init, np.zeros((1, 12), np.float32))["params"]  # op by op, as before
-    a, b = jax.tree_util.tree_leaves(state.params), jax.tree_util.tree_leaves(eager)
-    assert len(a) == len(b) == 6  # three layers' kernels and biases
-    for x, y in zip(a, b, strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

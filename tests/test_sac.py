@@ -242,23 +242,3 @@ def test_sample_action_log_prob_is_that_of_its_own_u(mean, log_std):
     ref = _ref_squashed_log_prob(u, mean, log_std)
     np.testing.assert_allclose(logp, ref, rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(sac.squashed_log_prob(u, mean, log_std), ref, rtol=1e-5, atol=1e-3)
-
-
-@pytest.mark.parametrize("hidden", [[16, 16], (32,)])
-def test_init_is_one_compiled_call_with_what_op_by_op_gives(hidden):
-    """The jitted init gives bit for bit the arrays that its body gives run op by op, as init
-    ran before it was jitted (a list of widths too); a second agent of the same shape reuses
-    the compiled function."""
-    agent = sac.SAC(sac.SACConfig(hidden=hidden, init_alpha=0.1), 9, 3)
-    key = jax.random.PRNGKey(5)
-    state = agent.init(key)
-    eager = agent._init(key)  # not traced: each operation dispatched on its own
-    leaves, want = jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(eager)
-    assert len(leaves) == len(want) > 0
-    for a, b in zip(leaves, want, strict=True):
-        assert np.asarray(a).dtype == np.asarray(b).dtype
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert float(jnp.exp(state.log_alpha)) == pytest.approx(0.1)
-    before = sac._jitted_init.cache_info().hits
-    sac.SAC(sac.SACConfig(hidden=tuple(hidden), init_alpha=0.1), 9, 3).init(key)
-    assert sac._jitted_init.cache_info().hits == before + 1
