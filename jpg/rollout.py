@@ -208,12 +208,20 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
     of the run and the agent's initial seed, the same policy settings and latent
     standardisation, the same predictor functions and observation shapes. A resumed run, or
     another training seed in the same process, then compiles nothing again. The host is
-    not part of the computation: the chunk calls the host whose index it is given.
+    not part of the computation: the chunk calls the host whose index it is given. Nor are
+    the thresholds, rewards and learning start (:data:`_KNOBS`): the chunk takes them as
+    values, so runs that differ only in them share one compiled chunk.
     """
     index = next(_NEXT_HOST)
     _HOSTS[index] = host
+    knobs = _knobs(cfg)
+    neutral = replace(
+        cfg, first_seed=0, total_steps=1, ckpt_every=1, agent=replace(cfg.agent, seed=0, learning_starts=0)
+    )
+    defaults = {f.name: f.default for f in fields(SACStageConfig)}
+    neutral = replace(neutral, **{k: defaults[k] for k in _KNOBS if k != "learning_starts"})
     key = (
-        json.dumps(to_dict(replace(cfg, first_seed=0, total_steps=1, ckpt_every=1, agent=replace(cfg.agent, seed=0)))),
+        json.dumps(to_dict(neutral)),
         policy.uses_p,
         policy.action_frame,
         policy.aligned,
@@ -229,22 +237,34 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
             _CHUNKS.popitem(last=False)
     _CHUNKS.move_to_end(key)
     compiled, i = _CHUNKS[key], jnp.asarray(index, jnp.int32)
-    return lambda c, ae_params, gsp_params: compiled(c, ae_params, gsp_params, i)
+    return lambda c, ae_params, gsp_params: compiled(c, ae_params, gsp_params, i, knobs)
+
+
+# the settings a chunk takes as values, not as constants of its computation
+_KNOBS = ("tau_threshold", "reward_threshold", "latent_delta", "grasp_reward", "learning_starts")
+
+
+def _knobs(cfg: SACStageConfig) -> dict[str, jax.Array]:
+    """:data:`_KNOBS` of ``cfg`` as the arrays the chunk takes (float32; the learning start int32)."""
+    out = {k: jnp.asarray(getattr(cfg, k), jnp.float32) for k in _KNOBS if k != "learning_starts"}
+    out["learning_starts"] = jnp.asarray(cfg.agent.learning_starts, jnp.int32)
+    return out
 
 
 def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
-    """The jitted ``chunk(carry, ae_params, gsp_params, host_index) -> carry``."""
+    """The jitted ``chunk(carry, ae_params, gsp_params, host_index, knobs) -> carry``
+    (``knobs``: :func:`_knobs`)."""
     agent = policy.agent
     sac_cfg = cfg.agent
     use_p = cfg.reward in GSP_REWARDS
 
-    def tick(c: Carry, key, ae_params, gsp_params, host) -> tuple[Carry, None]:
+    def tick(c: Carry, key, ae_params, gsp_params, host, kn) -> tuple[Carry, None]:
         k_rand, k_act, k_upd = jax.random.split(key, 3)
         is_push = c.mode == PUSH
         o = policy.features(c.z, c.p)
         random_a = jax.random.uniform(k_rand, (agent.action_dim,), minval=-1.0, maxval=1.0)
         policy_a, _ = policy.act(c.sac.actor, c.z, c.p, c.theta, k_act)
-        a = jnp.where(c.env_steps < sac_cfg.learning_starts, random_a, policy_a)
+        a = jnp.where(c.env_steps < kn["learning_starts"], random_a, policy_a)
         pushes2 = c.pushes + 1
         trunc = pushes2 >= cfg.max_pushes
         # the latent reward's grasp bonus: grasp in the same tick as the last push, so that
@@ -255,7 +275,7 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
         world_a = policy.to_world(a, c.theta)
 
         def learn_from(buf, key):  # this push's updates (none before learning starts)
-            learn = is_push & (env_steps >= sac_cfg.learning_starts) & (buf.size >= 1)
+            learn = is_push & (env_steps >= kn["learning_starts"]) & (buf.size >= 1)
             return jax.lax.cond(
                 learn,
                 lambda s: agent.update_many(s, buf, key, sac_cfg.updates_per_step),
@@ -273,11 +293,11 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
         out = reply.left_workspace
         if use_p:  # Eq. 2
-            r = jnp.where(p2 > cfg.reward_threshold, 1.0 + (p2 - c.p), -1.0)
-            term = (p2 >= cfg.tau_threshold) | out
+            r = jnp.where(p2 > kn["reward_threshold"], 1.0 + (p2 - c.p), -1.0)
+            term = (p2 >= kn["tau_threshold"]) | out
         else:
-            moved = jnp.linalg.norm(z2 - c.z) > cfg.latent_delta * (jnp.linalg.norm(c.z) + 1e-6)  # the scene changed
-            r = jnp.where(moved, 1.0, -1.0) + jnp.where(reply.grasp_success, cfg.grasp_reward, 0.0)
+            moved = jnp.linalg.norm(z2 - c.z) > kn["latent_delta"] * (jnp.linalg.norm(c.z) + 1e-6)  # the scene changed
+            r = jnp.where(moved, 1.0, -1.0) + jnp.where(reply.grasp_success, kn["grasp_reward"], 0.0)
             term = out
         r = jnp.where(out, -1.0, r)  # pushing the target out of the workspace fails the episode
         trans = {
@@ -290,7 +310,7 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
         buf = replay.add(c.buf, trans, valid=is_push)
         if not cfg.overlap_env:
             sac_state, metrics = learn_from(buf, k_upd)
-        fresh_next = jnp.where(use_p & (p2 >= cfg.tau_threshold), SKIP, PUSH)
+        fresh_next = jnp.where(use_p & (p2 >= kn["tau_threshold"]), SKIP, PUSH)
         next_mode = jnp.where(is_push, jnp.where(term | trunc, END, PUSH), fresh_next).astype(jnp.int32)
         new = Carry(
             sac=sac_state,
@@ -308,9 +328,9 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
         )
         return new, None
 
-    def chunk(c: Carry, ae_params, gsp_params, host) -> Carry:
+    def chunk(c: Carry, ae_params, gsp_params, host, kn) -> Carry:
         key, sub = jax.random.split(c.key)
-        body = lambda carry, k: tick(carry, k, ae_params, gsp_params, host)
+        body = lambda carry, k: tick(carry, k, ae_params, gsp_params, host, kn)
         c, _ = jax.lax.scan(body, c, jax.random.split(sub, cfg.chunk_ticks))
         return c.replace(key=key)
 

@@ -136,18 +136,31 @@ class _ScriptedEnv:
         return self._obs(0.9 if out else p, visible=not out), 0.0, out, False, {"target_in_workspace": not out}
 
 
-def _scripted_chunk(cfg, host, latent=4):
-    """The jitted chunk over a :class:`_ScriptedEnv` host (the latent is the pixels' P,
-    which the "GSP" reads back), and the carry after its first run from START."""
-    import jax
+_SCRIPTED_LATENT = 4
+
+
+def _scripted_encode(params, rgb, depth, mask):
+    """The scripted "encoder": the pixels' P, in every one of the latent's entries."""
     import jax.numpy as jnp
 
-    encode = lambda params, rgb, depth, mask: jnp.broadcast_to(
-        rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0, (rgb.shape[0], latent)
-    )
-    policy = rollout.make_policy(cfg, latent, aligned=False)
-    chunk = rollout.make_chunk(cfg, policy, host, encode, lambda params, z: z[:, 0])
-    return chunk, chunk(rollout.init_carry(cfg, policy.agent, latent, jax.random.PRNGKey(0)), None, None)
+    p = rgb[..., 0].astype(jnp.float32).mean(axis=(1, 2))[:, None] / 255.0
+    return jnp.broadcast_to(p, (rgb.shape[0], _SCRIPTED_LATENT))
+
+
+def _scripted_prob(params, z):
+    """The scripted "GSP": reads P back from the latent."""
+    return z[:, 0]
+
+
+def _scripted_chunk(cfg, host):
+    """The jitted chunk over a :class:`_ScriptedEnv` host (the latent is the pixels' P,
+    which the "GSP" reads back), and the carry after its first run from START. The same
+    functions each time: chunks whose settings match are compiled once (rollout.make_chunk)."""
+    import jax
+
+    policy = rollout.make_policy(cfg, _SCRIPTED_LATENT, aligned=False)
+    chunk = rollout.make_chunk(cfg, policy, host, _scripted_encode, _scripted_prob)
+    return chunk, chunk(rollout.init_carry(cfg, policy.agent, _SCRIPTED_LATENT, jax.random.PRNGKey(0)), None, None)
 
 
 def _scripted_buffer(cfg, script):
@@ -292,3 +305,30 @@ def test_host_start_and_finish_pair_up_and_pass_env_errors_on():
         host.finish(0, 0.0)
     host.start(np.int32(rollout.START), np.zeros(3, np.float32), np.bool_(False), stats)  # usable again
     assert host.finish(0, 0.0).mask.sum() == 4
+
+
+def test_runs_that_differ_in_thresholds_rewards_or_learning_start_share_one_compiled_chunk(predictor):
+    """tau, the reward threshold and the learning start are values the chunk takes, not
+    constants compiled into it (test_threshold_zero_skips_every_scene runs tau = 0 on the
+    chunk compiled for tau > 1); the layers' widths are part of the computation."""
+    env = PushGraspEnv()
+    enc, prob = predictor.pure_functions()
+    latent = predictor.ae_cfg.latent_dim
+    before = set(rollout._CHUNKS)
+    agent = SACConfig(hidden=(16, 16), batch_size=8, buffer_size=64, learning_starts=50)
+    for kw in ({}, {"tau_threshold": 0.0}, {"reward_threshold": 0.7}, {"agent": agent}):
+        cfg = _cfg(**kw)
+        rollout.make_chunk(cfg, rollout.make_policy(cfg, latent), rollout.PushHost(env, 0, 3), enc, prob)
+    assert len(set(rollout._CHUNKS) - before) <= 1  # one, or none if an earlier test made it
+    assert rollout._knobs(_cfg(tau_threshold=0.0, agent=agent)) == {
+        "tau_threshold": 0.0,
+        "reward_threshold": 0.5,
+        "latent_delta": 0.02,
+        "grasp_reward": 1.0,
+        "learning_starts": 50,
+    }
+    shared = set(rollout._CHUNKS)
+    wide = _cfg(agent=SACConfig(hidden=(32, 16), batch_size=8, buffer_size=64, learning_starts=4))
+    rollout.make_chunk(wide, rollout.make_policy(wide, latent), rollout.PushHost(env, 0, 3), enc, prob)
+    assert len(set(rollout._CHUNKS) - shared) == 1
+    env.close()
