@@ -66,6 +66,14 @@ def inline(recipe):
 _SMOKE_FIXTURES = {"readme_smoke_run", "smoke_workdir"}
 _LAUNCHED: list = []
 _ONE_GROUP_PER_TEST = {"tests/test_bench.py"}
+# the files whose smoke-run tests take longest (30-40 s each under xdist, 2026-12-21), longest first
+_LONG_SMOKE_GROUPS = (
+    "tests/test_train.py",
+    "tests/test_notebooks.py",
+    "tests/test_ablation.py",
+    "tests/test_ray.py",
+    "tests/eval/test_cli.py",
+)
 _SMOKE_DIR = "readme-smoke"  # in the session's shared base folder (pytest-xdist's workers' parent)
 
 # The README's command, run by a small launcher that writes its return code when it ends: under
@@ -127,7 +135,10 @@ def pytest_collection_modifyitems(session, config, items):
             item.add_marker(pytest.mark.xdist_group(group))
     if not needs or config.option.collectonly:
         return
-    items[:] = [i for i in items if i not in needs] + [i for i in items if i in needs]
+    # the smoke run's longest groups first, so that the last group a worker takes is a short one
+    first = {path: rank for rank, path in enumerate(_LONG_SMOKE_GROUPS)}
+    later = sorted((i for i in items if i in needs), key=lambda i: first.get(i.nodeid.split("::")[0], len(first)))
+    items[:] = [i for i in items if i not in needs] + later
     _start_readme_smoke_run(_shared_base(config))
 
 

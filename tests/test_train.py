@@ -44,12 +44,16 @@ def test_smoke_recipe_produces_every_output(smoke_workdir):
     assert m["sizes"]["test"] > 0 and len(m["history"]["val_accuracy"]) >= 1
 
 
-def test_finished_stages_are_skipped(smoke_workdir, capsys):
-    before = (smoke_workdir / "stages" / "gsp.json").read_text()
-    train.run(train.load_recipe("train/smoke.toml"), smoke_workdir, progress=False)
+def test_finished_stages_are_skipped(smoke_workdir, tmp_path, capsys):
+    # on a copy: the run takes the workdir's lock and writes its recipe, and the shared
+    # smoke workdir is read by tests running beside this one (pytest-xdist)
+    work = tmp_path / "wd"
+    shutil.copytree(smoke_workdir, work)
+    before = (work / "stages" / "gsp.json").read_text()
+    train.run(train.load_recipe("train/smoke.toml"), work, progress=False)
     out = capsys.readouterr().out
     assert out.count("finished earlier, skipped") == 5
-    assert (smoke_workdir / "stages" / "gsp.json").read_text() == before
+    assert (work / "stages" / "gsp.json").read_text() == before
 
 
 def test_interrupted_ae_resumes_to_the_same_result(smoke_workdir, tmp_path, monkeypatch):
@@ -120,12 +124,13 @@ def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
     assert not work.exists()
 
 
-def test_workdir_of_another_recipe_is_refused(smoke_workdir):
+def test_workdir_of_another_recipe_is_refused(smoke_workdir, tmp_path):
     other = train.load_recipe("train/smoke.toml")
-
+    work = tmp_path / "wd"  # a copy: the shared smoke workdir is read by tests beside this one
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
     other = replace(other, gsp=replace(other.gsp, epochs=7))
     with pytest.raises(ConfigError, match=r"finished stage 'gsp' used another \[gsp\] section"):
-        train.run(other, smoke_workdir, progress=False)
+        train.run(other, work, progress=False)
 
 
 def test_sections_of_unfinished_stages_may_change(tmp_path):
