@@ -1,4 +1,5 @@
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -10,14 +11,17 @@ from pathlib import Path
 # that owns it removes it at the end). No size limit: with one, JAX locks the folder and lists it
 # at every write, which cost more system time than the cache saved; an entry read while another
 # process writes it fails to decompress, and JAX then compiles (with a warning).
-if "JPG_TEST_JAX_CACHE" not in os.environ:
+# Only under pytest: a script that imports this module for its helpers gets no folder that
+# nothing would remove.
+if "pytest" in sys.modules and "JPG_TEST_JAX_CACHE" not in os.environ:
     os.environ["JPG_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="jpg-test-jax-cache-")
     os.environ["JPG_TEST_JAX_CACHE_OWNER"] = str(os.getpid())
-os.environ.update(
-    JAX_COMPILATION_CACHE_DIR=os.environ["JPG_TEST_JAX_CACHE"],
-    JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
-    JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
-)
+if "JPG_TEST_JAX_CACHE" in os.environ:
+    os.environ.update(
+        JAX_COMPILATION_CACHE_DIR=os.environ["JPG_TEST_JAX_CACHE"],
+        JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+        JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
+    )
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
