@@ -209,17 +209,21 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
     standardisation, the same predictor functions and observation shapes. A resumed run, or
     another training seed in the same process, then compiles nothing again. The host is
     not part of the computation: the chunk calls the host whose index it is given. Nor are
-    the thresholds, rewards and learning start (:data:`_KNOBS`): the chunk takes them as
+    the thresholds, rewards and learning start (:func:`_knobs`): the chunk takes them as
     values, so runs that differ only in them share one compiled chunk.
     """
     index = next(_NEXT_HOST)
     _HOSTS[index] = host
     knobs = _knobs(cfg)
+    plain = SACStageConfig()  # the knobs' defaults, which every reward accepts
     neutral = replace(
-        cfg, first_seed=0, total_steps=1, ckpt_every=1, agent=replace(cfg.agent, seed=0, learning_starts=0)
+        cfg,
+        first_seed=0,
+        total_steps=1,
+        ckpt_every=1,
+        agent=replace(cfg.agent, seed=0, learning_starts=0),
+        **{k: getattr(plain, k) for k in _KNOBS},
     )
-    defaults = {f.name: f.default for f in fields(SACStageConfig)}
-    neutral = replace(neutral, **{k: defaults[k] for k in _KNOBS if k != "learning_starts"})
     key = (
         json.dumps(to_dict(neutral)),
         policy.uses_p,
@@ -240,13 +244,15 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
     return lambda c, ae_params, gsp_params: compiled(c, ae_params, gsp_params, i, knobs)
 
 
-# the settings a chunk takes as values, not as constants of its computation
-_KNOBS = ("tau_threshold", "reward_threshold", "latent_delta", "grasp_reward", "learning_starts")
+# the settings a chunk takes as values, not as constants of its computation (and the agent's
+# learning_starts)
+_KNOBS = ("tau_threshold", "reward_threshold", "latent_delta", "grasp_reward")
 
 
 def _knobs(cfg: SACStageConfig) -> dict[str, jax.Array]:
-    """:data:`_KNOBS` of ``cfg`` as the arrays the chunk takes (float32; the learning start int32)."""
-    out = {k: jnp.asarray(getattr(cfg, k), jnp.float32) for k in _KNOBS if k != "learning_starts"}
+    """:data:`_KNOBS` of ``cfg`` (float32) and the agent's ``learning_starts`` (int32): the
+    values the chunk takes."""
+    out = {k: jnp.asarray(getattr(cfg, k), jnp.float32) for k in _KNOBS}
     out["learning_starts"] = jnp.asarray(cfg.agent.learning_starts, jnp.int32)
     return out
 

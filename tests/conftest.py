@@ -13,9 +13,9 @@ from pathlib import Path
 # process writes it fails to decompress, and JAX then compiles (with a warning).
 # Only under pytest: a script that imports this module for its helpers gets no folder that
 # nothing would remove.
-if "pytest" in sys.modules and "JPG_TEST_JAX_CACHE" not in os.environ:
+_MADE_JAX_CACHE = "pytest" in sys.modules and "JPG_TEST_JAX_CACHE" not in os.environ
+if _MADE_JAX_CACHE:
     os.environ["JPG_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="jpg-test-jax-cache-")
-    os.environ["JPG_TEST_JAX_CACHE_OWNER"] = str(os.getpid())
 if "JPG_TEST_JAX_CACHE" in os.environ:
     os.environ.update(
         JAX_COMPILATION_CACHE_DIR=os.environ["JPG_TEST_JAX_CACHE"],
@@ -106,7 +106,6 @@ def _start_readme_smoke_run(base: Path) -> None:
     unless another process of this session started it already (the folder exists)."""
     import shutil
     import subprocess
-    import sys
 
     root = base / _SMOKE_DIR
     try:
@@ -154,7 +153,7 @@ def pytest_sessionfinish(session, exitstatus):
     config = session.config
     if hasattr(config, "workerinput"):
         return
-    if os.environ.get("JPG_TEST_JAX_CACHE_OWNER") == str(os.getpid()):
+    if _MADE_JAX_CACHE:
         import shutil
 
         shutil.rmtree(os.environ["JPG_TEST_JAX_CACHE"], ignore_errors=True)
