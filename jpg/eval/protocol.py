@@ -26,7 +26,7 @@ import numpy as np
 from jpg.eval import cases as cases_lib
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
-from jpg.eval.stats import across_seeds, at_grasp, mean_table, metrics, paired_scenes, paired_tcr
+from jpg.eval.stats import across_seeds, at_grasp, mean_table, metrics, paired_scenes, paired_tcr, seeds_scenes_ci
 from jpg.executor import Executor
 from jpg.recipe import TAU_RULES, Recipe, check_seeds
 from jpg.workdir import PROJECT_ROOT
@@ -164,9 +164,12 @@ def strata(episodes: dict[str, list[list[dict]]], tau: float) -> dict:
     every method: the GSP on the scene as reset) is below ``tau`` (ours'), where a gated
     method pushes, and on the others; and by terciles of the target's visible share at the
     start (``visible``: :meth:`jpg.sim.env.PushGraspEnv.target_visibility`, the same for
-    every method), the tercile edges being that share's quantiles over the scenes.
-    ``{"below_tau": {"scenes", method: tcr}, "at_or_above_tau": ..., "visible_terciles":
-    {"edges", "low", "mid", "high"}}``, each TCR over the method's training seeds' episodes."""
+    every method). The targets seen whole (share 1: most of them) are one stratum,
+    ``whole``; the terciles ``low``, ``mid`` and ``high`` split the partly hidden ones, their
+    ``edges`` being that share's quantiles over those scenes (with the ties at 1 among them,
+    terciles over every scene would merge). ``{"below_tau": {"scenes", method: tcr},
+    "at_or_above_tau": ..., "visible_terciles": {"edges", "low", "mid", "high", "whole"}}``,
+    each TCR over the method's training seeds' episodes."""
     first = next(iter(episodes.values()))[0]
 
     def row(idx):
@@ -182,12 +185,15 @@ def strata(episodes: dict[str, list[list[dict]]], tau: float) -> dict:
     }
     if first and all("visible" in e for e in first):  # records of older code lack it
         vis = np.array([e["visible"] for e in first], float)
-        lo, hi = (float(q) for q in np.quantile(vis, [1 / 3, 2 / 3]))
+        whole = vis >= 1.0 - 1e-9  # most targets are fully seen: their ties would merge the terciles
+        part = vis[~whole]
+        lo, hi = (float(q) for q in np.quantile(part, [1 / 3, 2 / 3])) if len(part) else (math.nan, math.nan)
         out["visible_terciles"] = {
             "edges": [lo, hi],
-            "low": row([i for i, v in enumerate(vis) if v <= lo]),
-            "mid": row([i for i, v in enumerate(vis) if lo < v <= hi]),
-            "high": row([i for i, v in enumerate(vis) if v > hi]),
+            "low": row([i for i, v in enumerate(vis) if not whole[i] and v <= lo]),
+            "mid": row([i for i, v in enumerate(vis) if not whole[i] and lo < v <= hi]),
+            "high": row([i for i, v in enumerate(vis) if not whole[i] and v > hi]),
+            "whole": row([i for i in range(len(vis)) if whole[i]]),
         }
     return out
 
@@ -324,12 +330,16 @@ def _aggregate(per_seed: list[dict], eps: dict, methods) -> tuple[dict, dict]:
     """Table I's ``methods`` and ``paired`` from the per-seed tables (one seed: its table)."""
     if len(per_seed) == 1:
         return per_seed[0]["methods"], per_seed[0]["paired"]
-    # a trained policy: the mean over its seeds with a t-interval across them; a method
-    # without a training seed ran the same episodes for every seed: its one table
-    table = {
-        m: mean_table([t["methods"][m] for t in per_seed]) if methods_lib.get(m).policy else per_seed[0]["methods"][m]
-        for m in methods
-    }
+    # a trained policy: the mean over its seeds, its ``ci`` from a two-level bootstrap
+    # (seeds, then scenes) and ``across`` the t-intervals across seeds with the scenes fixed;
+    # a method without a training seed ran the same episodes for every seed: its one table
+    table = {}
+    for m in methods:
+        if methods_lib.get(m).policy:
+            table[m] = mean_table([t["methods"][m] for t in per_seed])
+            table[m]["ci"] = seeds_scenes_ci(eps[m])
+        else:
+            table[m] = per_seed[0]["methods"][m]
     paired = {}
     for m in per_seed[0]["paired"]:
         both = paired_scenes(eps["ours"], eps[m])  # seeds and scenes: the interval includes the scenes

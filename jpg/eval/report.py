@@ -207,8 +207,9 @@ def table(results: dict) -> str:
     n = len(results.get("seeds", [])) or (ms[names[0]]["episodes"] if names else 0)
     k = len(results.get("training_seeds", [0]))
     spread = (
-        f"; a trained policy's figures are the means over {k} training seeds, with 95% t-intervals across them, "
-        "the other methods' Wilson (bootstrap for APC) intervals over the scenes"
+        f"; a trained policy's figures are the means over {k} training seeds, with 95% intervals from a "
+        "two-level bootstrap (training seeds, then scenes), the other methods' Wilson (bootstrap for APC and "
+        "PSR) intervals over the scenes: every interval holds the scenes' variance"
         if k > 1
         else " (brackets: 95% intervals)"
     )
@@ -272,7 +273,7 @@ def _per_seed_lines(results: dict) -> list[str]:
     names = _in_order(results["methods"])
     lines = [
         f"Trained with {len(per)} seeds {results['training_seeds']}: the table gives the means over seeds with "
-        "95% t-intervals across them (a trained method) or Wilson intervals over the scenes (the others). Per "
+        "95% intervals over seeds and scenes (a trained method) or over the scenes (the others). Per "
         "seed, each method's TCR, and ours against each other method with its exact McNemar p (that seed's "
         "scene pairs):",
         "",
@@ -333,10 +334,13 @@ def _diagnostics(results: dict) -> list[str]:
         if vt:
             lo, hi = vt["edges"]
             for key, label in (
-                ("low", f"visible <= {lo:.2f}"),
-                ("mid", f"{lo:.2f} < visible <= {hi:.2f}"),
-                ("high", f"visible > {hi:.2f}"),
+                ("low", f"partly hidden, visible <= {lo:.2f}"),
+                ("mid", f"partly hidden, {lo:.2f} < visible <= {hi:.2f}"),
+                ("high", f"partly hidden, visible > {hi:.2f}"),
+                ("whole", "seen whole (visible = 1)"),
             ):
+                if key not in vt:  # results of older code
+                    continue
                 cells = [f"{100 * vt[key][m]:.1f}%" if vt[key]["scenes"] else "-" for m in names]
                 lines.append(f"| {label} ({vt[key]['scenes']}) | " + " | ".join(cells) + " |")
     return [*lines, ""]

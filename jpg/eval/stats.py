@@ -188,6 +188,42 @@ def paired_scenes(ours: list[list[dict]], other: list[list[dict]], n_boot: int =
     }
 
 
+def seeds_scenes_ci(per_seed: list[list[dict]], n_boot: int = 2000, seed: int = 0) -> dict:
+    """A trained method's Table I intervals over training seeds and scenes (``[seed][scene]``
+    episode lists, the same scenes for every seed): a two-level percentile bootstrap (draw
+    the seeds, then the scenes, each with replacement) of each figure as a ratio of sums over
+    the drawn episodes (GSR: successes / grasps; TCR: successes / episodes; APC: pushes /
+    episodes; PSR: rises / pushes), so the interval holds the scenes' variance as well as
+    the seeds'. ``{"gsr", "tcr", "apc", "psr"}: (lo, hi)``."""
+    k, n = len(per_seed), len(per_seed[0]) if per_seed else 0
+    if k == 0 or n == 0 or any(len(eps) != n for eps in per_seed):
+        raise ValueError(f"need every seed's episodes on the same scenes, got lengths {[len(e) for e in per_seed]}")
+
+    def arr(f):
+        return np.array([[f(e) for e in eps] for eps in per_seed], float)  # (seeds, scenes)
+
+    parts = {
+        "gsr": (arr(lambda e: e["grasp_success"]), arr(lambda e: e["grasped"])),
+        "tcr": (arr(lambda e: e["grasp_success"]), np.ones((k, n))),
+        "apc": (arr(lambda e: e["pushes"]), np.ones((k, n))),
+        "psr": (arr(lambda e: sum(b > a for a, b in zip(e["p"][:-1], e["p"][1:]))), arr(lambda e: e["pushes"])),
+    }
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(0, k, (n_boot, k))
+    scenes = rng.integers(0, n, (n_boot, n))
+    out = {}
+    for name, (num, den) in parts.items():
+        top = num[seeds[:, :, None], scenes[:, None, :]].sum(axis=(1, 2))
+        bot = den[seeds[:, :, None], scenes[:, None, :]].sum(axis=(1, 2))
+        ratio = np.where(bot > 0, top / np.maximum(bot, 1), np.nan)
+        out[name] = (
+            (float(np.nanquantile(ratio, 0.025)), float(np.nanquantile(ratio, 0.975)))
+            if np.isfinite(ratio).any()
+            else (math.nan, math.nan)
+        )
+    return out
+
+
 def psr_interval(episodes: list[dict], n_boot: int = 2000, seed: int = 0) -> tuple[float, float]:
     """PSR's 95% interval resampling episodes (a push's success is not independent of the
     other pushes of its episode): the percentile bootstrap of sum(rises) / sum(pushes)."""

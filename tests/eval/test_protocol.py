@@ -131,8 +131,13 @@ def test_smoke_results_table(smoke_workdir):
     assert st["below_tau"]["scenes"] + st["at_or_above_tau"]["scenes"] == recipe.eval.num_scenes
     vt = st["visible_terciles"]  # by the target's visible share at the start, the same for every method
     visible = sorted({e["seed"]: e["visible"] for e in eps if e["seed"] in res["seeds"]}.values())
-    assert vt["edges"][0] <= vt["edges"][1] and vt["edges"][0] >= visible[0] and vt["edges"][1] <= visible[-1]
-    assert sum(vt[k]["scenes"] for k in ("low", "mid", "high")) == recipe.eval.num_scenes
+    part = [v for v in visible if v < 1.0]  # the terciles split the partly hidden targets
+    assert vt["whole"]["scenes"] == len(visible) - len(part)
+    if part:
+        assert part[0] <= vt["edges"][0] <= vt["edges"][1] <= part[-1]
+        assert vt["low"]["scenes"] == sum(v <= vt["edges"][0] for v in part)
+        assert vt["high"]["scenes"] == sum(v > vt["edges"][1] for v in part)
+    assert sum(vt[k]["scenes"] for k in ("low", "mid", "high", "whole")) == recipe.eval.num_scenes
     assert all(0.0 < v <= 1.0 for v in visible)
     # the other gated methods at ours' tau too, paired with ours on the same scenes
     at = res["at_ours_tau"]

@@ -124,6 +124,38 @@ def test_sign_flip_p_and_the_two_level_interval():
         stats.paired_scenes([eps(better)], [eps(base)[::-1]])
 
 
+def test_seeds_scenes_interval_holds_the_scenes_variance():
+    rng = np.random.default_rng(3)
+    succ = rng.random(300) < 0.8
+
+    def run(success, pushes=1):
+        return [
+            {"grasp_success": bool(s), "grasped": True, "pushes": pushes, "p": [0.2, 0.6][: pushes + 1]}
+            for s in success
+        ]
+
+    # three seeds with the same episodes: the t-interval across them has no width, but the
+    # scenes still vary, and the two-level interval is about the scenes' Wilson interval
+    same = [run(succ)] * 3
+    across = stats.across_seeds([succ.mean()] * 3)["ci"]
+    ci = stats.seeds_scenes_ci(same)
+    assert across[0] == pytest.approx(across[1])
+    lo, hi = ci["tcr"]
+    wlo, whi = stats.wilson(int(succ.sum()), len(succ))
+    assert lo < succ.mean() < hi and hi - lo == pytest.approx(whi - wlo, rel=0.25)
+    assert ci["apc"] == (1.0, 1.0) and ci["psr"] == (1.0, 1.0)  # every episode: one push, P rose
+    # seeds that disagree widen it
+    other = rng.random(300) < 0.6
+    wide = stats.seeds_scenes_ci([run(succ), run(other), run(succ)])
+    assert wide["tcr"][1] - wide["tcr"][0] > hi - lo
+    # GSR is successes over grasps: episodes without a grasp do not count against it
+    half = [{**e, "grasped": bool(k % 2), "grasp_success": bool(k % 2)} for k, e in enumerate(run(succ))]
+    g = stats.seeds_scenes_ci([half] * 2)
+    assert g["gsr"] == (1.0, 1.0) and g["tcr"][0] < 0.5 < g["tcr"][1]
+    with pytest.raises(ValueError, match="same scenes"):
+        stats.seeds_scenes_ci([run(succ), run(succ[:10])])
+
+
 def test_psr_interval_resamples_episodes_not_pushes():
     # 20 episodes of 5 pushes each: all rise in half the episodes, none in the others. Pushes as
     # independent trials (Wilson over 100) would give about [0.40, 0.60]; episodes give a wider one
