@@ -143,7 +143,7 @@ def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scene
                 ax.plot(q["apc"], q["tcr"], "o", ms=13, mfc="none", mec=color)
     ax.set_xlabel("average push count (APC)")
     ax.set_ylabel("task completion rate (TCR)")
-    ax.set_title(f"Validation sweeps of {what} on {scenes} scenes (tau at each point; ringed: chosen)", fontsize=10)
+    ax.set_title(f"Validation sweeps of {what} on {scenes} scenes\n(tau at each point; ringed: chosen)", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     plots.save(fig, path)
