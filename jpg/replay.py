@@ -4,6 +4,8 @@
     buf = replay.add(buf, transition)               # overwrites the oldest when full
     buf = replay.add(buf, transition, valid=False)  # a no-op (for branch-free loops)
     batch = replay.sample(buf, key, 256)            # uniform over the stored transitions
+    small = replay.filled(buf)                      # for a checkpoint: the stored rows only
+    buf = replay.pad(small, capacity)               # and back (the rows past ``size`` are zeros)
 
 Every function is pure and jit-friendly: the buffer is a :class:`Replay` of arrays
 (``data`` with a leading capacity axis, ``ptr`` the next slot, ``size`` the number
@@ -64,3 +66,33 @@ def sample(buf: Replay, key: jax.Array, batch_size: int) -> Any:
     """
     idx = jax.random.randint(key, (batch_size,), 0, jnp.maximum(buf.size, 1))
     return jax.tree_util.tree_map(lambda x: x[idx], buf.data)
+
+
+def filled(buf: Replay) -> Replay:
+    """``buf`` with only its stored rows (``data[:size]``), for a checkpoint: a buffer of
+    capacity 100,000 that holds 10,000 transitions is saved at a tenth of its size. While it
+    is not full its transitions are rows ``0 .. size - 1`` and the rest are the zeros of
+    :func:`init`, so :func:`pad` gives back the same buffer, bit for bit."""
+    return first_rows(buf, int(buf.size))
+
+
+def first_rows(buf: Replay, n: int) -> Replay:
+    """``buf`` cut to its first ``n`` rows (a restore template for a :func:`filled` one)."""
+    return Replay(jax.tree_util.tree_map(lambda x: x[:n], buf.data), buf.ptr, buf.size)
+
+
+def pad(buf: Replay, capacity: int) -> Replay:
+    """A :func:`filled` buffer (or any of at most ``capacity`` rows) back at ``capacity``
+    rows, the new ones zeros."""
+    rows = buf.capacity
+    if rows > capacity or int(buf.size) != rows:
+        raise ValueError(
+            f"a filled buffer has size == rows <= capacity; got {int(buf.size)} stored, {rows} rows, "
+            f"capacity {capacity}"
+        )
+
+    def grow(x):
+        x = jnp.asarray(x)
+        return jnp.concatenate([x, jnp.zeros((capacity - rows, *x.shape[1:]), x.dtype)])
+
+    return Replay(jax.tree_util.tree_map(grow, buf.data), buf.ptr, buf.size)

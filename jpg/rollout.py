@@ -44,10 +44,11 @@ evaluation). The scan's state is a :class:`Carry`; each tick sends the host
 
 :func:`train` runs the scan in chunks of ``chunk_ticks`` ticks; between chunks the
 Python loop writes the episodes' JSON lines, updates the progress bar and (every
-``ckpt_every`` chunks) checkpoints the SAC state, the buffer, the RNG and the host's
-scene counter. The env's state is not pickled: on resume the host resets to the
-episode's seed and replays the pushes made so far (the simulator is deterministic), so a
-resumed run gives the same result as an uninterrupted one.
+``ckpt_every`` chunks) checkpoints the SAC state, the buffer (its stored rows only:
+:func:`jpg.replay.filled`), the RNG and the host's scene counter. The env's state is not
+pickled: on resume the host resets to the episode's seed and replays the pushes made so
+far (the simulator is deterministic), so a resumed run gives the same result as an
+uninterrupted one.
 """
 
 from __future__ import annotations
@@ -387,8 +388,13 @@ def train(
     carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed))
     chunks_done, seconds = 0, 0.0
     if ckpt.latest_step(run.ckpt) is not None:
-        carry = ckpt.restore(run.ckpt, template={"carry": carry})["carry"]
         meta = ckpt.metadata(run.ckpt)["user"]
+        # the buffer is saved with its stored rows only (older checkpoints: all of them)
+        rows = int(meta.get("buffer_rows", carry.buf.capacity))
+        small = carry.replace(buf=replay.first_rows(carry.buf, rows))
+        carry = ckpt.restore(run.ckpt, template={"carry": small})["carry"]
+        if rows != cfg.agent.buffer_size:
+            carry = carry.replace(buf=replay.pad(carry.buf, cfg.agent.buffer_size))
         host.restore(meta["host"])
         chunks_done, seconds = meta["chunks"], meta["seconds"]
         _truncate_lines(run.episodes, meta["host"]["num_episodes"])
@@ -432,8 +438,10 @@ def train(
                     "seconds": seconds,
                     "env_steps": steps_now,
                     "config": to_dict(cfg),
+                    "buffer_rows": int(carry.buf.size),  # the buffer's stored rows: all it saves
                 }
-                ckpt.save(run.ckpt, chunks_done, {"carry": jax.device_get(carry)}, meta, keep=2)
+                kept = carry.replace(buf=replay.filled(carry.buf))
+                ckpt.save(run.ckpt, chunks_done, {"carry": jax.device_get(kept)}, meta, keep=2)
                 if stop_after_chunks is not None and ran >= stop_after_chunks:
                     break
     bar.close()

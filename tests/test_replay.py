@@ -48,3 +48,24 @@ def test_add_is_pure():
 def test_capacity_must_be_positive():
     with pytest.raises(ValueError, match="capacity"):
         replay.init(0, _item(0.0))
+
+
+def test_filled_keeps_the_stored_rows_and_pad_gives_back_the_same_buffer():
+    buf = replay.init(8, _item(0.0))
+    for v in (1.0, 2.0, 3.0):
+        buf = replay.add(buf, _item(v))
+    small = replay.filled(buf)
+    assert small.capacity == 3 and int(small.size) == 3 and int(small.ptr) == 3
+    np.testing.assert_array_equal(small.data["r"], [1.0, 2.0, 3.0])
+    back = replay.pad(small, 8)
+    for a, b in zip(jax.tree_util.tree_leaves(back), jax.tree_util.tree_leaves(buf)):
+        np.testing.assert_array_equal(a, b)
+        assert a.dtype == b.dtype and a.shape == b.shape
+    # full (wrapped): every row is kept
+    for v in range(10):
+        buf = replay.add(buf, _item(float(v)))
+    assert replay.filled(buf).capacity == 8
+    empty = replay.filled(replay.init(8, _item(0.0)))
+    assert empty.capacity == 0 and replay.pad(empty, 8).capacity == 8
+    with pytest.raises(ValueError, match="capacity 2"):
+        replay.pad(small, 2)

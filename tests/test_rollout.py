@@ -49,6 +49,33 @@ def test_resume_equals_uninterrupted(tmp_path, predictor, overlap):
     assert [json.loads(x) for x in lines] == full.episodes
 
 
+def test_a_checkpoint_keeps_the_buffers_stored_rows_and_old_ones_still_resume(tmp_path, predictor):
+    import jax
+
+    from jpg import ckpt
+    from jpg.workdir import SACRun
+
+    cfg = _cfg()
+    full = _run(cfg, predictor, tmp_path / "full")
+    part = _run(cfg, predictor, tmp_path / "part", stop_after_chunks=2)
+    folder = SACRun.under(tmp_path / "part").ckpt
+    meta = ckpt.metadata(folder)["user"]
+    stored = int(part.carry.buf.size)
+    assert 0 < stored < cfg.agent.buffer_size and meta["buffer_rows"] == stored
+    saved = ckpt.restore(folder)["carry"]  # the plain state: the buffer's rows as saved
+    assert all(np.shape(x)[0] == stored for x in jax.tree_util.tree_leaves(saved["buf"]["data"]))
+    # a checkpoint of the earlier layout (the whole buffer, no buffer_rows) resumes the same
+    old = SACRun.under(tmp_path / "old")
+    old.root.mkdir(parents=True)
+    (old.root / "episodes.jsonl").write_text((tmp_path / "part" / "episodes.jsonl").read_text())
+    legacy = {k: v for k, v in meta.items() if k != "buffer_rows"}
+    ckpt.save(old.ckpt, meta["chunks"], {"carry": jax.device_get(part.carry)}, legacy, keep=2)
+    resumed = _run(cfg, predictor, tmp_path / "old")
+    assert resumed.episodes == full.episodes
+    for a, b in zip(jax.tree_util.tree_leaves(full.carry), jax.tree_util.tree_leaves(resumed.carry)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_episode_logic_with_unreachable_threshold(tmp_path, predictor):
     """tau > 1: no scene is skipped and every episode does max_pushes pushes, then grasps."""
     cfg = _cfg(total_steps=9)
