@@ -432,8 +432,9 @@ def compare_runs(
     """Ours of run ``a`` against ours of run ``b`` (two workdirs: a variant and its baseline)
     on the same validation scenes, each at the tau its own rule picks from its own
     validation sweep (:func:`validation_sweep`), paired by scene for each training seed,
-    and the mean difference over the seeds with its t-interval across them. The test
-    scenes are not touched."""
+    and the mean difference over the seeds with its t-interval across them (scenes fixed)
+    and, since 2026-12-22, ``ci_scenes`` and ``p_scenes`` over seeds and scenes
+    (:func:`jpg.eval.stats.paired_scenes`). The test scenes are not touched."""
     seeds = recipe_a.validation_seeds()
     if not seeds or seeds != recipe_b.validation_seeds():
         raise ValueError(
@@ -456,6 +457,7 @@ def compare_runs(
         side[name] = {"workdir": str(wd), "tau": tau, "gated_max_pushes": budget, "sweep": sweep, "episodes": eps}
     per_seed = [paired_tcr(x, y) for x, y in zip(side["a"]["episodes"], side["b"]["episodes"])]
     diffs = [d["diff"] for d in per_seed]
+    both = paired_scenes(side["a"]["episodes"], side["b"]["episodes"])  # seeds and scenes
     return {
         "block": "validation",
         "scenes": [seeds[0], seeds[-1]],
@@ -464,4 +466,6 @@ def compare_runs(
         "per_seed": per_seed,
         "diff": float(np.mean(diffs)),
         "ci_across_seeds": across_seeds(diffs)["ci"],
+        "ci_scenes": both["ci_scenes"],
+        "p_scenes": both["p_scenes"],
     }

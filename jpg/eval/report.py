@@ -55,6 +55,12 @@ def compare_runs_text(res: dict) -> str:
     lines.append(
         f"  mean over seeds: {100 * res['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}] (t, across seeds)"
     )
+    if "ci_scenes" in res:
+        lo, hi = res["ci_scenes"]
+        lines.append(
+            f"  over seeds and scenes: [{100 * lo:+.1f}, {100 * hi:+.1f}], p_scenes = {res['p_scenes']:.2g} "
+            "(two-level bootstrap; sign-flip test over scenes)"
+        )
     return "\n".join(lines)
 
 

@@ -45,7 +45,9 @@ def test_validation_sweep_alone(smoke_workdir, tmp_path, capsys):
     assert res["a"]["tau"] == res["b"]["tau"] and res["diff"] == 0.0 and res["tcr"]["a"] == res["tcr"]["b"]
     assert [d["n"] for d in res["per_seed"]] == [3] * len(recipe["training_seeds"])
     assert all(d["mcnemar_p"] == 1.0 for d in res["per_seed"])
-    assert "mean over seeds: +0.0 points" in capsys.readouterr().out
+    assert res["ci_scenes"] == [0.0, 0.0] and res["p_scenes"] == 1.0  # over seeds and scenes: a tie
+    printed = capsys.readouterr().out
+    assert "mean over seeds: +0.0 points" in printed and "p_scenes = 1" in printed
     # other validation scenes cannot be paired
     shifted = json.loads((twin / "recipe.json").read_text())
     shifted["seeds"]["validation"][0] += 1
