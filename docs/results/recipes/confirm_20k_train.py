@@ -1,0 +1,54 @@
+"""Train ours alone to confirm_20k.toml's 20,000 pushes on the confirmation run's shipped models.
+
+Usage (from the repository root; WORKDIR is made, or resumed where a run was cut off):
+
+    python docs/results/recipes/confirm_20k_train.py WORKDIR
+
+WORKDIR starts as a copy of ``docs/results/confirmation/workdir`` (its autoencoder, GSP and
+policies) without ours' SAC runs, and this script trains ours' runs of the recipe's training
+seeds (3 and 4) from scratch, two at a time, with the sac stage's own function. Why not
+``python -m jpg.train --stages sac``: that stage also retrains sac_no_gsp, and the confirmation
+bundle does not hold SAC training states to continue from (only the actors), so it would cost
+twice the time for runs this comparison does not use. The sac_no_gsp actors stay as shipped.
+"""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+from jpg import files as files_lib
+from jpg import train
+from jpg.config import to_dict
+from jpg.executor import Executor, RunConfig
+from jpg.recipe import load_recipe
+from jpg.sim.config import resolve_scene
+from jpg.workdir import Workdir
+
+HERE = Path(__file__).resolve().parent
+BUNDLE = HERE.parent / "confirmation" / "workdir"
+
+
+def main(workdir: Path) -> None:
+    recipe = load_recipe(HERE / "confirm_20k.toml")
+    if not workdir.exists():
+        ours = lambda d, names: [n for n in names if n.startswith("ours")]  # noqa: E731
+        keep = lambda d, names: ours(d, names) if Path(d).name in ("sac", "policy") else []  # noqa: E731
+        shutil.copytree(BUNDLE, workdir, ignore=keep)
+        files_lib.write_json(Workdir(workdir).recipe, to_dict(recipe))
+    wd = Workdir(workdir)
+    mean, std = train._latent_norm(wd)
+    specs = recipe.sac_runs("ours")
+    scene = str(resolve_scene(recipe.collect.scene))
+    jobs = [(scene, r.cfg, r.name, str(wd.root), None, mean, std, True, i) for i, r in enumerate(specs)]
+    with Executor(RunConfig(executor="local", workers=len(jobs))) as ex:
+        for r, res in zip(specs, ex.map(train._train_policy, jobs)):
+            s = res["summary"]
+            print(f"{r.name}: {s['env_steps']} pushes, last fifth grasp success {s['grasp_success_last_fifth']:.3f}")
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2:
+        sys.exit(__doc__)
+    main(Path(sys.argv[1]))
