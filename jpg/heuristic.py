@@ -1,8 +1,8 @@
 """The paper's height heuristic: where it pushes, read off the depth image.
 
 :func:`heuristic_point` is the push point of the ``heuristic`` and ``heuristic_gsp``
-methods of :mod:`jpg.evaluate`. :func:`tray_points` lifts a depth image's pixels to the
-tray, for it and for :func:`jpg.evaluate.push_touches`.
+methods (:mod:`jpg.eval.methods`). :func:`tray_points` lifts a depth image's pixels to the
+tray, for it (and, until commit cd9d882, for the removed ``push_touches`` replay count).
 """
 
 from __future__ import annotations

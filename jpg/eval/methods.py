@@ -181,3 +181,6 @@ register(Method("heuristic", _heuristic, settings=_heuristic_settings, doc="the 
 register(Method("sac_no_gsp", _policy_mean, policy="sac_no_gsp", doc="the SAC trained without the GSP, every push"))
 register(Method("direct", _never, pushes=False, doc="grasp at once"))
 TABLE_I = names()  # the default columns of Table I (eval.methods)
+# The method the protocol is built around: its tau is the table's (tau_per_method's others are
+# each method's own), every paired entry compares it with another, and the filmstrip shows it.
+REFERENCE = "ours"

@@ -26,6 +26,7 @@ import numpy as np
 from jpg.eval import cases as cases_lib
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
+from jpg.eval.methods import REFERENCE
 from jpg.eval.stats import across_seeds, at_grasp, mean_table, metrics, paired_scenes, paired_tcr, seeds_scenes_ci
 from jpg.executor import Executor
 from jpg.recipe import TAU_RULES, Recipe, check_seeds
@@ -75,7 +76,7 @@ def _tau_of(tau: float | dict, method: str) -> float:
 
 
 def validation_sweep(
-    workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None, method: str = "ours"
+    workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None, method: str = REFERENCE
 ) -> list:
     """A gated ``method`` (default ``ours``) on the validation scenes at every tau of
     ``eval.sweep_taus`` (and ``eval.tau_threshold``): ``[{"tau", "tcr", "apc", "gsr", "ci",
@@ -85,7 +86,7 @@ def validation_sweep(
 
 
 def _sweep(
-    workdir: Path, recipe: Recipe, progress: bool, executor: Executor | None, method: str = "ours"
+    workdir: Path, recipe: Recipe, progress: bool, executor: Executor | None, method: str = REFERENCE
 ) -> tuple[list, dict]:
     """:func:`validation_sweep` and its episode records (:func:`run_jobs`' dict)."""
     return _sweeps(workdir, recipe, [method], progress, executor)[method]
@@ -251,15 +252,15 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     gated = [m for m in cfg.methods if methods_lib.get(m).gated]
     sweeps = {m: sw for m, (sw, _) in _sweeps(workdir, recipe, gated, progress, executor).items()}
     own = {m: choose_tau(sw, cfg.tau_rule, cfg.tau_threshold) for m, sw in sweeps.items()}
-    tau = own.get("ours", choose_tau([], "fixed", cfg.tau_threshold))
+    tau = own.get(REFERENCE, choose_tau([], "fixed", cfg.tau_threshold))
     taus = {m: own.get(m, tau) for m in cfg.methods}  # an ungated method never stops at tau: ours' for its record
-    per_seed, eps = _seed_tables(workdir, recipe, list(cfg.methods), test_seeds, taus, "ours", progress, executor)
+    per_seed, eps = _seed_tables(workdir, recipe, list(cfg.methods), test_seeds, taus, REFERENCE, progress, executor)
     table, paired = _aggregate(per_seed, eps, cfg.methods)
-    others = [m for m in gated if m != "ours"]
+    others = [m for m in gated if m != REFERENCE]
     at_ours = {}
-    if "ours" in cfg.methods and others:
-        both = ["ours", *others]
-        per_ours, eps_ours = _seed_tables(workdir, recipe, both, test_seeds, tau, "ours", progress, executor)
+    if REFERENCE in cfg.methods and others:
+        both = [REFERENCE, *others]
+        per_ours, eps_ours = _seed_tables(workdir, recipe, both, test_seeds, tau, REFERENCE, progress, executor)
         t_ours, p_ours = _aggregate(per_ours, eps_ours, both)
         at_ours = {"tau": tau, "methods": {m: t_ours[m] for m in others}, "paired": p_ours}
     return {
@@ -273,7 +274,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
             "value": tau,
             "rule": cfg.tau_rule,
             "validation_scenes": len(val_seeds),
-            "sweep": sweeps.get("ours", []),
+            "sweep": sweeps.get(REFERENCE, []),
         },
         "tau_per_method": {m: {"value": v, "rule": cfg.tau_rule} for m, v in own.items()},
         "frontier": {
@@ -283,7 +284,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         "at_ours_tau": at_ours,
         "paired": paired,
         "max_pushes": cfg.max_pushes,
-        "gated_max_pushes": cfg.pushes("ours"),
+        "gated_max_pushes": cfg.pushes(REFERENCE),
         "budgets": _budgets(workdir, recipe, gated, own, progress, executor),
         "paper": PAPER,
         # a method without a trained policy has the same episodes for every seed: counted once
@@ -342,7 +343,7 @@ def _aggregate(per_seed: list[dict], eps: dict, methods) -> tuple[dict, dict]:
             table[m] = per_seed[0]["methods"][m]
     paired = {}
     for m in per_seed[0]["paired"]:
-        both = paired_scenes(eps["ours"], eps[m])  # seeds and scenes: the interval includes the scenes
+        both = paired_scenes(eps[REFERENCE], eps[m])  # seeds and scenes: the interval includes the scenes
         paired[m] = {
             "diff": float(np.mean([t["paired"][m]["diff"] for t in per_seed])),
             "ci_scenes": both["ci_scenes"],
@@ -420,7 +421,7 @@ def compare(
         "tau": tau,
         "reference": methods[0],
         "max_pushes": recipe.eval.max_pushes,
-        "gated_max_pushes": recipe.eval.pushes("ours"),
+        "gated_max_pushes": recipe.eval.pushes(REFERENCE),
         "runs": {m: [r.name for r in runs_of(recipe, m)] for m in methods},
         "per_seed": per_seed,
     }
@@ -452,8 +453,8 @@ def compare_runs(
         check_seeds(r, wd, require_sac=True)
         sweep, recs = _sweep(wd, r, progress, executor)
         tau = choose_tau(sweep, r.eval.tau_rule, r.eval.tau_threshold)
-        budget = r.eval.pushes("ours")
-        eps = [[recs[Job(run, s, tau, budget)] for s in seeds] for run in runs_of(r, "ours")]
+        budget = r.eval.pushes(REFERENCE)
+        eps = [[recs[Job(run, s, tau, budget)] for s in seeds] for run in runs_of(r, REFERENCE)]
         side[name] = {"workdir": str(wd), "tau": tau, "gated_max_pushes": budget, "sweep": sweep, "episodes": eps}
     per_seed = [paired_tcr(x, y) for x, y in zip(side["a"]["episodes"], side["b"]["episodes"])]
     diffs = [d["diff"] for d in per_seed]

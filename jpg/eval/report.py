@@ -12,6 +12,7 @@ from jpg import plots
 from jpg.eval import ledger
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Worker, runs_of
+from jpg.eval.methods import REFERENCE
 from jpg.eval.protocol import PAPER, choose_tau
 from jpg.recipe import TAU_RULES, Recipe
 from jpg.workdir import Workdir
@@ -70,10 +71,10 @@ def filmstrip(workdir: Path, recipe, path: Path, tau: float, max_seeds: int = 30
     try:
         cfg = recipe.eval
         rec = None
-        ours = runs_of(recipe, "ours")[0]
+        ours = runs_of(recipe, REFERENCE)[0]
         first = recipe.seeds.test[0]  # the test block's first scenes (an illustration, no figure of the table)
         for s in range(first, min(first + max_seeds, recipe.seeds.test[1] + 1)):
-            r = runner.episode(ours, s, tau, cfg.pushes("ours"), frames=True)
+            r = runner.episode(ours, s, tau, cfg.pushes(REFERENCE), frames=True)
             if r["pushes"] >= 1:
                 rec = r
                 break
@@ -134,7 +135,7 @@ def plot_sweep(results: dict, path: Path) -> None:
     plots.save(fig, path)
 
 
-def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scenes: int, what: str = "ours") -> None:
+def plot_frontier(curves: list[tuple[str, list[dict], float]], path: Path, scenes: int, what: str = REFERENCE) -> None:
     """Validation sweeps as task completion against pushes per episode, one curve per
     ``(label, sweep, chosen tau)``, each point named by its tau and the chosen one ringed:
     where two runs, or two budgets, trade pushes for completed tasks."""
@@ -381,14 +382,14 @@ def _operating_points(results: dict) -> list[str]:
         lines.append(row)
     budgets = results.get("budgets") or {}
     if budgets:
-        names = _in_order(next(iter(budgets.values())))
-        n = next(iter(next(iter(budgets.values())).values()))["n"]
+        first = next(iter(budgets.values()))
+        names = _in_order(first)
         lines += [
             "",
-            f"The gated methods at other push budgets, each at its own tau, on the validation scenes ({n} episodes "
-            "each): TCR / APC",
+            "The gated methods at other push budgets, each at its own tau, on the validation scenes (a column's "
+            "episodes in brackets: scenes, times training seeds for a trained method): TCR / APC",
             "",
-            "| budget | " + " | ".join(names) + " |",
+            "| budget | " + " | ".join(f"{m} ({first[m]['n']})" for m in names) + " |",
             "|---" * (len(names) + 1) + "|",
         ]
         for b, row in budgets.items():
@@ -417,7 +418,7 @@ def _cases(results: dict) -> list[str]:
 
 
 def _own_taus(results: dict) -> str:
-    own = {m: v["value"] for m, v in (results.get("tau_per_method") or {}).items() if m != "ours"}
+    own = {m: v["value"] for m, v in (results.get("tau_per_method") or {}).items() if m != REFERENCE}
     if not own:
         return ""
     return (
@@ -524,4 +525,4 @@ def compare_text(result: dict) -> str:
 
 
 def curve_label(root: Path, recipe: Recipe) -> str:
-    return f"{Path(root).name}, at most {recipe.eval.pushes('ours')} pushes"
+    return f"{Path(root).name}, at most {recipe.eval.pushes(REFERENCE)} pushes"

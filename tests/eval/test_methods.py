@@ -107,3 +107,28 @@ def test_a_plugin_outside_jpg_adds_a_method(smoke_workdir, tmp_path):
     finally:
         worker.close()
     assert replace(recipe.eval, methods=("ours", "ours_resample")).pushes("ours_resample") == recipe.eval.pushes("ours")
+
+
+def test_no_module_outside_the_registry_names_a_method():
+    """How a Table I method behaves is said in jpg/eval/methods.py alone: no other module of
+    jpg/ holds a method's name as a string, and so none can branch on one. The trained
+    policies' run names (jpg.recipe.POLICIES: a method names its policy through ``policy=``)
+    are not method names there; the one exception is the weights card's line against
+    heuristic_gsp, a sentence of a report, not a behaviour."""
+    import ast
+
+    from jpg.recipe import POLICIES
+
+    root = Path(methods.__file__).resolve().parents[1]
+    names = set(methods.names()) - set(POLICIES)
+    allowed = {("weights/__init__.py", "heuristic_gsp")}
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        if rel == "eval/methods.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Constant) and node.value in names and (rel, node.value) not in allowed:
+                found.append(f"jpg/{rel}:{node.lineno}: {node.value!r}")
+    assert names >= {"heuristic_gsp", "random_gsp", "sac_no_gsp_gated", "heuristic", "direct"}
+    assert found == []

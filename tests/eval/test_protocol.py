@@ -170,6 +170,8 @@ def test_smoke_results_table(smoke_workdir):
     assert "a first look" in report or "a reproduction of test ledger line" in report
     assert len(res["episodes_digest"]) == 64
     assert "at ours' tau" in report and "| sandwiched |" in report and "| budget |" in report
+    for m, v in next(iter(res["budgets"].values())).items():  # each column says its own episodes
+        assert f" {m} ({v['n']}) |" in report
     for fig in ("frontier", "at_grasp"):
         assert (smoke_workdir / "figures" / f"{fig}.png").stat().st_size > 1000
 
