@@ -109,3 +109,34 @@ def test_nothing_in_jpg_names_a_folder_outside_the_repository():
             if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
                 v = node.value
                 assert not (v.startswith("../") or "shared/" in v), f"{path}: {v!r} names a folder outside the repo"
+
+
+# Modules whose tests live in another module's file, and why; every other module of jpg/ has
+# its own tests/<folder>/test_<module>.py.
+TESTED_ELSEWHERE = {
+    "jpg/evaluate.py": "tests/eval/test_cli.py",  # `python -m jpg.evaluate`, three lines over jpg.eval.cli
+    "jpg/pendulum.py": None,  # SAC's validation on Pendulum-v1: a command run by hand, minutes long (docs/policy.md)
+}
+
+
+def test_the_tests_mirror_the_modules():
+    """One test file per module, named after it (a package's own files, jpg/bench/ and
+    jpg/weights/, share the package's: tests/test_bench.py, tests/test_weights.py)."""
+    missing = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(ROOT).as_posix()
+        if path.stem in ("__init__", "__main__") and path.parent == PACKAGE:
+            continue
+        if rel in TESTED_ELSEWHERE:
+            assert TESTED_ELSEWHERE[rel] is None or (ROOT / TESTED_ELSEWHERE[rel]).is_file(), rel
+            continue
+        folder = path.parent.relative_to(PACKAGE)
+        if folder.parts and folder.parts[0] in ("bench", "weights"):
+            test = ROOT / "tests" / f"test_{folder.parts[0]}.py"
+        elif path.stem == "__init__":
+            continue  # a subpackage's __init__ re-exports; its modules have their files
+        else:
+            test = ROOT / "tests" / folder / f"test_{path.stem}.py"
+        if not test.is_file():
+            missing.append(f"{rel} -> {test.relative_to(ROOT)}")
+    assert missing == []

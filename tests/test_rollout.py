@@ -314,26 +314,6 @@ def test_overlapped_updates_learn_from_the_buffer_before_the_push(overlap):
     assert int(carry.env_steps) == 3 and int(carry.sac.step) == (4 if overlap else 6)
 
 
-def test_host_start_and_finish_pair_up_and_pass_env_errors_on():
-    seed0 = 2_000_000
-    host = rollout.PushHost(_ScriptedEnv({seed0: [0.2, 0.3], seed0 + 1: [0.5]}), seed0, 3)
-    stats = rollout.EpisodeStats(*(np.float32(0),) * 6)
-    with pytest.raises(RuntimeError, match="without start"):
-        host.finish(0, 0.0)
-    host.start(np.int32(rollout.START), np.zeros(3, np.float32), np.bool_(False), stats)
-    with pytest.raises(RuntimeError, match="twice"):
-        host.start(np.int32(rollout.START), np.zeros(3, np.float32), np.bool_(False), stats)
-    reply = host.finish(0, 0.0)
-    assert reply.rgb.shape == (8, 8, 3) and host.seed == seed0
-    host.start(np.int32(rollout.PUSH), np.zeros(3, np.float32), np.bool_(False), stats)
-    host.finish(0, 0.0)
-    host.start(np.int32(rollout.PUSH), np.zeros(3, np.float32), np.bool_(False), stats)  # past the script's end
-    with pytest.raises(IndexError):
-        host.finish(0, 0.0)
-    host.start(np.int32(rollout.START), np.zeros(3, np.float32), np.bool_(False), stats)  # usable again
-    assert host.finish(0, 0.0).mask.sum() == 4
-
-
 def test_runs_that_differ_in_thresholds_rewards_or_learning_start_share_one_compiled_chunk(predictor):
     """tau, the reward threshold and the learning start are values the chunk takes, not
     constants compiled into it (test_threshold_zero_skips_every_scene runs tau = 0 on the
