@@ -10,3 +10,9 @@ def test_ci_runs_the_readme_test_command():
     ci = (ROOT / ".ci" / "run").read_text().splitlines()
     assert ci[-1] == command
     assert "pytest" in command
+
+
+def test_the_readme_stays_a_users_readme():
+    """Issue 29: at most 300 lines; experiments go to docs/results/, not the README."""
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 300, f"README.md has {len(lines)} lines: move detail to docs/"

@@ -93,3 +93,29 @@ def test_a_recipe_name_must_be_plain(tmp_path, name):
     (tmp_path / "r.toml").write_text(text)
     with pytest.raises(ConfigError, match="'name' is"):
         train.load_recipe(tmp_path / "r.toml")
+
+
+EXPERIMENTS = sorted((RECIPES_DIR.parent / "docs" / "results" / "recipes").glob("*.toml"))
+# The results log's recipes that use an option removed on 2026-12-17 (their code is in cd9d882),
+# and the option their error must name.
+USES_A_REMOVED_OPTION = {
+    "seeds3_gain": "'sac.reward' must be one of 'gsp'",
+    "seeds3_heur": "'sac.heuristic_share' was removed",
+    "seeds3_skip09": "'sac.skip_threshold' was removed",
+    "seeds3_still": "'sac.skip_threshold' was removed",  # its base is seeds3_skip09
+}
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=[p.stem for p in EXPERIMENTS])
+def test_every_results_recipe_loads_or_names_the_removed_option_it_uses(path):
+    """docs/results/recipes/ holds the experiments' recipes: each one still resolves to its
+    settings, or fails with a ConfigError that names the removed option (never another error)."""
+    if path.stem in USES_A_REMOVED_OPTION:
+        with pytest.raises(ConfigError, match=USES_A_REMOVED_OPTION[path.stem]):
+            train.load_recipe(path)
+    else:
+        assert train.load_recipe(path).name == path.stem
+
+
+def test_the_results_recipes_are_found():
+    assert {"confirm_20k", "gsp16k", "seeds3_heur"} <= {p.stem for p in EXPERIMENTS}
