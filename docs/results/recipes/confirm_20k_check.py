@@ -1,13 +1,16 @@
 """The 20,000-push runs at 10,000 pushes against the confirmation's shipped 10,000-push policies.
 
-Usage (from the repository root): ``python docs/results/recipes/confirm_20k_check.py SNAPSHOTS``
+Usage (from the repository root)::
+
+    python docs/results/recipes/confirm_20k_check.py --watch WORKDIR SNAPSHOTS   # beside the training
+    python docs/results/recipes/confirm_20k_check.py SNAPSHOTS                   # after it
 
 SNAPSHOTS holds copies of the SAC training checkpoints that
 ``confirm_20k_train.py WORKDIR`` writes at the chunk where the confirmation's runs ended
 (``WORKDIR/ckpt/sac/ours/370`` and ``WORKDIR/ckpt/sac/ours-seed4/372``, the steps of
 ``docs/results/confirmation/workdir/ckpt/policy/*``), named ``ours-370`` and
-``ours-seed4-372``. A run keeps only its two newest checkpoints, so copy each one while it
-is there (a loop that waits for ``.../370/metadata.json`` and copies the folder will do).
+``ours-seed4-372``. A run keeps only its two newest checkpoints, for about 20 s each at that
+point, so ``--watch``, started beside the training, waits for each one and copies it.
 
 For each run it prints whether the actor and the critic at that chunk are bit-identical to
 the shipped policy's (the same seeds, trained from scratch: ``total_steps`` is only the
@@ -21,6 +24,7 @@ import json
 import shutil
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +39,21 @@ def same(a: dict, b: dict) -> bool:
     if isinstance(a, dict):
         return a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
     return np.array_equal(a, b)
+
+
+def watch(workdir: Path, snapshots: Path, poll_s: float = 1.0) -> None:
+    """Copy each run's checkpoint at the shipped policy's chunk into SNAPSHOTS as soon as its
+    save has finished (a save renames a whole folder into place, metadata.json included)."""
+    snapshots.mkdir(parents=True, exist_ok=True)
+    wanted = {run: ckpt.metadata(BUNDLE / run)["step"] for run in ("ours", "ours-seed4")}
+    while wanted:
+        for run, step in list(wanted.items()):
+            src = workdir / "ckpt" / "sac" / run / str(step)
+            if (src / "metadata.json").is_file():
+                shutil.copytree(src, snapshots / f"{run}-{step}", dirs_exist_ok=True)
+                print(f"{run}: copied chunk {step}", flush=True)
+                del wanted[run]
+        time.sleep(poll_s)
 
 
 def main(snapshots: Path) -> None:
@@ -59,6 +78,9 @@ def main(snapshots: Path) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    if len(sys.argv) == 4 and sys.argv[1] == "--watch":
+        watch(Path(sys.argv[2]), Path(sys.argv[3]))
+    elif len(sys.argv) == 2:
+        main(Path(sys.argv[1]))
+    else:
         sys.exit(__doc__)
-    main(Path(sys.argv[1]))
