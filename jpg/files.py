@@ -17,6 +17,7 @@ import ctypes
 import errno
 import fcntl
 import json
+import math
 import os
 import re
 import shutil
@@ -106,10 +107,25 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
-def write_json(path: str | Path, obj: Any, indent: int | None = 1) -> Path:
+def write_json(path: str | Path, obj: Any, indent: int | None = 1, strict: bool = False) -> Path:
     """``obj`` as JSON, through :func:`write_bytes` (serialised first: a value JSON cannot hold
-    fails before any file is touched)."""
-    return write_bytes(path, json.dumps(obj, indent=indent).encode())
+    fails before any file is touched). ``strict``: standard JSON, which has no NaN or
+    infinity: such a float is written as ``null`` (:func:`finite`), so that any JSON reader
+    (``jq``, a browser) takes the file; without it they are Python's ``NaN`` and ``Infinity``."""
+    text = json.dumps(finite(obj), indent=indent, allow_nan=False) if strict else json.dumps(obj, indent=indent)
+    return write_bytes(path, text.encode())
+
+
+def finite(obj: Any) -> Any:
+    """``obj`` with every float that is NaN or infinite replaced by ``None`` (in dicts, lists
+    and tuples, which become lists); the rest as it is."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite(v) for v in obj]
+    return obj
 
 
 def write_lines(path: str | Path, lines: list[str]) -> Path:

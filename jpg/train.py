@@ -246,7 +246,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     gsp_cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
     results["calibration"] = {k: gsp_cal.get(k) for k in ("method", "ece_before", "ece_after")}
     results["seconds"] = time.perf_counter() - t0
-    files_lib.write_json(wd.results, results)
+    files_lib.write_json(wd.results, results, strict=True)  # standard JSON: an undefined figure is null
     eval_report.plot_sweep(results, wd.figure("threshold_sweep"))
     eval_report.plot_results_frontier(results, wd.figure("frontier"))
     eval_report.plot_at_grasp(results, wd.figure("at_grasp"))

@@ -188,8 +188,14 @@ def plot_at_grasp(results: dict, path: Path) -> None:
     plots.save(fig, path)
 
 
+def _num(v: float | None) -> float:
+    """A figure as a float: ``None`` is how a strict results.json holds an undefined one
+    (:func:`jpg.files.finite`), NaN how it is in memory; both are NaN here."""
+    return math.nan if v is None else v
+
+
 def _fmt_rate(m: dict, k: str) -> str:
-    v, (lo, hi) = m[k], m["ci"][k]
+    v, (lo, hi) = _num(m[k]), m["ci"][k]
     if math.isnan(v):
         return "n/a"
     return f"{100 * v:.0f}% [{100 * lo:.0f}, {100 * hi:.0f}]"
@@ -263,11 +269,11 @@ def paired_table(results: dict) -> str:
         rows = ["| ours vs | TCR difference [95%] | ours only / other only | McNemar p (exact) |", "|---|---|---|---|"]
     for m in _in_order(paired):
         q = paired[m]
-        lo, hi = q.get("ci", q.get("ci_across_seeds", (math.nan, math.nan)))
+        lo, hi = (_num(x) for x in q.get("ci", q.get("ci_across_seeds", (math.nan, math.nan))))
         rows.append(
-            f"| {m} | {100 * q['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] points | "
+            f"| {m} | {100 * _num(q['diff']):+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] points | "
             f"{q.get('ours_only', q.get('ours_only_summed'))} / {q.get('other_only', q.get('other_only_summed'))} | "
-            f"{q.get('mcnemar_p', q.get('max_seed_mcnemar_p')):.3g} |"
+            f"{_num(q.get('mcnemar_p', q.get('max_seed_mcnemar_p'))):.3g} |"
         )
     return "\n".join(rows)
 

@@ -54,6 +54,11 @@ def test_smoke_results_table(smoke_workdir):
         assert m["episodes"] == recipe.eval.num_scenes
         assert set(m["ci"]) == {"gsr", "tcr", "apc", "psr"}
     assert res["methods"]["direct"]["apc"] == 0.0
+    # standard JSON (a strict reader such as jq takes it): direct never pushes, so it has no PSR
+    # and writes null, not Python's NaN
+    text = (smoke_workdir / "eval" / "results.json").read_text()
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"results.json holds {c}, which JSON has not"))
+    assert res["methods"]["direct"]["psr"] is None and res["methods"]["direct"]["ci"]["psr"] == [None, None]
     assert res["methods"]["heuristic"]["apc"] <= recipe.eval.max_pushes
     # tau: chosen on the validation scenes by the rule, from the sweep recorded beside it
     t = res["tau"]

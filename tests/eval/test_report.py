@@ -59,3 +59,13 @@ def test_an_older_several_seed_table_names_its_statistics_for_what_they_are():
     assert "| McNemar p (exact) |" in report.paired_table(one)
     card = (Path(jpg.weights.__file__).parent / "CARD.md").read_text()
     assert "largest per-seed McNemar p (exact)" in card and "| ours vs | TCR difference [95%] |" not in card
+
+
+def test_a_strict_results_files_null_figures_read_as_not_available():
+    """results.json writes an undefined figure as null (direct has no PSR); the tables that read
+    it back (the weights card, python -m jpg.train's summary) print n/a, as for NaN in memory."""
+    nan = float("nan")
+    for psr, ci in ((None, [None, None]), (nan, (nan, nan))):
+        m = {"gsr": 0.5, "tcr": 0.5, "apc": 0.0, "psr": psr, "ci": {"gsr": [0.4, 0.6], "psr": ci}}
+        assert report._fmt_rate(m, "psr") == "n/a"
+        assert report._fmt_rate(m, "gsr") == "50% [40, 60]"
