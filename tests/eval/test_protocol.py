@@ -1,7 +1,6 @@
 """jpg.eval.protocol: the tau rules and the smoke run's Table I, recomputed from its episodes."""
 
 import json
-import math
 
 import pytest
 
@@ -198,9 +197,9 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
         rises = sum(1 for e in mine for i in range(len(e["p"]) - 1) if e["p"][i + 1] > e["p"][i])
         assert m["episodes"] == len(mine) and m["grasps"] == len(grasps) and m["successes"] == n_succ
         assert m["tcr"] == pytest.approx(n_succ / len(mine))
-        assert m["gsr"] == pytest.approx(n_succ / len(grasps)) if grasps else math.isnan(m["gsr"])
+        assert m["gsr"] == pytest.approx(n_succ / len(grasps)) if grasps else m["gsr"] is None  # undefined: null
         assert m["apc"] == pytest.approx(sum(pushes) / len(mine))
-        assert m["psr"] == pytest.approx(rises / sum(pushes)) if sum(pushes) else math.isnan(m["psr"])
+        assert m["psr"] == pytest.approx(rises / sum(pushes)) if sum(pushes) else m["psr"] is None
         assert m["out_of_workspace"] == sum(1 for e in mine if not e["grasped"])
         lo, hi = m["ci"]["tcr"]
         assert lo <= m["tcr"] <= hi
