@@ -30,12 +30,15 @@ HERE = Path(__file__).resolve().parent
 BUNDLE = HERE.parent / "confirmation" / "workdir"
 
 
+def _without_ours(folder: str, names: list[str]) -> list[str]:
+    """copytree's ignore: ours' runs under ``sac/`` and ``ckpt/policy/`` (this script trains them)."""
+    return [n for n in names if n.startswith("ours")] if Path(folder).name in ("sac", "policy") else []
+
+
 def main(workdir: Path) -> None:
     recipe = load_recipe(HERE / "confirm_20k.toml")
     if not workdir.exists():
-        ours = lambda d, names: [n for n in names if n.startswith("ours")]  # noqa: E731
-        keep = lambda d, names: ours(d, names) if Path(d).name in ("sac", "policy") else []  # noqa: E731
-        shutil.copytree(BUNDLE, workdir, ignore=keep)
+        shutil.copytree(BUNDLE, workdir, ignore=_without_ours)
         files_lib.write_json(Workdir(workdir).recipe, to_dict(recipe))
     wd = Workdir(workdir)
     mean, std = train._latent_norm(wd)
