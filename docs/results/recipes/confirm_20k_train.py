@@ -1,8 +1,11 @@
-"""Train ours alone to confirm_20k.toml's 20,000 pushes on the confirmation run's shipped models.
+"""Train ours alone, as a recipe of the confirmation's says, on the confirmation run's shipped models.
 
 Usage (from the repository root; WORKDIR is made, or resumed where a run was cut off):
 
-    python docs/results/recipes/confirm_20k_train.py WORKDIR
+    python docs/results/recipes/confirm_20k_train.py WORKDIR [--recipe RECIPE]
+
+RECIPE is ``confirm_20k.toml`` beside this script unless given: any recipe whose base is
+``train/confirm.toml`` and which changes only ours' SAC (``[sac]``, ``training_seeds``).
 
 WORKDIR starts as a copy of ``docs/results/confirmation/workdir`` (its autoencoder, GSP and
 policies) without ours' SAC runs, and this script trains ours' runs of the recipe's training
@@ -35,8 +38,8 @@ def _without_ours(folder: str, names: list[str]) -> list[str]:
     return [n for n in names if n.startswith("ours")] if Path(folder).name in ("sac", "policy") else []
 
 
-def main(workdir: Path) -> None:
-    recipe = load_recipe(HERE / "confirm_20k.toml")
+def main(workdir: Path, recipe_path: Path = HERE / "confirm_20k.toml") -> None:
+    recipe = load_recipe(recipe_path)
     if not workdir.exists():
         shutil.copytree(BUNDLE, workdir, ignore=_without_ours)
         files_lib.write_json(Workdir(workdir).recipe, to_dict(recipe))
@@ -52,6 +55,10 @@ def main(workdir: Path) -> None:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
+    args = sys.argv[1:]
+    if len(args) == 3 and args[1] == "--recipe":
+        main(Path(args[0]), Path(args[2]))
+    elif len(args) == 1:
+        main(Path(args[0]))
+    else:
         sys.exit(__doc__)
-    main(Path(sys.argv[1]))
