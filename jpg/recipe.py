@@ -34,7 +34,7 @@ from jpg.workdir import Workdir
 
 RECIPES_DIR = Path(__file__).resolve().parents[1] / "train"
 POLICIES = {"ours": "sac", "sac_no_gsp": "sac_no_gsp"}  # the trained push policies and their recipe sections
-TAU_RULES = ("fixed", "max_tcr", "max_tcr_1se")
+TAU_RULES = ("fixed", "max_tcr", "max_tcr_1se", "max_tcr_1se_scenes")
 SEED_STRIDE = 100_000  # training seed k's SAC runs start k * SEED_STRIDE scenes after the section's first_seed
 
 
@@ -84,8 +84,12 @@ class EvalConfig:
     ``fixed`` keeps ``tau_threshold``; ``max_tcr`` takes the tau of ``sweep_taus`` (and
     ``tau_threshold``) with the highest task completion on them, ties going to fewer
     pushes, then to the lower tau; ``max_tcr_1se`` the fewest pushes among the taus within
-    one standard error of that highest TCR (:func:`jpg.eval.protocol.choose_tau`). Table I then
-    runs once on ``num_scenes`` test scenes.
+    one standard error of that highest TCR, the error over the pooled episodes (scenes times
+    training seeds: narrower for a trained method than for the others);
+    ``max_tcr_1se_scenes`` the same with the error over the validation scenes, the same for
+    every method whatever its training seeds: the one rule that treats every method alike
+    (:func:`jpg.eval.protocol.choose_tau`). Table I then runs once on ``num_scenes`` test
+    scenes.
 
     ``max_pushes`` is the push count of the baselines that do not stop (``heuristic``,
     ``sac_no_gsp``: the paper's five); ``gated_max_pushes`` is the budget of the methods that
@@ -94,7 +98,10 @@ class EvalConfig:
     recipe is loaded, so a plugin's method needs its plugin loaded first). ``budgets``: the
     gated methods again at these push budgets, each at its own tau, on the validation
     scenes (results.json's ``budgets``). ``case_variants``: how many variants of each
-    hand-built case every method plays (``cases``; 0: none).
+    hand-built case every method plays (``cases``; 0: none). ``retry_actions``: the budget
+    of the retry protocol's table (``retry``; 0: none): after a missed grasp the episode
+    goes on, pushes and grasps both counted, until the target is lifted or that many
+    actions are spent (:meth:`jpg.eval.episodes.Worker.episode`).
     """
 
     num_scenes: int = field(default=200, metadata=bounds(1, 1_000_000))  # test scenes: the block's first
@@ -108,6 +115,7 @@ class EvalConfig:
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
     budgets: tuple[int, ...] = field(default=(), metadata=bounds(1, 50))  # other gated budgets, on validation
     case_variants: int = field(default=12, metadata=bounds(0, 1000))  # per hand-built case (jpg.eval.cases)
+    retry_actions: int = field(default=10, metadata=bounds(0, 50))  # the retry protocol's budget (0: no table)
 
     def _check(self) -> str | None:
         unknown = [m for m in self.methods if m not in methods_lib.names()]

@@ -250,6 +250,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     eval_report.plot_sweep(results, wd.figure("threshold_sweep"))
     eval_report.plot_results_frontier(results, wd.figure("frontier"))
     eval_report.plot_at_grasp(results, wd.figure("at_grasp"))
+    eval_report.yardstick.plot_frontier_gap(results, wd.figure("frontier_gap"))
     film = eval_report.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
     extra = {}
     for name in (r.name for r in recipe.sac_runs()):

@@ -52,23 +52,30 @@ class Run:
 
 @dataclass(frozen=True)
 class Job:
-    """One episode to run: ``run`` on scene ``seed``, at ``tau``, with at most ``max_pushes``;
-    with ``case``, on variant ``seed`` of that hand-built scene (:mod:`jpg.eval.cases`)."""
+    """One episode to run: ``run`` on scene ``seed``, at ``tau``, with at most ``max_pushes``
+    (per grasp, in the retry protocol); with ``case``, on variant ``seed`` of that
+    hand-built scene (:mod:`jpg.eval.cases`); with ``actions``, in the retry protocol with
+    that budget of actions (:meth:`Worker.episode`)."""
 
     run: Run
     seed: int
     tau: float
     max_pushes: int
     case: str | None = None
+    actions: int | None = None
 
     def index(self) -> tuple:
         """What a cached record must match besides the settings and the models."""
-        return _index(self.run.name, self.seed, self.tau, self.max_pushes, self.case)
+        return _index(self.run.name, self.seed, self.tau, self.max_pushes, self.case, self.actions)
 
 
-def _index(name: str, seed: int, tau: float, max_pushes: int, case: str | None = None) -> tuple:
+def _index(
+    name: str, seed: int, tau: float, max_pushes: int, case: str | None = None, actions: int | None = None
+) -> tuple:
     key = (name, int(seed), f"{tau:.4f}", int(max_pushes))
-    return key if case is None else (*key, case, cases_lib.digest(case, seed))
+    if case is not None:
+        key = (*key, case, cases_lib.digest(case, seed))
+    return key if actions is None else (*key, "retry", int(actions))
 
 
 def runs_of(recipe: Recipe, method: str) -> list[Run]:
@@ -96,7 +103,9 @@ class Worker:
         self.workdir = Workdir(workdir)
         self.recipe = recipe
         scene = load_scene(recipe.collect.scene)
-        budget = max(recipe.eval.max_pushes, recipe.eval.gated_max_pushes or 0, *recipe.eval.budgets)
+        budget = max(
+            recipe.eval.max_pushes, recipe.eval.gated_max_pushes or 0, *recipe.eval.budgets, recipe.eval.retry_actions
+        )
         if budget > scene.max_pushes:  # the gated methods' budgets (eval.gated_max_pushes, budgets) are the eval's own
             scene = replace(scene, max_pushes=budget)
         self.env = PushGraspEnv(scene)
@@ -124,11 +133,20 @@ class Worker:
         return self.cached(("greedy", sac_run), make)
 
     def episode(
-        self, run: Run, seed: int, tau: float, max_pushes: int, frames: bool = False, case: str | None = None
+        self,
+        run: Run,
+        seed: int,
+        tau: float,
+        max_pushes: int,
+        frames: bool = False,
+        case: str | None = None,
+        actions: int | None = None,
     ) -> dict:
         """One episode's record (the module docstring); ``frames``: also the observations
         before each push and around the grasp (the filmstrip); ``case``: on variant ``seed``
-        of that hand-built scene."""
+        of that hand-built scene; ``actions``: the retry protocol (:func:`retry_record`)."""
+        if actions is not None:
+            return self._retry_episode(run, seed, tau, max_pushes, case, actions)
         method = methods_lib.get(run.method)
         env, pred = self.env, self.predictor
         env.rebuild()  # the episode is the same whatever this worker ran before
@@ -145,9 +163,7 @@ class Worker:
             a, extra = push(obs, info, z, p)
             for k, v in extra.items():
                 extras.setdefault(k, []).append(v)
-            obs, _, _, _, info = env.step({"primitive": 0, "point": a})
-            if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
-                raise RuntimeError(f"the env refused push {len(points) + 1} of {run.name} on scene {seed}")
+            obs, info = self._push(run, seed, a, len(points))
             points.append(np.asarray(a).tolist())
             z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
             ps.append(p)
@@ -180,6 +196,72 @@ class Worker:
             rec["frames"] = shots
         return rec
 
+    def _push(self, run: Run, seed: int, a, done: int) -> tuple[dict, dict]:
+        obs, _, _, _, info = self.env.step({"primitive": 0, "point": a})
+        if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
+            raise RuntimeError(f"the env refused push {done + 1} of {run.name} on scene {seed}")
+        return obs, info
+
+    def _retry_episode(self, run: Run, seed: int, tau: float, max_pushes: int, case: str | None, actions: int) -> dict:
+        """The retry protocol of Xu et al. 2021 and VFT: the method's one-grasp episode (push
+        while its budget lasts, and for a gated method while P < tau; then grasp), and after
+        a missed grasp the same again from the scene the gripper left, until the target is
+        lifted or leaves the workspace, or ``actions`` actions (pushes and grasps both
+        count) are spent. The last action of the budget is always a grasp."""
+        method = methods_lib.get(run.method)
+        env, pred = self.env, self.predictor
+        env.rebuild()
+        options = {"retry_grasps": True} if case is None else {**cases_lib.scene(case, seed), "retry_grasps": True}
+        obs, info = env.reset(seed=seed, options=options)
+        z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+        kinds, ps, points, grasps, extras = [], [p], [], [], {}
+        push = method.start(self, run.sac_run, seed) if method.pushes and max_pushes else None
+        lifted, in_ws = False, True
+        while len(kinds) < actions:
+            cycle = min(max_pushes if push is not None else 0, actions - len(kinds) - 1)
+            for _ in range(cycle):
+                if method.gated and p >= tau:
+                    break
+                a, extra = push(obs, info, z, p)
+                for k, v in extra.items():
+                    extras.setdefault(k, []).append(v)
+                obs, info = self._push(run, seed, a, len(points))
+                points.append(np.asarray(a).tolist())
+                kinds.append("push")
+                z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+                ps.append(p)
+                if not info["target_in_workspace"]:
+                    in_ws = False
+                    break
+            if not in_ws:
+                break
+            obs, _, terminated, _, info = env.step({"primitive": 1, "point": np.zeros(3, np.float32)})
+            kinds.append("grasp")
+            grasps.append(bool(info["grasp_success"]))
+            lifted = grasps[-1]
+            if lifted:
+                break
+            if terminated or not info["target_in_workspace"]:  # a missed grasp that dropped it outside
+                in_ws = False
+                break
+            z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+            ps.append(p)
+        return {
+            "method": run.name,
+            "seed": seed,
+            "tau": tau,
+            "protocol": "retry",
+            "actions": len(kinds),
+            "kinds": kinds,
+            "pushes": len(points),
+            "p": ps,  # P before the first action and after each action but a lifting grasp
+            "points": points,
+            "grasps": grasps,
+            "grasp_success": lifted,  # the task: the target lifted within the budget
+            "out_of_workspace": not in_ws,
+            **extras,
+        }
+
     def close(self):
         self.env.close()
 
@@ -199,7 +281,7 @@ def _init_worker(files: dict[str, bytes], recipe: Recipe, plugins: tuple[str, ..
 
 
 def _job(job: Job) -> dict:
-    rec = _WORKER.episode(job.run, job.seed, job.tau, job.max_pushes, case=job.case)
+    rec = _WORKER.episode(job.run, job.seed, job.tau, job.max_pushes, case=job.case, actions=job.actions)
     rec["max_pushes"] = job.max_pushes
     rec.update(settings_of(job.run.method, _WORKER.recipe))
     return rec
@@ -245,7 +327,9 @@ def read_cache(path: Path) -> dict[tuple, list[dict]]:
         for line in path.read_text().splitlines():
             try:
                 rec = json.loads(line)
-                index = _index(rec["method"], rec["seed"], rec["tau"], rec["max_pushes"], rec.get("case"))
+                index = _index(
+                    rec["method"], rec["seed"], rec["tau"], rec["max_pushes"], rec.get("case"), rec.get("retry_actions")
+                )
             except (json.JSONDecodeError, KeyError, TypeError, ValueError):
                 continue
             out.setdefault(index, []).append(rec)
@@ -285,6 +369,8 @@ def run_jobs(
                     rec["provenance"] = prov[job.run.name]
                     if job.case is not None:  # what the cache is read by (Job.index)
                         rec["case"] = job.case
+                    if job.actions is not None:
+                        rec["retry_actions"] = job.actions
                     f.write(json.dumps(rec) + "\n")
                     f.flush()
                     done[job] = rec

@@ -27,7 +27,19 @@ from jpg.eval import cases as cases_lib
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
 from jpg.eval.methods import REFERENCE
-from jpg.eval.stats import across_seeds, at_grasp, mean_table, metrics, paired_scenes, paired_tcr, seeds_scenes_ci
+from jpg.eval.stats import (
+    across_seeds,
+    at_grasp,
+    matched_apc_gap,
+    mean_table,
+    metrics,
+    paired_scenes,
+    paired_tcr,
+    psr_by_p,
+    retry_metrics,
+    seeds_scenes_ci,
+    wilson,
+)
 from jpg.executor import Executor
 from jpg.recipe import TAU_RULES, Recipe, check_seeds
 from jpg.workdir import PROJECT_ROOT
@@ -47,18 +59,20 @@ def choose_tau(sweep: list[dict], rule: str, fixed: float) -> float:
     training seeds, pooled as if independent), with two successes and two failures added
     (Agresti-Coull) so that it stays positive at a TCR of 0 or 1. Neighbouring taus run the
     same scenes with the same policy, so their difference is less noisy than that; the rule
-    leans to fewer pushes."""
+    leans to fewer pushes. ``max_tcr_1se_scenes``: the same, with the error over the
+    sweep's ``scenes`` (validation scenes, however many training seeds): the same window for
+    every method at the same TCR. Pooling the seeds' episodes gives a trained method (three
+    seeds) a window sqrt(3) narrower than an untrained one's, and so a higher tau."""
     if rule == "fixed" or not sweep:
         return fixed
     if rule == "max_tcr":
         return min(sweep, key=lambda q: (-q["tcr"], q["apc"], q["tau"]))["tau"]
-    if rule == "max_tcr_1se":
-        if any("episodes" not in q for q in sweep):
-            raise ValueError(
-                "tau rule 'max_tcr_1se' needs each sweep point's 'episodes' (a sweep from older code lacks it)"
-            )
+    if rule in ("max_tcr_1se", "max_tcr_1se_scenes"):
+        key = "episodes" if rule == "max_tcr_1se" else "scenes"
+        if any(key not in q for q in sweep):
+            raise ValueError(f"tau rule {rule!r} needs each sweep point's {key!r} (a sweep from older code lacks it)")
         best = max(sweep, key=lambda q: q["tcr"])
-        n = best["episodes"]
+        n = best[key]
         p = (best["tcr"] * n + 2.0) / (n + 4.0)
         se = math.sqrt(p * (1.0 - p) / n)
         near = [q for q in sweep if q["tcr"] >= best["tcr"] - se - 1e-12]
@@ -114,6 +128,7 @@ def _sweeps(workdir: Path, recipe: Recipe, methods: list[str], progress: bool, e
                     "ci": per[0]["ci"] if len(per) == 1 else None,
                     "per_seed_tcr": [q["tcr"] for q in per],
                     "episodes": len(val_seeds) * len(runs),
+                    "scenes": len(val_seeds),
                 }
             )
         out[m] = (sweep, recs)
@@ -250,7 +265,8 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     check_seeds(recipe, workdir, require_sac=any(methods_lib.get(m).policy for m in cfg.methods))
     val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
     gated = [m for m in cfg.methods if methods_lib.get(m).gated]
-    sweeps = {m: sw for m, (sw, _) in _sweeps(workdir, recipe, gated, progress, executor).items()}
+    swept = _sweeps(workdir, recipe, gated, progress, executor)
+    sweeps = {m: sw for m, (sw, _) in swept.items()}
     own = {m: choose_tau(sw, cfg.tau_rule, cfg.tau_threshold) for m, sw in sweeps.items()}
     tau = own.get(REFERENCE, choose_tau([], "fixed", cfg.tau_threshold))
     taus = {m: own.get(m, tau) for m in cfg.methods}  # an ungated method never stops at tau: ours' for its record
@@ -263,6 +279,8 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         per_ours, eps_ours = _seed_tables(workdir, recipe, both, test_seeds, tau, REFERENCE, progress, executor)
         t_ours, p_ours = _aggregate(per_ours, eps_ours, both)
         at_ours = {"tau": tau, "methods": {m: t_ours[m] for m in others}, "paired": p_ours}
+    rules = [r for r in TAU_RULES if r != "fixed"]
+    choices = {m: {r: choose_tau(sw, r, cfg.tau_threshold) for r in rules} for m, sw in sweeps.items()}
     return {
         "methods": table,
         "per_seed": per_seed,
@@ -282,6 +300,11 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
             for m, sw in sweeps.items()
         },
         "at_ours_tau": at_ours,
+        "tau_choices": choices,
+        "at_max_tcr": _at_max_tcr(workdir, recipe, gated, choices, test_seeds, progress, executor),
+        "frontier_gap": frontier_gaps(recipe, {m: recs for m, (_, recs) in swept.items()}, tau),
+        "psr_by_p": {m: psr_by_p([e for per in _distinct(m, eps[m]) for e in per]) for m in cfg.methods},
+        "retry": retry_table(workdir, recipe, taus, test_seeds, progress, executor),
         "paired": paired,
         "max_pushes": cfg.max_pushes,
         "gated_max_pushes": cfg.pushes(REFERENCE),
@@ -308,22 +331,94 @@ def episodes_digest(eps: dict[str, list[list[dict]]]) -> str:
 
 
 def cases_table(workdir: Path, recipe: Recipe, taus: dict, progress: bool = True, executor=None) -> dict:
-    """``{case: {method: {"tcr", "n"}}}``: every method of ``eval.methods`` on
-    ``eval.case_variants`` variants of each hand-built case (:mod:`jpg.eval.cases`), at its
-    tau in ``taus`` and its budget; a trained method over its training seeds' policies."""
+    """``{case: {method: {"tcr", "ci", "n", "paired"}}}``: every method of ``eval.methods``
+    on ``eval.case_variants`` variants of each hand-built case (:mod:`jpg.eval.cases`), at
+    its tau in ``taus`` and its budget; a trained method over its training seeds' policies.
+    ``ci`` is the Wilson interval over the episodes; ``paired`` (every method but ours) is
+    ours against it on the same variants (:func:`jpg.eval.stats.paired_scenes`: ``diff``,
+    ``ci_scenes``, ``p_scenes``, the variants standing for scenes)."""
     cfg = recipe.eval
     variants = range(cfg.case_variants)
     if not variants:
         return {}
     jobs = {
-        (c, m): [Job(r, k, taus[m], cfg.pushes(m), c) for r in _distinct(m, runs_of(recipe, m)) for k in variants]
+        (c, m): [[Job(r, k, taus[m], cfg.pushes(m), c) for k in variants] for r in runs_of(recipe, m)]
         for c in cases_lib.CASES
         for m in cfg.methods
     }
-    recs = run_jobs(workdir, recipe, [j for js in jobs.values() for j in js], progress, executor)
+    flat = [j for per in jobs.values() for js in per for j in js]
+    recs = run_jobs(workdir, recipe, list(dict.fromkeys(flat)), progress, executor)
     out: dict = {c: {} for c in cases_lib.CASES}
-    for (c, m), js in jobs.items():
-        out[c][m] = {"tcr": float(np.mean([recs[j]["grasp_success"] for j in js])), "n": len(js)}
+    for (c, m), per in jobs.items():
+        eps = [[recs[j] for j in js] for js in per]
+        distinct = [e for js in _distinct(m, eps) for e in js]
+        k = sum(e["grasp_success"] for e in distinct)
+        out[c][m] = {"tcr": k / len(distinct), "ci": wilson(k, len(distinct)), "n": len(distinct)}
+        if m != REFERENCE and (c, REFERENCE) in jobs:
+            ref = [[recs[j] for j in js] for js in jobs[(c, REFERENCE)]]
+            both = paired_scenes(ref, eps)
+            out[c][m]["paired"] = {k: both[k] for k in ("diff", "ci_scenes", "p_scenes", "n_scenes", "n_seeds")}
+    return out
+
+
+def _sweep_arrays(recipe: Recipe, method: str, recs: dict) -> dict:
+    """A gated method's validation sweep as arrays: ``{"taus", "success", "pushes"}``, the
+    last two ``(taus, runs, scenes)`` (:func:`jpg.eval.stats.matched_apc_gap`'s input)."""
+    cfg = recipe.eval
+    taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
+    runs, seeds, budget = _distinct(method, runs_of(recipe, method)), recipe.validation_seeds(), cfg.pushes(method)
+
+    def arr(key):
+        return np.array([[[float(recs[Job(r, s, t, budget)][key]) for s in seeds] for r in runs] for t in taus])
+
+    return {"taus": taus, "success": arr("grasp_success"), "pushes": arr("pushes")}
+
+
+def frontier_gaps(recipe: Recipe, records: dict[str, dict], tau: float) -> dict:
+    """``{method: matched_apc_gap}``: ours at ``tau`` against every other gated method's
+    validation frontier at ours' APC (``records``: each gated method's sweep episodes)."""
+    if REFERENCE not in records or not recipe.validation_seeds():
+        return {}
+    ours = _sweep_arrays(recipe, REFERENCE, records[REFERENCE])
+    return {
+        m: matched_apc_gap(ours, _sweep_arrays(recipe, m, recs), tau) for m, recs in records.items() if m != REFERENCE
+    }
+
+
+def _at_max_tcr(workdir, recipe: Recipe, gated: list[str], choices: dict, seeds, progress, executor) -> dict:
+    """Every gated method at its own ``max_tcr`` tau (each at its best point) on the test
+    scenes: ``{"taus", "methods", "paired"}``, ours (at its own max-TCR tau) against each."""
+    if not gated or not seeds:
+        return {}
+    taus = {m: choices[m]["max_tcr"] for m in gated}
+    ref = REFERENCE if REFERENCE in gated else gated[0]
+    per_seed, eps = _seed_tables(workdir, recipe, gated, seeds, taus, ref, progress, executor)
+    table, paired = _aggregate(per_seed, eps, gated)
+    return {"taus": taus, "methods": table, "paired": paired}
+
+
+def retry_table(workdir, recipe: Recipe, taus: dict, seeds: list[int], progress=True, executor=None) -> dict:
+    """The retry protocol beside the one-grasp table (:meth:`jpg.eval.episodes.Worker.episode`
+    with ``actions``): every method of ``eval.methods`` at its tau in ``taus`` on the test
+    ``seeds`` and on the hand-built cases' variants, a missed grasp followed by more pushes
+    and grasps until the target is lifted or ``eval.retry_actions`` actions are spent.
+    ``{"actions", "methods": {method: retry_metrics}, "cases": {case: {method: ...}}}``, a
+    trained method's figures over its training seeds' episodes pooled."""
+    cfg = recipe.eval
+    n = cfg.retry_actions
+    if not n:
+        return {}
+    where = [(None, s) for s in seeds] + [(c, k) for c in cases_lib.CASES for k in range(cfg.case_variants)]
+    jobs = {
+        m: [Job(r, s, taus[m], cfg.pushes(m), c, n) for r in _distinct(m, runs_of(recipe, m)) for c, s in where]
+        for m in cfg.methods
+    }
+    recs = run_jobs(workdir, recipe, [j for js in jobs.values() for j in js], progress, executor)
+    out: dict = {"actions": n, "methods": {}, "cases": {c: {} for c in cases_lib.CASES} if cfg.case_variants else {}}
+    for m, js in jobs.items():
+        out["methods"][m] = retry_metrics([recs[j] for j in js if j.case is None])
+        for c in out["cases"]:
+            out["cases"][c][m] = retry_metrics([recs[j] for j in js if j.case == c])
     return out
 
 

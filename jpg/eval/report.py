@@ -9,7 +9,7 @@ from pathlib import Path
 
 from jpg import files as files_lib
 from jpg import plots
-from jpg.eval import ledger
+from jpg.eval import ledger, yardstick
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Worker, runs_of
 from jpg.eval.methods import REFERENCE
@@ -30,8 +30,8 @@ def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
         seeds = ", ".join(f"{t:.0%}" for t in q["per_seed_tcr"])
         lines.append(f"  tau {q['tau']:.2f}: TCR {q['tcr']:.1%} [{seeds}]  GSR {q['gsr']:.1%}  APC {q['apc']:.2f}")
     lines.append(f"tau_rule {rule} picks tau = {choose_tau(sweep, rule, fixed):g}")
-    has_episodes = all("episodes" in q for q in sweep)
-    others = [r for r in TAU_RULES if r not in (rule, "fixed") and (r != "max_tcr_1se" or has_episodes)]
+    needs = {"max_tcr_1se": "episodes", "max_tcr_1se_scenes": "scenes"}  # a sweep of older code lacks them
+    others = [r for r in TAU_RULES if r not in (rule, "fixed") and all(needs.get(r, "tau") in q for q in sweep)]
     if others:
         lines.append("  (" + "; ".join(f"{r} would pick {choose_tau(sweep, r, fixed):g}" for r in others) + ")")
     return "\n".join(lines)
@@ -474,6 +474,7 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         *_operating_points(results),
         *_diagnostics(results),
         *_cases(results),
+        *yardstick.lines(results),
         f"Test scenes: seeds {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])}); seed "
         f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked). "
         + (
@@ -493,7 +494,8 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         "`figures/filmstrip.png` (Fig. 5), `figures/grasp_success_training.png` (Fig. 6),",
         "`figures/threshold_sweep.png` (TCR and APC against tau, validation scenes), `figures/frontier.png`",
         "(every gated method's TCR against APC on the validation scenes), `figures/at_grasp.png` (the GSP's",
-        "reliability at the grasp, test scenes).",
+        "reliability at the grasp, test scenes), `figures/frontier_gap.png` (ours' lead at its own APC over",
+        "every gated method's validation frontier).",
         "",
     ]
     path = Workdir(workdir).report

@@ -261,3 +261,121 @@ def at_grasp(episodes: list[dict], bins: int = 10) -> dict:
         "ece": float(ece) if len(p) else math.nan,
         "bins": table,
     }
+
+
+# ------------------------------------------------------------------ the yardstick: PSR by P, frontier, retries
+P_EDGES = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0)
+
+
+def psr_by_p(episodes: list[dict], edges=P_EDGES) -> dict:
+    """PSR as the paper defines it, "the percentage of pushing actions that led to an
+    increase in grasp success probability", per push and by the P the push starts from:
+    ``bins`` ``[[low, high, pushes, rises, psr, mean dP]]`` (``psr`` and ``mean dP`` null
+    where no push starts in the bin), ``psr`` over every push, and beside them
+    ``reach_tau``: of the episodes that push at all, the share whose last P is at least
+    their tau (the per-episode view: did the pushes get P where the gate lets the grasp
+    go?)."""
+    starts, gains = [], []
+    for e in episodes:
+        for a, b in zip(e["p"][:-1], e["p"][1:]):
+            starts.append(a)
+            gains.append(b - a)
+    starts, gains = np.asarray(starts, float), np.asarray(gains, float)
+    which = np.clip(np.digitize(starts, np.asarray(edges[1:-1])), 0, len(edges) - 2)
+    bins = []
+    for i in range(len(edges) - 1):
+        m = which == i
+        n = int(m.sum())
+        rises = int(np.sum(gains[m] > 0))
+        psr, dp = (rises / n, float(gains[m].mean())) if n else (None, None)
+        bins.append([float(edges[i]), float(edges[i + 1]), n, rises, psr, dp])
+    pushing = [e for e in episodes if e["pushes"] > 0]
+    reached = sum(e["p"][-1] >= e["tau"] for e in pushing)
+    return {
+        "bins": bins,
+        "pushes": int(len(gains)),
+        "psr": float(np.mean(gains > 0)) if len(gains) else None,
+        "reach_tau": reached / len(pushing) if pushing else None,
+        "pushing_episodes": len(pushing),
+    }
+
+
+def _curve(success: np.ndarray, pushes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(apc, tcr)`` per tau from ``(taus, ..., scenes)`` arrays, sorted by APC."""
+    axes = tuple(range(1, success.ndim))
+    apc, tcr = pushes.mean(axis=axes), success.mean(axis=axes)
+    order = np.argsort(apc, kind="stable")
+    return apc[order], tcr[order]
+
+
+def _gap_at(apc_ref: float, tcr_ref: float, apc: np.ndarray, tcr: np.ndarray) -> float:
+    """The reference point's TCR minus the other curve's, read off at the reference's APC
+    (linear between the other's sweep points); nan outside the other's range of APC."""
+    if not apc[0] - 1e-9 <= apc_ref <= apc[-1] + 1e-9:
+        return math.nan
+    return float(tcr_ref - np.interp(apc_ref, apc, tcr))
+
+
+def matched_apc_gap(
+    ours: dict, other: dict, tau: float, n_boot: int = 2000, seed: int = 0, level: float = 0.95
+) -> dict:
+    """The TCR gap at matched effort: ours at its operating point ``tau`` against the other
+    method's validation frontier (TCR against APC over its swept taus, linear between
+    them) read off at ours' APC. ``ours`` and ``other`` are ``{"taus": [...], "success":
+    (taus, runs, scenes), "pushes": (taus, runs, scenes)}`` on the same scenes. The
+    interval is a two-level bootstrap: each method's runs (training seeds) drawn with
+    replacement, then the scenes, shared by both (the pairing); ours' tau stays fixed.
+    ``defined`` is the share of draws where ours' APC lies within the other's range (the
+    gap is not extrapolated). Returns ``{"diff", "ci", "apc", "tcr", "other_tcr",
+    "defined"}`` (``diff`` null when ours' APC is outside the other's range)."""
+    s_o, p_o = np.asarray(ours["success"], float), np.asarray(ours["pushes"], float)
+    s_x, p_x = np.asarray(other["success"], float), np.asarray(other["pushes"], float)
+    if s_o.shape[-1] != s_x.shape[-1]:
+        raise ValueError(f"the two methods must share their scenes: {s_o.shape[-1]} and {s_x.shape[-1]}")
+    i = list(ours["taus"]).index(tau)
+    apc_o, tcr_o = float(p_o[i].mean()), float(s_o[i].mean())
+    apc_x, tcr_x = _curve(s_x, p_x)
+    diff = _gap_at(apc_o, tcr_o, apc_x, tcr_x)
+    rng = np.random.default_rng(seed)
+    n = s_o.shape[-1]
+    draws = []
+    for _ in range(n_boot):
+        scenes = rng.integers(0, n, n)
+        ro = rng.integers(0, s_o.shape[1], s_o.shape[1])
+        rx = rng.integers(0, s_x.shape[1], s_x.shape[1])
+        so, po = s_o[i][np.ix_(ro, scenes)], p_o[i][np.ix_(ro, scenes)]
+        a, t = _curve(s_x[:, rx][:, :, scenes], p_x[:, rx][:, :, scenes])
+        draws.append(_gap_at(float(po.mean()), float(so.mean()), a, t))
+    draws = np.asarray(draws)
+    ok = np.isfinite(draws)
+    lo = (1 - level) / 2
+    ci = (float(np.quantile(draws[ok], lo)), float(np.quantile(draws[ok], 1 - lo))) if ok.any() else (None, None)
+    return {
+        "diff": None if math.isnan(diff) else diff,
+        "ci": ci,
+        "apc": apc_o,
+        "tcr": tcr_o,
+        "other_tcr": None if math.isnan(diff) else tcr_o - diff,
+        "defined": float(ok.mean()),
+    }
+
+
+def retry_metrics(episodes: list[dict]) -> dict:
+    """The retry protocol's figures (records of :meth:`jpg.eval.episodes.Worker.episode`
+    with ``actions``): ``completion`` (the target lifted within the budget) with its Wilson
+    interval, ``grasp_success`` over every grasp attempted, ``actions_per_completion`` (the
+    mean actions, pushes and grasps, of the completed tasks: Xu's "motions", VFT's
+    "actions"), ``grasps_per_episode`` and how many were lost out of the workspace."""
+    n = len(episodes)
+    done = [e for e in episodes if e["grasp_success"]]
+    grasps = [g for e in episodes for g in e["grasps"]]
+    return {
+        "episodes": n,
+        "completion": len(done) / n if n else None,
+        "completion_ci": wilson(len(done), n),
+        "grasps": len(grasps),
+        "grasp_success": float(np.mean(grasps)) if grasps else None,
+        "actions_per_completion": float(np.mean([e["actions"] for e in done])) if done else None,
+        "pushes_per_episode": float(np.mean([e["pushes"] for e in episodes])) if n else None,
+        "out_of_workspace": sum(bool(e["out_of_workspace"]) for e in episodes),
+    }

@@ -6,7 +6,9 @@ Action ``{"primitive": 0 | 1, "point": float32 (3,) in [-1, 1]}``:
   by default) centred on the target's centre; the closed gripper comes down there and
   travels 5 cm horizontally (direction rule: ``PushConfig.direction``).
 * primitive 1, **grasp**: top-down at the target, across its narrow side; ``point`` is
-  ignored. The episode terminates after a grasp, whatever its outcome.
+  ignored. The episode terminates after a grasp, whatever its outcome (with the reset
+  option ``retry_grasps``, only after one that lifts the target: a missed grasp leaves
+  the scene as the gripper left it, and pushes and grasps go on).
 
 Observation ``{"rgb": uint8 (H, W, 3), "depth": float32 (H, W) metres from the camera,
 "mask": uint8 (H, W) 0/1}``: the mask marks the target's *visible* pixels.
@@ -22,6 +24,8 @@ carried out (``info["push_refused"]``), so an episode never has more than ``max_
 ``{"half_extents": [x, y, z], "position": [x, y, z], "yaw": rad}`` (optional ``"rgba"``),
 places blocks exactly, in the tray frame; one at z = its half height rests on the floor,
 one higher is dropped and settles. ``options["target"]`` picks the target's index.
+``options["retry_grasps"] = True``: a missed grasp does not end the episode (the retry
+protocol of Xu et al. 2021 and VFT, :mod:`jpg.eval.episodes`).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from jpg.sim.world import BlockSpec, World
 
 PUSH, GRASP = 0, 1
 SCENE_BLOCK_KEYS = {"half_extents", "position", "yaw", "rgba"}
-OPTION_KEYS = {"scene", "target"}
+OPTION_KEYS = {"scene", "target", "retry_grasps"}
 MAX_REDROPS = 20
 DEFAULT_RGBA = (0.8, 0.3, 0.2, 1.0)
 
@@ -82,6 +86,7 @@ class PushGraspEnv(gym.Env):
         self._target: int | None = None
         self._done = True
         self._needs_reset = True
+        self._retry_grasps = False
         self._num_pushes = 0
         self._steps = 0
 
@@ -109,6 +114,7 @@ class PushGraspEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: Mapping[str, Any] | None = None):
         super().reset(seed=seed)
         scene, target_index = _parse_options(options, self.cfg)
+        self._retry_grasps = bool(options.get("retry_grasps", False)) if options is not None else False
         self._needs_reset = True
         world = self.world
         if scene is not None:
@@ -175,7 +181,7 @@ class PushGraspEnv(gym.Env):
             if self._last_grasp.success:
                 self._target = None
             reward = float(self._last_grasp.success)
-            terminated = True
+            terminated = self._last_grasp.success or not self._retry_grasps
         self._done = terminated or truncated
         return self._observe(), reward, terminated, truncated, {**self._info(), **extra}
 
@@ -283,6 +289,9 @@ def _parse_options(options, cfg: SceneConfig) -> tuple[list[BlockSpec] | None, i
     unknown = set(options) - OPTION_KEYS
     if unknown:
         raise ValueError(f"unknown reset option(s) {sorted(map(str, unknown))}; expected any of {sorted(OPTION_KEYS)}")
+    retry = options.get("retry_grasps", False)
+    if not isinstance(retry, (bool, np.bool_)):
+        raise ValueError(f"options['retry_grasps'] must be True or False, got {retry!r}")
     target = options.get("target")
     if target is not None and (isinstance(target, bool) or not isinstance(target, (int, np.integer)) or target < 0):
         raise ValueError(f"options['target'] must be a non-negative integer index into the scene, got {target!r}")

@@ -15,7 +15,10 @@ from tests.conftest import inline
 def _jobs(recipe, records):
     """The jobs of cached records (their runs looked up among the recipe's)."""
     runs = {r.name: r for m in recipe.eval.methods for r in runs_of(recipe, m)}
-    return [Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"], e.get("case")) for e in records]
+    return [
+        Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"], e.get("case"), e.get("retry_actions"))
+        for e in records
+    ]
 
 
 class Recording:
@@ -45,6 +48,29 @@ def test_runs_are_typed_records_one_per_training_seed():
         == ("ours", 5, "0.8000", 3, "covered", cases.digest("covered", 5))
         != Job(Run("ours", "ours", "ours"), 5, 0.8, 3).index()
     )
+    # the retry protocol's episodes are cached apart from the one-grasp ones of the same scene
+    assert Job(Run("ours", "ours", "ours"), 5, 0.8, 3, None, 10).index() == ("ours", 5, "0.8000", 3, "retry", 10)
+
+
+def test_the_retry_protocol_grasps_again_after_a_miss_within_its_budget(smoke_workdir):
+    """A direct grasp on a walled target misses every time: with retries it grasps until the
+    budget is spent; a pushing method spends its last action on a grasp and never more than
+    the budget; a target lifted ends the episode."""
+    recipe = load_recipe("train/smoke.toml")
+    worker = episodes.Worker(smoke_workdir, recipe)
+    try:
+        direct = worker.episode(runs_of(recipe, "direct")[0], 0, 0.5, 0, case="boxed_in", actions=3)
+        assert direct["kinds"] == ["grasp"] * 3 and direct["grasps"] == [False] * 3 and not direct["grasp_success"]
+        assert direct["actions"] == 3 and len(direct["p"]) == 4  # P at the start and after each missed grasp
+        lone = worker.episode(runs_of(recipe, "direct")[0], 0, 0.5, 0, case="lone", actions=3)
+        assert lone["kinds"] == ["grasp"] and lone["grasp_success"]
+        heur = worker.episode(runs_of(recipe, "heuristic")[0], 1, 0.5, 2, case="sandwiched", actions=4)
+        assert heur["actions"] <= 4 and heur["kinds"][-1] == "grasp" or heur["out_of_workspace"]
+        assert heur["kinds"][:2] == ["push", "push"] and heur["pushes"] == heur["kinds"].count("push")
+        one = worker.episode(runs_of(recipe, "heuristic")[0], 1, 0.5, 2, case="sandwiched")
+        assert "kinds" not in one and one["pushes"] == 2  # the one-grasp record is as it was
+    finally:
+        worker.close()
 
 
 def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path):
@@ -54,7 +80,11 @@ def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data"))
     cache = work / "eval" / "episodes.jsonl"
     test = set(recipe.test_seeds())  # the test scenes' episodes: every method, a few scenes each
-    lines = [x for x in cache.read_text().splitlines() if (r := json.loads(x))["seed"] in test and "case" not in r]
+    lines = [
+        x
+        for x in cache.read_text().splitlines()
+        if (r := json.loads(x))["seed"] in test and "case" not in r and "retry_actions" not in r
+    ]
     keep = lines[: len(lines) // 2]
     cache.write_text("\n".join(keep) + "\n" + lines[len(keep)][:25])
     original = [json.loads(x) for x in lines]

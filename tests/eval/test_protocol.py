@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from jpg.eval import protocol
@@ -32,8 +33,27 @@ def test_tau_rules():
     assert protocol.choose_tau(tight, "max_tcr_1se", 0.5) == 0.8
     with pytest.raises(ValueError, match="needs each sweep point's 'episodes'"):
         protocol.choose_tau(sweep, "max_tcr_1se", 0.5)
-    with pytest.raises(ValueError, match="expected one of fixed, max_tcr, max_tcr_1se"):
+    with pytest.raises(ValueError, match="expected one of fixed, max_tcr, max_tcr_1se, max_tcr_1se_scenes"):
         protocol.choose_tau(sweep, "best", 0.5)
+
+
+def test_the_scenes_rule_gives_every_method_the_same_window_whatever_its_seeds():
+    """max_tcr_1se pools a trained method's seeds (900 episodes of 300 scenes) and so gives it
+    a window sqrt(3) narrower than a method without seeds (300); max_tcr_1se_scenes takes the
+    error over the 300 scenes for both, so the same sweep gets the same tau."""
+    sweep = [
+        {"tau": 0.7, "tcr": 0.826, "apc": 1.5},
+        {"tau": 0.8, "tcr": 0.840, "apc": 1.9},
+        {"tau": 0.9, "tcr": 0.845, "apc": 2.4},
+    ]  # se over 300 scenes 0.021; over 900 episodes 0.012: 0.826 is within the first only
+    trained = [dict(q, episodes=900, scenes=300) for q in sweep]
+    untrained = [dict(q, episodes=300, scenes=300) for q in sweep]
+    assert protocol.choose_tau(trained, "max_tcr_1se", 0.5) == 0.8
+    assert protocol.choose_tau(untrained, "max_tcr_1se", 0.5) == 0.7
+    assert protocol.choose_tau(trained, "max_tcr_1se_scenes", 0.5) == 0.7
+    assert protocol.choose_tau(untrained, "max_tcr_1se_scenes", 0.5) == 0.7
+    with pytest.raises(ValueError, match="needs each sweep point's 'scenes'"):
+        protocol.choose_tau(sweep, "max_tcr_1se_scenes", 0.5)
 
 
 def test_smoke_results_table(smoke_workdir):
@@ -65,7 +85,8 @@ def test_smoke_results_table(smoke_workdir):
     assert [q["tau"] for q in t["sweep"]] == sorted({*recipe.eval.sweep_taus, recipe.eval.tau_threshold})
     assert t["value"] == protocol.choose_tau(t["sweep"], "max_tcr", recipe.eval.tau_threshold)
     every = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
-    eps = [e for e in every if "case" not in e]  # the scenes of the seed blocks (not the hand-built cases)
+    # the one-grasp episodes on the scenes of the seed blocks (not the hand-built cases, not the retry protocol's)
+    eps = [e for e in every if "case" not in e and "retry_actions" not in e]
     val = set(recipe.validation_seeds())
     own = {m: v["value"] for m, v in res["tau_per_method"].items()}
     gated = [m for m in recipe.eval.methods if m in ("ours", "heuristic_gsp", "random_gsp", "sac_no_gsp_gated")]
@@ -165,7 +186,7 @@ def test_smoke_results_table(smoke_workdir):
     for c, row in res["cases"].items():
         assert set(row) == set(recipe.eval.methods)
         for m, v in row.items():
-            mine = [e for e in every if e.get("case") == c and e["method"] == m]
+            mine = [e for e in every if e.get("case") == c and e["method"] == m and "retry_actions" not in e]
             assert v["n"] == len(mine) == recipe.eval.case_variants
             assert v["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
     report = (smoke_workdir / "report.md").read_text()
@@ -186,7 +207,7 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
 
     res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
     eps = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
-    eps = [e for e in eps if "case" not in e]
+    eps = [e for e in eps if "case" not in e and "retry_actions" not in e]
     for method, m in res["methods"].items():
         tau = res["tau_per_method"].get(method, res["tau"])["value"]  # a gated method at its own
         mine = [e for e in eps if e["method"] == method and e["tau"] == tau and e["seed"] in res["seeds"]]
@@ -215,3 +236,60 @@ def test_results_recomputed_from_the_episode_records(smoke_workdir):
             assert len(mine) == res["tau"]["validation_scenes"] == point["n"]
             assert point["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
             assert point["apc"] == pytest.approx(sum(len(e["points"]) for e in mine) / len(mine))
+
+
+def test_smoke_results_hold_the_yardstick(smoke_workdir):
+    """The fixed rule's choice per method, each method at its own max-TCR tau, the matched-APC
+    gap, PSR by the P a push starts from, the retry table and the per-case paired tests, each
+    recomputed here from the smoke run's episodes."""
+    from jpg.eval import cases, stats
+    from jpg.recipe import load_recipe
+
+    recipe = load_recipe("train/smoke.toml")
+    res = json.loads((smoke_workdir / "eval" / "results.json").read_text())
+    every = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
+    gated = set(res["frontier"])
+    assert set(res["tau_choices"]) == gated
+    for m, choice in res["tau_choices"].items():
+        assert set(choice) == {"max_tcr", "max_tcr_1se", "max_tcr_1se_scenes"}
+        sweep = [dict(q, episodes=q["n"], scenes=recipe.eval.validation_scenes) for q in res["frontier"][m]]
+        assert choice["max_tcr_1se_scenes"] == protocol.choose_tau(sweep, "max_tcr_1se_scenes", 0.5)
+        assert res["at_max_tcr"]["taus"][m] == choice["max_tcr"]
+    test = set(res["seeds"])
+    for m, row in res["at_max_tcr"]["methods"].items():
+        mine = [
+            e
+            for e in every
+            if e["method"] == m and e["seed"] in test and e["tau"] == res["at_max_tcr"]["taus"][m]
+            and "case" not in e and "retry_actions" not in e
+        ]  # fmt: skip
+        assert len(mine) == len(test) and row["tcr"] == pytest.approx(np.mean([e["grasp_success"] for e in mine]))
+    assert set(res["frontier_gap"]) == gated - {"ours"}
+    ours_point = next(q for q in res["frontier"]["ours"] if q["tau"] == res["tau"]["value"])
+    for m, g in res["frontier_gap"].items():
+        assert g["apc"] == pytest.approx(ours_point["apc"]) and g["tcr"] == pytest.approx(ours_point["tcr"])
+        pts = sorted(res["frontier"][m], key=lambda q: q["apc"])
+        apcs, tcrs = [q["apc"] for q in pts], [q["tcr"] for q in pts]
+        if apcs[0] <= g["apc"] <= apcs[-1]:
+            assert g["diff"] == pytest.approx(g["tcr"] - np.interp(g["apc"], apcs, tcrs))
+        else:
+            assert g["diff"] is None
+    one_grasp = [e for e in every if e["seed"] in test and "case" not in e and "retry_actions" not in e]
+    for m, v in res["psr_by_p"].items():
+        tau = res["tau_per_method"].get(m, res["tau"])["value"]
+        mine = [e for e in one_grasp if e["method"] == m and e["tau"] == tau]
+        assert v == json.loads(json.dumps(stats.psr_by_p(mine)))
+    retry = res["retry"]
+    assert retry["actions"] == recipe.eval.retry_actions and set(retry["methods"]) == set(recipe.eval.methods)
+    assert set(retry["cases"]) == set(cases.CASES)
+    for m, v in retry["methods"].items():
+        mine = [e for e in every if e.get("retry_actions") == retry["actions"] and e["method"] == m and "case" not in e]
+        assert v["episodes"] == len(mine) == len(test) and all(e["actions"] <= retry["actions"] for e in mine)
+        assert v["completion"] == pytest.approx(np.mean([e["grasp_success"] for e in mine]))
+        assert all(e["kinds"][-1] == "grasp" for e in mine if not e["out_of_workspace"])
+    for row in res["cases"].values():
+        for m, v in row.items():
+            assert ("paired" in v) == (m != "ours") and v["ci"][0] <= v["tcr"] <= v["ci"][1]
+            if m != "ours":
+                assert v["paired"]["diff"] == pytest.approx(row["ours"]["tcr"] - v["tcr"])
+    assert (smoke_workdir / "figures" / "frontier_gap.png").stat().st_size > 10_000

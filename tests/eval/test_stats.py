@@ -179,3 +179,60 @@ def test_at_grasp_compares_p_before_the_grasp_with_the_outcome():
     # bins: [0.1, 0.2) holds 0.15 (success 0), [0.9, 1.0] holds 0.95 and 0.92 (success 1/2)
     assert [b[:3] for b in a["bins"]] == [[pytest.approx(0.1), pytest.approx(0.2), 1], [pytest.approx(0.9), 1.0, 2]]
     assert a["ece"] == pytest.approx((1 / 3) * 0.15 + (2 / 3) * abs(0.935 - 0.5))
+
+
+def _pushes_ep(p, tau=0.8, success=False):
+    return {"p": p, "tau": tau, "pushes": len(p) - 1, "grasp_success": success}
+
+
+def test_psr_by_p_bins_each_push_by_the_p_it_starts_from():
+    from jpg.eval.stats import psr_by_p
+
+    eps = [_pushes_ep([0.15, 0.35, 0.75, 0.85]), _pushes_ep([0.72, 0.70]), _pushes_ep([0.9])]  # the last does not push
+    out = psr_by_p(eps)
+    assert out["pushes"] == 4 and out["psr"] == 0.75
+    by = {(round(b[0], 1)): b for b in out["bins"]}
+    assert by[0.1][2:5] == [1, 1, 1.0] and by[0.3][2:5] == [1, 1, 1.0]
+    assert by[0.7][2:4] == [2, 1] and by[0.7][4] == 0.5 and abs(by[0.7][5] - (0.10 - 0.02) / 2) < 1e-9
+    assert by[0.5][2] == 0 and by[0.5][4] is None  # no push starts there
+    assert out["pushing_episodes"] == 2 and out["reach_tau"] == 0.5  # the first reached 0.8, the second did not
+
+
+def test_matched_apc_gap_reads_the_other_frontier_at_ours_apc():
+    from jpg.eval.stats import matched_apc_gap
+
+    rng = np.random.default_rng(0)
+    n = 400
+
+    # the other method: TCR 0.6 at APC 1, 0.8 at APC 3 (linear between); ours: 0.8 at APC 2
+    def method(points, runs):
+        s = np.stack([np.stack([rng.random(n) < t for _ in range(runs)]) for _, t in points]).astype(float)
+        p = np.stack([np.full((runs, n), a) for a, _ in points])
+        return {"taus": [0.5, 0.9][: len(points)], "success": s, "pushes": p}
+
+    ours = method([(1.0, 0.5), (2.0, 0.8)], 3)
+    other = method([(1.0, 0.6), (3.0, 0.8)], 1)
+    g = matched_apc_gap(ours, other, 0.9, n_boot=300)
+    expect = ours["success"][1].mean() - (other["success"][0].mean() + other["success"][1].mean()) / 2
+    assert abs(g["diff"] - expect) < 1e-9 and g["apc"] == 2.0 and g["defined"] == 1.0
+    assert g["ci"][0] < g["diff"] < g["ci"][1] and g["ci"][1] - g["ci"][0] < 0.15
+    # ours' APC beyond the other's range: no gap (not extrapolated)
+    far = method([(1.0, 0.5), (4.0, 0.9)], 3)
+    assert matched_apc_gap(far, other, 0.9, n_boot=50)["diff"] is None
+    with pytest.raises(ValueError, match="share their scenes"):
+        cut = {**other, "success": other["success"][..., :10], "pushes": other["pushes"][..., :10]}
+        matched_apc_gap(ours, cut, 0.9)
+
+
+def test_retry_metrics_count_every_grasp_and_the_actions_of_completed_tasks():
+    from jpg.eval.stats import retry_metrics
+
+    eps = [
+        {"grasps": [True], "actions": 1, "pushes": 0, "grasp_success": True, "out_of_workspace": False},
+        {"grasps": [False, False, True], "actions": 5, "pushes": 2, "grasp_success": True, "out_of_workspace": False},
+        {"grasps": [False], "actions": 3, "pushes": 2, "grasp_success": False, "out_of_workspace": True},
+    ]
+    m = retry_metrics(eps)
+    assert m["completion"] == 2 / 3 and m["grasps"] == 5 and m["grasp_success"] == 2 / 5
+    assert m["actions_per_completion"] == 3.0 and m["out_of_workspace"] == 1
+    assert m["completion_ci"][0] < 2 / 3 < m["completion_ci"][1]

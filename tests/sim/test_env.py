@@ -243,6 +243,7 @@ GOOD_BLOCK = {"half_extents": [0.015, 0.015, 0.015], "position": [0.0, 0.0, 0.01
         ({"scene": [GOOD_BLOCK], "target": 3}, ValueError, "index the 1 scene blocks"),
         ({"scene": [GOOD_BLOCK], "target": -1}, ValueError, "non-negative integer"),
         ({"target": 0}, ValueError, "needs options\\['scene'\\]"),
+        ({"retry_grasps": "yes"}, ValueError, "retry_grasps'\\] must be True or False"),
     ],
 )
 def test_bad_reset_options(env, options, exc, words):
@@ -250,6 +251,23 @@ def test_bad_reset_options(env, options, exc, words):
         env.reset(seed=0, options=options)
     obs, info = env.reset(seed=0, options={"scene": [GOOD_BLOCK]})
     assert info["num_blocks"] == 1 and obs["mask"].sum() > 0
+
+
+def test_with_retries_a_missed_grasp_leaves_the_episode_going(env):
+    """retry_grasps: a missed grasp neither ends the episode nor removes the target; a push and
+    another grasp follow. Without it, the first grasp ends the episode."""
+    from jpg.eval import cases
+
+    walled = cases.scene("boxed_in", 0)
+    env.reset(seed=0, options={**walled, "retry_grasps": True})
+    _, reward, terminated, _, info = env.step(grasp_action())
+    assert not terminated and reward == 0.0 and not info["grasp_success"] and info["target_in_workspace"]
+    env.step(push_action(0.0, -1.0, -0.5))
+    _, _, terminated, _, info = env.step(grasp_action())
+    assert terminated == info["grasp_success"]
+    env.reset(seed=0, options=walled)  # the option is per episode
+    _, _, terminated, _, _ = env.step(grasp_action())
+    assert terminated
 
 
 def test_bad_scene_toml_in_make(tmp_path):
