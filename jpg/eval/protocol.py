@@ -489,7 +489,9 @@ def compare(
     executor: Executor | None = None,
 ) -> dict:
     """Methods on the validation scenes (never the test block) with one tau: each one's
-    table and the first against every other, paired by scene. This is where a choice
+    table and the first against every other, paired by scene for each training seed
+    (``per_seed``) and over the seeds and scenes together (``paired``:
+    :func:`jpg.eval.stats.paired_scenes`). This is where a choice
     between methods (``ours`` or a plugin's, say) is made before Table I."""
     known = methods_lib.names()
     if not methods:
@@ -509,7 +511,8 @@ def compare(
     if not seeds:
         raise ValueError("no validation scenes: eval.validation_scenes is 0; give --scenes N")
     check_seeds(recipe, workdir, require_sac=any(methods_lib.get(m).policy for m in methods))
-    per_seed = seed_tables(workdir, recipe, methods, seeds, tau, methods[0], progress, executor)
+    per_seed, eps = _seed_tables(workdir, recipe, methods, seeds, tau, methods[0], progress, executor)
+    over = {m: paired_scenes(eps[methods[0]], eps[m]) for m in methods[1:]}  # seeds and scenes together
     return {
         "scenes": [seeds[0], seeds[-1]],
         "block": "validation",
@@ -519,6 +522,7 @@ def compare(
         "gated_max_pushes": recipe.eval.pushes(REFERENCE),
         "runs": {m: [r.name for r in runs_of(recipe, m)] for m in methods},
         "per_seed": per_seed,
+        "paired": over,
     }
 
 

@@ -529,6 +529,14 @@ def compare_text(result: dict) -> str:
                 f"[{100 * d['ci'][0]:+.1f}, {100 * d['ci'][1]:+.1f}], {d['ours_only']} / {d['other_only']}, "
                 f"McNemar p = {d['mcnemar_p']:.3g}"
             )
+    if len(result["per_seed"]) > 1:
+        lines.append("\nover the training seeds and the scenes (two-level bootstrap, sign-flip test):")
+        for m, d in result.get("paired", {}).items():
+            lo, hi = d["ci_scenes"]
+            lines.append(
+                f"  {result['reference']} - {m}: {100 * d['diff']:+.1f} points [{100 * lo:+.1f}, {100 * hi:+.1f}], "
+                f"p_scenes {d['p_scenes']:.3g}"
+            )
     return "\n".join(lines)
 
 
