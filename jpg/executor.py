@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from jpg.config import ConfigError, bounds, choices
+from jpg.stop import die_with_parent
 from jpg.workdir import absolute
 
 RAY_TASK_RETRIES = 3
@@ -100,11 +101,13 @@ _POOL_FN = None
 _POOL_INIT_ERROR: WorkerError | None = None
 
 
-def _pool_init(init, init_args, fn) -> None:
+def _pool_init(init, init_args, fn, driver: int | None = None) -> None:
     """A local worker's initializer. It never raises: a process pool replaces a worker whose
     initializer died, for ever, so the error is kept and raised by the worker's first item,
-    which carries it to the driver."""
+    which carries it to the driver. First of all the worker is tied to its ``driver``'s life
+    (:func:`jpg.stop.die_with_parent`): killed, even by SIGKILL, the driver leaves no worker."""
     global _POOL_FN, _POOL_INIT_ERROR
+    die_with_parent(driver)
     _POOL_FN = fn
     if init is not None:
         try:
@@ -122,8 +125,9 @@ def _pool_call(item):
 def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Shut ``pool`` down without waiting for its running items (an error or Ctrl-C ends the
     map: the driver should not wait minutes for a SAC run whose result nobody reads)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
     pool.shutdown(wait=False, cancel_futures=True)
-    for proc in list((getattr(pool, "_processes", None) or {}).values()):
+    for proc in procs:
         if proc.is_alive():
             proc.terminate()
 
@@ -253,7 +257,10 @@ class Executor:
         release, breaks = _Release(ordered), 0
         while todo:
             pool = ProcessPoolExecutor(
-                self.workers(len(todo)), mp_context=ctx, initializer=_pool_init, initargs=(init, init_args, fn)
+                self.workers(len(todo)),
+                mp_context=ctx,
+                initializer=_pool_init,
+                initargs=(init, init_args, fn, os.getpid()),
             )
             try:
                 futures = {pool.submit(_pool_call, items[i]): i for i in todo}

@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from jpg import autoencoder as ae_lib
-from jpg import calibration, ckpt, data, metrics, rollout
+from jpg import calibration, ckpt, data, metrics, rollout, stop
 from jpg import executor as executor_lib
 from jpg import files as files_lib
 from jpg import gsp as gsp_lib
@@ -512,7 +512,12 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     wd = Workdir(args.workdir if args.workdir else Path("runs") / recipe.name)
     try:
-        reports = run(recipe, wd.root, stages, progress=not args.no_progress, force=args.force)
+        with stop.terminate_as_interrupt():
+            reports = run(recipe, wd.root, stages, progress=not args.no_progress, force=args.force)
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (a scheduler, timeout, docker stop): saved work is kept
+        line, code = stop.stopped_line(e, str(wd.root))
+        print(f"\n{line}", file=sys.stderr, flush=True)
+        return code
     except (ConnectionError, files_lib.BusyError, ConfigError, ckpt.CheckpointError, data.DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

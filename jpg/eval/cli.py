@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from jpg import files as files_lib
+from jpg import stop
 from jpg.config import ConfigError, from_dict, read_json, to_dict
 from jpg.eval import methods as methods_lib
 from jpg.eval.protocol import choose_tau, compare, compare_runs, validation_sweep
@@ -97,7 +98,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     with locks:
-        return _main(args)
+        try:
+            with stop.terminate_as_interrupt():
+                return _main(args)
+        except KeyboardInterrupt as e:  # Ctrl-C or SIGTERM: the finished episodes are in the cache
+            line, code = stop.stopped_line(e, str(Workdir(args.workdir).eval_episodes))
+            print(f"\n{line}", file=sys.stderr, flush=True)
+            return code
 
 
 def _main(args) -> int:
