@@ -261,8 +261,11 @@ def test_the_readme_command_as_written_finishes(readme_smoke_run):
     holding a copy of the recipes and scenes (the suite's smoke workdir is that run): the
     default, relative workdir runs/smoke must reach the end with the recipe's local pool
     (on 2c54bda the eval stage's workers got empty models and it hung)."""
-    root, rc, out, _ = readme_smoke_run
+    root, rc, out, err = readme_smoke_run
     assert rc == 0 and "[eval] done" in out
+    # the log holds the stages, their progress and their results: nothing of PyBullet's C code,
+    # which prints once per process (so once per worker of every stage)
+    assert "pybullet build time" not in out + err and "argv[0]=" not in out + err
     work = root / "runs" / "smoke"
     results = json.loads((work / "eval" / "results.json").read_text())
     assert results["methods"]["ours"]["episodes"] > 0 and (work / "report.md").is_file()

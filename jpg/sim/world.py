@@ -10,14 +10,14 @@ and 0.255 m above it, the layout whose reach and grasp success were measured.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet
-import pybullet_data
-from pybullet_utils import bullet_client
 
+from jpg.sim.bullet import bullet_client, pybullet, pybullet_data, quiet_c_output
 from jpg.sim.camera import Camera
 from jpg.sim.config import SceneConfig
 from jpg.sim.robot import TIP_HALF_THICKNESS_M, Kuka, jaw_angle_for_axis, tip_drop, wrist_xy_for_jaw
@@ -74,11 +74,15 @@ class World:
 
     def __init__(self, cfg: SceneConfig):
         self.cfg = cfg
-        self.pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
-        # New clutter is dropped and settled in a client of its own with the tray and no
-        # arm (the parked arm touches nothing but costs a third of every step), then the
-        # blocks are created here at the poses and velocities they came to rest with.
-        self.scene_pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        with quiet_c_output():
+            self.pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+            # New clutter is dropped and settled in a client of its own with the tray and no
+            # arm (the parked arm touches nothing but costs a third of every step), then the
+            # blocks are created here at the poses and velocities they came to rest with.
+            self.scene_pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        # Disconnected by close(), when the world is collected, or at interpreter exit,
+        # before the modules that BulletClient.__del__ needs are torn down.
+        self._disconnect = weakref.finalize(self, _disconnect, self.pb, self.scene_pb)
         self.rebuild()
 
     # ------------------------------------------------------------ building
@@ -428,6 +432,11 @@ class World:
 
     def close(self) -> None:
         if self.pb is not None:
-            self.pb.disconnect()
-            self.scene_pb.disconnect()
+            self._disconnect()
             self.pb = None
+
+
+def _disconnect(*clients) -> None:
+    for pb in clients:
+        with contextlib.suppress(Exception):  # already gone: nothing to do
+            pb.disconnect()
