@@ -78,6 +78,10 @@ _DTYPES = {
 }
 _MAX_DEPTH = 100  # containers nested deeper than this are refused (flax/optax trees nest ~10 deep)
 _MAX_NDIM = 64  # numpy's own limit
+# Opcodes a payload may hold. A checkpoint keeps its numbers in arrays, one bytes object each:
+# the shipped ones have 119-449 opcodes. Past this the scan stops before anything is built (a
+# 3 MB file of a million empty lists would cost seconds and hundreds of MB to build).
+_MAX_OPCODES = 100_000
 # The opcodes that protocol 4 writes for the payload's types, and no others: no globals,
 # calls, object builds, extension codes, persistent ids, sets, or memo PUTs at chosen
 # indices (save memoizes with MEMOIZE only; a LONG_BINPUT index would size the memo).
@@ -157,7 +161,12 @@ def _scan(payload: bytes) -> None:
     before finding the file too short."""
     stop = None
     try:
-        for op, arg, pos in pickletools.genops(payload):
+        for count, (op, arg, pos) in enumerate(pickletools.genops(payload)):
+            if count >= _MAX_OPCODES:
+                raise CheckpointError(
+                    f"{STATE} holds more than {_MAX_OPCODES:,} pickle opcodes (at byte {pos} of {len(payload):,}): "
+                    "a checkpoint keeps its numbers in arrays, a few hundred opcodes; refused before building them"
+                )
             if op.name not in _DATA_OPCODES:
                 what = f"{arg.replace(' ', '.')} ({op.name})" if op.name == "GLOBAL" else op.name
                 raise CheckpointError(

@@ -298,9 +298,11 @@ HOSTILE = {
         _EXT_SETUP,
     ),
     "EXT4, unregistered": (lambda m: b"\x80\x02\x84\x01\x02\x03\x04.", "refusing to load EXT4", ""),
-    "100,000 nested lists": (lambda m: b"\x80\x04" + b"]" * 100_000 + b"a" * 99_999 + b".", "nests", ""),
-    "100,000 nested dicts": (lambda m: b"\x80\x04}" + (_u("k") + b"}") * 100_000 + b"s" * 100_000 + b".", "nests", ""),
-    "100,000 nested tuples": (lambda m: b"\x80\x04K\x00" + b"\x85" * 100_000 + b".", "not an encoded array", ""),
+    # deep, but within the opcode bound (ckpt._MAX_OPCODES), so that the depth checks are what refuse them
+    "40,000 nested lists": (lambda m: b"\x80\x04" + b"]" * 40_000 + b"a" * 39_999 + b".", "nests", ""),
+    "25,000 nested dicts": (lambda m: b"\x80\x04}" + (_u("k") + b"}") * 25_000 + b"s" * 25_000 + b".", "nests", ""),
+    "90,000 nested tuples": (lambda m: b"\x80\x04K\x00" + b"\x85" * 90_000 + b".", "not an encoded array", ""),
+    "a million empty lists": (lambda m: pickle.dumps([[] for _ in range(1_000_000)], protocol=4), "opcodes", ""),
     "a list inside itself": (lambda m: b"\x80\x04]\x94h\x00a.", "already seen", ""),
     "2**60 paths through shared lists": (lambda m: _dag(60), "already seen", ""),
     "BINBYTES8 of 2**40": (lambda m: b"\x80\x04\x8e" + struct.pack("<Q", 2**40) + b"abc.", "well-formed", ""),
@@ -625,9 +627,10 @@ def _shared_bytes_payload(n_arrays: int, size: int) -> bytes:
 
 
 def test_one_bytes_object_named_many_times_is_refused_without_the_copies(tmp_path):
-    """1 MB naming one 100 kB bytes object from 10,000 arrays asks for 1 GB of copies (2c54bda
-    grew 1,053 MiB before refusing a swapped policy payload); refused with little memory."""
-    payload = _shared_bytes_payload(10_000, 100_000)
+    """Under 1 MB naming one 200 kB bytes object from 5,000 arrays asks for 1 GB of copies (a
+    swapped policy payload of this kind once grew 1,053 MiB before it was refused); refused
+    with little memory."""
+    payload = _shared_bytes_payload(5_000, 200_000)
     assert len(payload) < 1_200_000
     folder = ckpt.save(tmp_path / "ck", 1, {"w": np.zeros(2, np.float32)})
     _plant(folder, payload)
@@ -772,3 +775,14 @@ def test_an_int_of_5000_digits_in_a_shape_is_a_checkpoint_error(tmp_path):
     payload = pickle.dumps({"w": (ckpt._ARRAY, "uint8", [10**5000], b"")}, protocol=4)
     with pytest.raises(CheckpointError, match="shape"):
         ckpt._load(payload)
+
+
+def test_a_million_empty_lists_are_refused_before_they_are_built(tmp_path):
+    """3 MB of a million empty lists took 5.9 s and 269 MB to refuse (built, then walked):
+    now the scan stops at its opcode bound, within 1 s and 100 MB."""
+    payload = pickle.dumps({"a": [[] for _ in range(1_000_000)]}, protocol=4)
+    folder = ckpt.save(tmp_path / "ck", 1, {"w": np.zeros(2, np.float32)})
+    _plant(folder, payload)
+    what, seconds, mib, why = _bounded(tmp_path / "ck")
+    assert what == "REFUSED" and seconds < 1 and mib < 100, (what, seconds, mib, why)
+    assert "more than 100,000 pickle opcodes" in why
