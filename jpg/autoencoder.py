@@ -26,7 +26,6 @@ of ``python -m jpg.train`` calls it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import jax
@@ -37,36 +36,11 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import ckpt, plots, view
-from jpg.config import bounds
+from jpg.configs import AEConfig
 from jpg.losses import focal_loss
 from jpg.progress import bar as progress_bar
 
 IN_CHANNELS = 5
-
-
-@dataclass(frozen=True)
-class AEConfig:
-    """The ``[ae]`` section of a recipe."""
-
-    latent_dim: int = field(default=128, metadata=bounds(2, 4096))
-    channels: tuple[int, ...] = field(default=(32, 64, 128, 256), metadata=bounds(1, 2048))
-    mask_weight: float = field(default=20.0, metadata=bounds(1.0, 1000.0))
-    height_scale_m: float = field(default=0.1, metadata=bounds(0.001, 10.0))
-    batch_size: int = field(default=128, metadata=bounds(1, 8192))
-    epochs: int = field(default=20, metadata=bounds(1, 10_000))
-    learning_rate: float = field(default=1e-3, metadata=bounds(1e-6, 1.0))
-    weight_decay: float = field(default=1e-4, metadata=bounds(0.0, 1.0))
-    augment: bool = True  # random rotations by 90 degrees and flips of the whole view
-    centre_on_target: bool = False
-    align_to_target: bool = True  # centre *and* turn the mask's long axis to the image rows
-    align_zoom: float = field(default=1.5, metadata=bounds(0.25, 8.0))  # with align: magnify about the target
-    aux_gsp_weight: float = field(default=3.0, metadata=bounds(0.0, 100.0))
-    seed: int = field(default=0, metadata=bounds(0, 2**31 - 1))
-
-    def _check(self) -> str | None:
-        if not self.channels:
-            return "'channels' must list at least one layer"
-        return None
 
 
 # ------------------------------------------------------------------- inputs

@@ -18,7 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-METHODS = ("none", "temperature", "isotonic")
+from jpg.configs import CALIBRATIONS
+
+METHODS = CALIBRATIONS  # the names live with the config layer (jpg.configs)
 
 
 def _nll(logits: np.ndarray, y: np.ndarray, t: float) -> float:

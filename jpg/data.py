@@ -39,14 +39,14 @@ import math
 import re
 import tempfile
 import zipfile
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 import jpg
 from jpg import files as files_lib
-from jpg.config import bounds, config_hash, to_dict
+from jpg.config import config_hash, to_dict
+from jpg.configs import CollectConfig
 from jpg.executor import Executor, pack, unpack
 from jpg.progress import bar as progress_bar
 from jpg.sim.config import load_scene, resolve_scene
@@ -60,26 +60,6 @@ OPTIONAL = {"policy": np.uint8}  # absent from shards written before it existed:
 
 class DataError(RuntimeError):
     """A data directory that cannot be read as it is (corrupt shard, other config, ...)."""
-
-
-@dataclass(frozen=True)
-class CollectConfig:
-    """The ``[collect]`` section of a recipe."""
-
-    num_attempts: int = field(default=6000, metadata=bounds(1, 10_000_000))
-    shard_size: int = field(default=100, metadata=bounds(1, 100_000))
-    push_share: float = field(default=0.5, metadata=bounds(0.0, 1.0))
-    max_pushes: int = field(default=4, metadata=bounds(1, 5))
-    # Scene seeds are first_seed, first_seed + 1, ...; evaluation uses seeds far away.
-    first_seed: int = field(default=1_000_000, metadata=bounds(0, 2**40))
-    val_percent: int = field(default=10, metadata=bounds(0, 50))
-    test_percent: int = field(default=10, metadata=bounds(0, 50))
-    scene: str = "envs/clutter11.toml"
-    # A second round: this share of the pushed attempts push with the `ours` policy of
-    # policy_run, a finished `python -m jpg.train` workdir (a path, relative to where the
-    # command runs), instead of at random points.
-    policy_run: str = ""
-    policy_share: float = field(default=0.0, metadata=bounds(0.0, 1.0))
 
 
 def split_of(seed: int, val_percent: int = 10, test_percent: int = 10) -> str:

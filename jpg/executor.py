@@ -32,45 +32,22 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
-import re
 import socket
 import traceback
 import uuid
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
 from pathlib import Path
 
-from jpg.config import ConfigError, bounds, choices
+from jpg.config import ConfigError
+from jpg.configs import RunConfig, _host_port
 from jpg.stop import die_with_parent
 from jpg.workdir import absolute
 
 RAY_TASK_RETRIES = 3
 LOCAL_RETRIES = 3  # a local pool whose worker died is rebuilt this many times in one map
 CONNECT_TIMEOUT_S = 3.0
-
-
-@dataclass(frozen=True)
-class RunConfig:
-    """The ``[run]`` section of a recipe: where the parallel stages run (no result depends on it)."""
-
-    executor: str = field(default="local", metadata=choices("local", "inline", "ray"))
-    address: str | None = None  # ray only: None starts Ray here; "auto" or "host:port" joins a cluster
-    workers: int = field(default=0, metadata=bounds(0, 4096))  # 0: one per CPU (local), all CPUs (ray)
-
-    def _check(self) -> str | None:
-        if self.address is not None and self.executor != "ray":
-            return "'address' is for executor = 'ray'"
-        if self.address not in (None, "auto") and not _host_port(self.address):
-            return f"'address' must be 'auto' or 'host:port', got {self.address!r}"
-        return None
-
-
-def _host_port(address: str) -> tuple[str, int] | None:
-    host, _, port = address.rpartition(":")
-    ok = host and re.fullmatch(r"[0-9]{1,5}", port) and 0 < int(port) < 65536  # str.isdigit takes "²"
-    return (host, int(port)) if ok else None
 
 
 class WorkerError(RuntimeError):

@@ -9,7 +9,6 @@ impure part: it loops over epochs, keeps the best parameters, and records the cu
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from typing import Any
 
 import jax
@@ -20,32 +19,9 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import metrics, plots
-from jpg.calibration import METHODS as CALIBRATIONS
-from jpg.config import bounds, choices
-from jpg.losses import LOSSES, make_loss
+from jpg.configs import GSPConfig
+from jpg.losses import make_loss
 from jpg.progress import bar as progress_bar
-
-
-@dataclass(frozen=True)
-class GSPConfig:
-    """The ``[gsp]`` section of a recipe."""
-
-    hidden: tuple[int, ...] = field(default=(256, 256), metadata=bounds(1, 8192))
-    dropout: float = field(default=0.1, metadata=bounds(0.0, 0.9))
-    loss: str = field(default="focal", metadata=choices(*LOSSES))
-    focal_alpha: float = field(default=0.5, metadata=bounds(0.0, 1.0))
-    focal_gamma: float = field(default=2.0, metadata=bounds(0.0, 10.0))
-    pos_weight: float = field(default=0.0, metadata=bounds(0.0, 100.0))  # 0: n_neg / n_pos
-    smoothing: float = field(default=0.1, metadata=bounds(0.0, 0.5))
-    learning_rate: float = field(default=1e-3, metadata=bounds(1e-6, 1.0))
-    weight_decay: float = field(default=1e-2, metadata=bounds(0.0, 1.0))
-    warmup_epochs: int = field(default=3, metadata=bounds(0, 1000))
-    epochs: int = field(default=200, metadata=bounds(1, 100_000))
-    batch_size: int = field(default=256, metadata=bounds(1, 65536))
-    patience: int = field(default=20, metadata=bounds(1, 100_000))
-    seed: int = field(default=0, metadata=bounds(0, 2**31 - 1))
-    # fitted on the validation split after training (jpg/calibration.py); applied to every P
-    calibration: str = field(default="temperature", metadata=choices(*CALIBRATIONS))
 
 
 class GSP(nn.Module):

@@ -10,6 +10,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from jpg.configs import LOSSES  # the names live with the config layer
+
 
 def bce(logits: jax.Array, labels: jax.Array) -> jax.Array:
     """Binary cross-entropy."""
@@ -65,9 +67,6 @@ def pairwise_auc_loss(logits: jax.Array, labels: jax.Array) -> jax.Array:
     per = jnp.where(pair, jax.nn.softplus(diff), 0.0).sum(1)
     n_neg = jnp.maximum((~y).sum(), 1)
     return per / n_neg
-
-
-LOSSES = ("focal", "bce", "weighted_bce", "smoothed_bce", "pairwise_auc")
 
 
 def make_loss(name: str, *, alpha: float = 0.5, gamma: float = 2.0, pos_weight: float = 1.0, smoothing: float = 0.1):

@@ -22,13 +22,9 @@ import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from jpg.autoencoder import AEConfig
 from jpg.config import ConfigError, bounds, choices, from_dict, load_toml
-from jpg.data import CollectConfig
+from jpg.configs import GSP_REWARDS, REMOVED_OFF, AEConfig, CollectConfig, GSPConfig, RunConfig, SACStageConfig
 from jpg.eval import methods as methods_lib
-from jpg.executor import RunConfig
-from jpg.gsp import GSPConfig
-from jpg.rollout import GSP_REWARDS, REMOVED_OFF, SACStageConfig
 from jpg.sim.config import load_scene, resolve_scene
 from jpg.workdir import Workdir
 
@@ -118,12 +114,11 @@ class EvalConfig:
     retry_actions: int = field(default=10, metadata=bounds(0, 50))  # the retry protocol's budget (0: no table)
 
     def _check(self) -> str | None:
-        unknown = [m for m in self.methods if m not in methods_lib.names()]
-        if unknown:
-            return (
-                f"'methods' names {', '.join(map(repr, unknown))}; expected registered methods: "
-                f"{', '.join(methods_lib.names())} (jpg.eval.methods)"
-            )
+        # whether each name is registered is checked where the methods are used, after any
+        # plugin has registered its own (check_methods): loading a recipe needs no registry
+        bad = [m for m in self.methods if not (isinstance(m, str) and m.isidentifier())]
+        if bad:
+            return f"'methods' names {', '.join(map(repr, bad))}: a method's name is an identifier"
         if len(set(self.methods)) != len(self.methods):
             return f"'methods' lists a method twice: {list(self.methods)}"
         return None
@@ -132,6 +127,16 @@ class EvalConfig:
         """The most pushes an episode of ``method`` may make."""
         gated = methods_lib.get(method).gated and self.gated_max_pushes is not None
         return self.gated_max_pushes if gated else self.max_pushes
+
+
+def check_methods(recipe: Recipe) -> None:
+    """Every method of ``eval.methods`` is registered (after the plugins have loaded)."""
+    unknown = [m for m in recipe.eval.methods if m not in methods_lib.names()]
+    if unknown:
+        raise ConfigError(
+            f"eval.methods names {', '.join(map(repr, unknown))}; expected registered methods: "
+            f"{', '.join(methods_lib.names())} (jpg.eval.methods; a plugin's method needs --plugin FILE)"
+        )
 
 
 @dataclass(frozen=True)

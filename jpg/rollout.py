@@ -59,7 +59,7 @@ import math
 import time
 import weakref
 from collections import OrderedDict
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import jax
@@ -71,68 +71,17 @@ from jax.experimental import io_callback
 from jpg import ckpt, plots, replay
 from jpg import files as files_lib
 from jpg import policy as policy_lib
-from jpg.config import bounds, choices, to_dict
+from jpg.config import to_dict
+from jpg.configs import GSP_REWARDS, SACStageConfig
 from jpg.host import END, PUSH, SKIP, START, EpisodeStats, PushHost
 from jpg.policy import Policy
 from jpg.predictor import without_target_is_zero
 from jpg.progress import bar as progress_bar
-from jpg.sac import SAC, SACConfig, SACState, transition_example
+from jpg.sac import SAC, SACState, transition_example
 from jpg.workdir import SACRun
 
-GSP_REWARDS = ("gsp",)  # the rewards computed from P (ours); "latent" is the baseline's
 _READY = jax.ShapeDtypeStruct((), jnp.int32)  # what PushHost.start returns
 METRICS = ("critic_loss", "actor_loss", "alpha_loss", "alpha", "entropy", "q")
-
-# settings measured and not adopted, {key: why it is gone}: a config naming one is refused
-# (jpg.config.from_dict). The reward "gsp_gain" went with them. Findings: docs/results/.
-_GONE = "was removed on 2026-12-17 (not adopted; docs/results; its code is in commit cd9d882)"
-REMOVED_OFF = {  # each one's value that left it off: what a run stored by the code before wrote
-    "heuristic_share": 0.0,  # a share of the pushes at the height heuristic's point
-    "still_reward": None,  # another value for a push that moved nothing
-    "skip_threshold": None,  # the bar for skipping a scene (now always tau_threshold)
-}
-REMOVED = dict.fromkeys(REMOVED_OFF, _GONE)
-
-
-@dataclass(frozen=True)
-class SACStageConfig:
-    """One SAC training run (the ``[sac]`` section of a recipe; ``[sac_no_gsp]`` too)."""
-
-    reward: str = field(default="gsp", metadata=choices(*GSP_REWARDS, "latent"))
-    total_steps: int = field(default=1500, metadata=bounds(1, 10_000_000))  # env pushes
-    tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))  # P that ends an episode
-    max_pushes: int = field(default=5, metadata=bounds(1, 100))
-    # Eq. 2's 0.5: a push is paid 1 + dP when P(s') is above it, else -1 ("gsp" reward)
-    reward_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.0))
-    latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward
-    grasp_reward: float = field(default=1.0, metadata=bounds(-100.0, 100.0))  # latent reward
-    chunk_ticks: int = field(default=50, metadata=bounds(1, 100_000))
-    ckpt_every: int = field(default=2, metadata=bounds(1, 100_000))  # chunks
-    first_seed: int = field(default=2_000_000, metadata=bounds(0, 2**62))
-    # "target": the policy's push point is in the frame of the autoencoder's aligned view
-    # (turned with the target's long axis), so what it sees and where it acts agree;
-    # "world": the env's box axes as they are.
-    action_frame: str = field(default="target", metadata=choices("target", "world"))
-    # true: a push's SAC updates run while the env pushes (the env in a host thread, the
-    # updates on the jitted side), on the buffer before that push's transition, which they
-    # would otherwise include; false: one after the other, as runs made before it was added
-    overlap_env: bool = False
-    agent: SACConfig = field(default_factory=SACConfig)
-    _removed = REMOVED  # not a field: read by jpg.config.from_dict
-
-    def _check(self) -> str | None:
-        if self.agent.batch_size > self.agent.buffer_size:
-            return f"agent.batch_size ({self.agent.batch_size}) cannot exceed agent.buffer_size"
-        # a setting the chosen reward never reads is refused rather than silently ignored
-        defaults = {f.name: f.default for f in fields(self)}
-        unused = {"gsp": ("latent_delta", "grasp_reward"), "latent": ("reward_threshold",)}[self.reward]
-        for name in unused:
-            if getattr(self, name) != defaults[name]:
-                return (
-                    f"{name} = {getattr(self, name)!r} is not used by reward = {self.reward!r} "
-                    f"(it would be silently ignored); remove it or leave it at {defaults[name]!r}"
-                )
-        return None
 
 
 # ------------------------------------------------------------------ jitted side

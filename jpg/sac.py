@@ -24,7 +24,7 @@ from explicit keys.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -34,26 +34,9 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import replay
-from jpg.config import bounds
+from jpg.configs import SACConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
-
-
-@dataclass(frozen=True)
-class SACConfig:
-    """The SAC hyper-parameters (stable-baselines3's defaults)."""
-
-    hidden: tuple[int, ...] = field(default=(256, 256), metadata=bounds(1, 8192))
-    learning_rate: float = field(default=3e-4, metadata=bounds(1e-7, 1.0))
-    batch_size: int = field(default=256, metadata=bounds(1, 65536))
-    tau: float = field(default=0.005, metadata=bounds(0.0, 1.0))
-    gamma: float = field(default=0.99, metadata=bounds(0.0, 1.0))
-    buffer_size: int = field(default=100_000, metadata=bounds(1, 10_000_000))
-    learning_starts: int = field(default=100, metadata=bounds(0, 10_000_000))
-    updates_per_step: int = field(default=1, metadata=bounds(1, 1000))
-    init_alpha: float = field(default=1.0, metadata=bounds(1e-8, 1e3))
-    target_entropy: float | None = None  # None: -action_dim
-    seed: int = field(default=0, metadata=bounds(0, 2**31 - 1))
 
 
 # ------------------------------------------------------------------ networks

@@ -34,12 +34,13 @@ from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg import workdir as layout
 from jpg.config import ConfigError, from_dict, read_json, to_dict
+from jpg.eval import methods as methods_lib
 from jpg.eval import protocol
 from jpg.eval import report as eval_report
 from jpg.executor import Executor, RunConfig, WorkerError
 from jpg.predictor import load_autoencoder, load_gsp
 from jpg.progress import bar as progress_bar
-from jpg.recipe import Recipe, check_name, from_stored, load_recipe
+from jpg.recipe import Recipe, check_methods, check_name, from_stored, load_recipe
 from jpg.recipe import check as check_recipe
 from jpg.sim.config import load_scene, resolve_scene
 from jpg.sim.env import PushGraspEnv
@@ -410,6 +411,8 @@ def run(recipe: Recipe, workdir: Path, stages=STAGES, progress: bool = True, for
     wd = Workdir(workdir)
     now = to_dict(recipe)
     stages = tuple(stages)
+    if "eval" in stages:  # before hours of training: every column of Table I must be registered
+        check_methods(recipe)
     for i, stage in enumerate(stages):  # each stage reads what the ones before it wrote
         need = [s for s in STAGES[: STAGES.index(stage)] if s not in stages[:i] and not wd.stage_done(s).is_file()]
         if need:
@@ -483,8 +486,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--address", default=None, help="ray: 'auto' or host:port of a running cluster")
     parser.add_argument("--no-progress", action="store_true", help="hide progress bars")
     parser.add_argument("--force", action="store_true", help="go on in a workdir made by another recipe")
+    parser.add_argument(
+        "--plugin",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a .py file (or module) registering methods (jpg.eval.methods.register) that the recipe's "
+        "eval.methods may name: they reach Table I; repeatable",
+    )
     args = parser.parse_args(argv)
     try:
+        for spec in args.plugin:
+            methods_lib.load_plugin(spec)
         recipe = load_recipe(args.recipe)
         if args.workers is not None:
             if args.workers < 0:
@@ -501,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         bad = [s for s in stages if s not in STAGES]
         if bad:
             raise ConfigError(f"--stages: unknown stage(s) {bad}; expected a subset of {list(STAGES)}")
-    except ConfigError as e:
+    except (ConfigError, FileNotFoundError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     if not args.workdir:

@@ -1,8 +1,11 @@
 import json
 import re
 import shutil
+import subprocess
+import sys
 import time
 from dataclasses import replace
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -410,3 +413,58 @@ def test_the_policies_standardisation_needs_only_the_small_norm_file(smoke_workd
     wd.latents.unlink()
     with pytest.raises(FileNotFoundError, match="neither latents.npz nor latent_norm.npz"):
         train._latent_norm(wd)
+
+
+PLUGIN = """
+from jpg.eval.methods import Method, register
+
+
+def start(worker, sac_run, seed):  # once per episode
+    greedy = worker.greedy(sac_run)  # the SAC run's mean action, jitted once per worker
+    return lambda obs, info, z, p: (greedy(z, p, obs["mask"]), {"p": 0.0})  # an extra named like a field
+
+
+register(Method("my_method", start, gated=True, policy="ours"))
+"""
+
+
+def test_a_plugins_method_reaches_table_one_and_an_edit_reruns_its_episodes(smoke_workdir, tmp_path):
+    """The plugin of docs/evaluation.md, named in a recipe's eval.methods, reaches Table I
+    through ``python -m jpg.train --recipe R --plugin FILE``. It acts as ours does, so its
+    figures are ours' (its extra named ``p`` changes nothing); an edit of its source reruns
+    its episodes and no other method's."""
+    repo = Path(__file__).resolve().parents[1]
+    work = tmp_path / "run"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval.json", "results.json"))
+    plugin = tmp_path / "my_plugin.py"
+    plugin.write_text(PLUGIN)
+    recipe = tmp_path / "with_plugin.toml"
+    recipe.write_text(
+        f'base = "{repo / "train" / "smoke.toml"}"\nname = "smoke"\n\n[run]\nexecutor = "inline"\n\n'
+        '[eval]\nmethods = ["ours", "my_method"]\nbudgets = []\ncase_variants = 0\nretry_actions = 0\n'
+        "num_scenes = 2\n"
+    )
+    cmd = [sys.executable, "-m", "jpg.train", "--recipe", str(recipe), "--workdir", str(work)]
+    cmd += ["--stages", "eval", "--no-progress", "--plugin", str(plugin)]
+
+    def run():
+        (work / "stages" / "eval.json").unlink(missing_ok=True)
+        r = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+        return json.loads((work / "eval" / "results.json").read_text()), eps
+
+    res, eps = run()
+    ours, mine = res["methods"]["ours"], res["methods"]["my_method"]
+    assert mine["tcr"] == ours["tcr"] and mine["apc"] == ours["apc"] and mine["psr"] == ours["psr"]
+    assert res["paired"]["my_method"]["diff"] == 0.0
+    own = [e for e in eps if e["method"] == "my_method"]
+    assert own and all(len(e["p"]) == e["pushes"] + 1 and e["extras"]["p"] == [0.0] * e["pushes"] for e in own)
+    assert len({e["settings"]["plugin_sha256"] for e in own}) == 1
+    n_ours = sum(e["method"] == "ours" for e in eps)
+    plugin.write_text(PLUGIN + "# edited\n")
+    _, again = run()
+    assert sum(e["method"] == "my_method" for e in again) == 2 * len(own)  # every episode of it ran again
+    assert sum(e["method"] == "ours" for e in again) == n_ours  # ours' came from the cache
+    bad = subprocess.run([*cmd[:-1], str(tmp_path / "none.py")], cwd=repo, capture_output=True, text=True)
+    assert bad.returncode == 2 and "plugin" in bad.stderr and "does not exist" in bad.stderr

@@ -88,8 +88,14 @@ def runs_of(recipe: Recipe, method: str) -> list[Run]:
 
 
 def settings_of(method: str, recipe: Recipe) -> dict:
-    """The settings an episode of ``method`` runs with (:attr:`Method.settings`)."""
-    return methods_lib.get(method).settings(recipe.eval)
+    """The settings an episode of ``method`` runs with (:attr:`Method.settings`), and for a
+    plugin's method the sha256 of the plugin's source (``plugin_sha256``): an edited plugin
+    reruns its episodes."""
+    m = methods_lib.get(method)
+    out = dict(m.settings(recipe.eval))
+    if m.plugin is not None:
+        out["plugin_sha256"] = methods_lib.plugin_sha256(m.plugin)
+    return out
 
 
 def _json(v):
@@ -190,8 +196,9 @@ class Worker:
             "grasp_success": success,
             "out_of_workspace": not in_ws,
             "visible": visible,  # the target's visible share at the start
-            **extras,
         }
+        if extras:  # under their own key: an extra named like a field of the record changes nothing
+            rec["extras"] = extras
         if frames:
             rec["frames"] = shots
         return rec
@@ -259,7 +266,7 @@ class Worker:
             "grasps": grasps,
             "grasp_success": lifted,  # the task: the target lifted within the budget
             "out_of_workspace": not in_ws,
-            **extras,
+            **({"extras": extras} if extras else {}),
         }
 
     def close(self):
@@ -283,7 +290,7 @@ def _init_worker(files: dict[str, bytes], recipe: Recipe, plugins: tuple[str, ..
 def _job(job: Job) -> dict:
     rec = _WORKER.episode(job.run, job.seed, job.tau, job.max_pushes, case=job.case, actions=job.actions)
     rec["max_pushes"] = job.max_pushes
-    rec.update(settings_of(job.run.method, _WORKER.recipe))
+    rec["settings"] = settings_of(job.run.method, _WORKER.recipe)  # under their own key, as extras are
     return rec
 
 
@@ -315,8 +322,10 @@ def absolute_scene(recipe: Recipe) -> Recipe:
 
 
 def _matches(rec: dict, settings: dict, prov: dict) -> bool:
-    """Whether a cached record ran under ``settings`` (as JSON keeps them) with the models ``prov``."""
-    return rec.get("provenance") == prov and all(rec.get(k) == v for k, v in settings.items())
+    """Whether a cached record ran under ``settings`` (as JSON keeps them) with the models ``prov``
+    (a record written before settings had their own key holds them among its fields)."""
+    stored = rec.get("settings") if isinstance(rec.get("settings"), dict) else rec
+    return rec.get("provenance") == prov and all(stored.get(k) == v for k, v in settings.items())
 
 
 def read_cache(path: Path) -> dict[tuple, list[dict]]:

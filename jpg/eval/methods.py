@@ -10,7 +10,8 @@ A :class:`Method` says
 * how it picks a push point: ``start(worker, run, seed)`` is called at the start of each
   episode and returns a :data:`Pusher`, ``(obs, info, z, p) -> (point, extras)``, where
   ``extras`` is a dict of what the method wants recorded for that push (each key becomes a
-  list in the episode's record; empty: nothing);
+  list under the episode record's ``extras``, so no extra can change a metric; empty:
+  nothing);
 * which ``settings`` its cached episodes depend on, besides the scene, tau, the budget and
   the trained models (``settings(eval_config) -> dict``; each is written into the record
   and compared before a cached episode is reused).
@@ -38,11 +39,12 @@ every method):
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import importlib.util
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -114,6 +116,7 @@ def load_plugin(spec: str) -> None:
     Loading one twice does nothing."""
     if spec in _PLUGINS:
         return
+    before = set(_REGISTRY)
     if spec.endswith(".py"):
         path = Path(spec).resolve()
         if not path.is_file():
@@ -126,8 +129,22 @@ def load_plugin(spec: str) -> None:
         spec = str(path)
     else:
         importlib.import_module(spec)
+    for name in set(_REGISTRY) - before:  # what this plugin registered: its episodes carry its source's hash
+        _REGISTRY[name] = replace(_REGISTRY[name], plugin=spec)
     if spec not in _PLUGINS:
         _PLUGINS.append(spec)
+
+
+def plugin_sha256(spec: str) -> str:
+    """The sha256 of a plugin's source file (a ``.py`` path, or a module's file)."""
+    if spec.endswith(".py"):
+        path = Path(spec)
+    else:
+        found = importlib.util.find_spec(spec)
+        if found is None or not found.origin:
+            raise FileNotFoundError(f"plugin module {spec} has no source file")
+        path = Path(found.origin)
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 # ------------------------------------------------------------------ the built-in methods

@@ -41,7 +41,7 @@ from jpg.eval.stats import (
     wilson,
 )
 from jpg.executor import Executor
-from jpg.recipe import TAU_RULES, Recipe, check_seeds
+from jpg.recipe import TAU_RULES, Recipe, check_methods, check_seeds
 from jpg.workdir import PROJECT_ROOT
 
 PAPER = {  # the paper's Table I, as reported there (its baseline: height heuristic + SAC without GSP)
@@ -262,6 +262,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     the hand-built scenes of :mod:`jpg.eval.cases`.
     """
     cfg = recipe.eval
+    check_methods(recipe)
     check_seeds(recipe, workdir, require_sac=any(methods_lib.get(m).policy for m in cfg.methods))
     val_seeds, test_seeds = recipe.validation_seeds(), recipe.test_seeds()
     gated = [m for m in cfg.methods if methods_lib.get(m).gated]

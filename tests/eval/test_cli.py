@@ -138,7 +138,7 @@ def test_compare_on_validation_scenes(smoke_workdir, tmp_path, capsys):
     assert "ours - ours_resample" in capsys.readouterr().out
     eps = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
     resampled = [e for e in eps if e["method"] == "ours_resample"]
-    assert len(resampled) == 2 and all(len(e["resampled"]) == e["pushes"] for e in resampled)
+    assert len(resampled) == 2 and all(len(e["extras"]["resampled"]) == e["pushes"] for e in resampled)
 
     assert evaluate.main(["--workdir", str(work), "--methods", "ours,ours-seed1", "--no-progress"]) == 2
     assert "a method, not a run" in capsys.readouterr().err

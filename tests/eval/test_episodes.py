@@ -104,7 +104,7 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
     cached = [json.loads(x) for x in cache.read_text().splitlines()]
     heur = [e for e in cached if e["method"] in ("heuristic", "heuristic_gsp")]
     assert {e["method"] for e in heur} == {"heuristic", "heuristic_gsp"} and all(
-        e["heuristic_below_top_m"] == recipe.eval.heuristic_below_top_m for e in heur
+        e["settings"]["heuristic_below_top_m"] == recipe.eval.heuristic_below_top_m for e in heur
     )
     jobs = _jobs(recipe, cached)
 
@@ -117,7 +117,7 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
             "new": True,
             **{"pushes": 0, "p": [0.5], "points": [], "grasped": True, "grasp_success": True},
             "out_of_workspace": False,
-            **episodes.settings_of(job.run.method, rcp),
+            "settings": episodes.settings_of(job.run.method, rcp),
         }
 
     ex = Recording(make)
@@ -134,8 +134,7 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
     assert ex.jobs == []
 
     # a record from before the setting was recorded is not taken for one with it
-    first = dict(heur[0])
-    del first["heuristic_below_top_m"]
+    first = dict(heur[0], settings={})
     cache.write_text("".join(json.dumps(first if e == heur[0] else e) + "\n" for e in cached))
     job = _jobs(recipe, [first])[0]
     episodes.run_jobs(work, recipe, [job], progress=False, executor=ex)

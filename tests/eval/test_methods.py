@@ -50,9 +50,15 @@ def test_register_refuses_clashes_and_unknown_names_are_clear():
         methods.register(methods.Method("ours", lambda w, r, s: None))
     with pytest.raises(ValueError, match="an identifier"):
         methods.register(methods.Method("ours-seed1", lambda w, r, s: None))
-    # a recipe naming a method nobody registered is refused when it is loaded
-    with pytest.raises(ConfigError, match="'methods' names 'ours_critic'; expected registered methods"):
-        from_dict(Recipe, {"eval": {"methods": ["ours", "ours_critic"]}})
+    # a recipe naming a method nobody registered loads (a plugin may register it later), and is
+    # refused where the methods are used
+    from jpg.recipe import check_methods
+
+    later = from_dict(Recipe, {"eval": {"methods": ["ours", "ours_critic"]}})
+    with pytest.raises(ConfigError, match="eval.methods names 'ours_critic'; expected registered methods"):
+        check_methods(later)
+    with pytest.raises(ConfigError, match="a method's name is an identifier"):
+        from_dict(Recipe, {"eval": {"methods": ["ours", "ours-critic"]}})
     with pytest.raises(ConfigError, match="lists a method twice"):
         from_dict(Recipe, {"eval": {"methods": ["ours", "ours"]}})
 
@@ -102,7 +108,7 @@ def test_a_plugin_outside_jpg_adds_a_method(smoke_workdir, tmp_path):
         assert np.abs(a1 - greedy).max() > 1e-3 and np.all(np.abs(a1) <= 1)
         # a whole episode: the record carries the plugin's extras, one per push
         rec = worker.episode(run, seed, tau=0.99, max_pushes=3)
-        assert len(rec["resampled"]) == rec["pushes"] and rec["method"] == "ours_resample"
+        assert len(rec["extras"]["resampled"]) == rec["pushes"] and rec["method"] == "ours_resample"
         assert rec == worker.episode(run, seed, tau=0.99, max_pushes=3)  # keys from the scene: deterministic
     finally:
         worker.close()
