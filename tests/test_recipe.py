@@ -119,3 +119,20 @@ def test_every_results_recipe_loads_or_names_the_removed_option_it_uses(path):
 
 def test_the_results_recipes_are_found():
     assert {"confirm_20k", "gsp16k", "seeds3_heur"} <= {p.stem for p in EXPERIMENTS}
+
+
+def test_reading_every_recipe_imports_no_implementation():
+    """The config layer: import jpg.recipe and loading every recipe of train/ and of the
+    results log import neither JAX, Flax, optax nor PyBullet (a subprocess: this one has them)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys\nfrom jpg.recipe import RECIPES_DIR, load_recipe\n"
+        "from pathlib import Path\n"
+        "for p in sorted(RECIPES_DIR.glob('*.toml')): load_recipe(p)\n"
+        "heavy = [m for m in ('jax', 'flax', 'optax', 'pybullet', 'jpg.sim.env') if m in sys.modules]\n"
+        "print(heavy)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr[-2000:])
