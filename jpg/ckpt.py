@@ -119,7 +119,7 @@ class _DataOnlyUnpickler(pickle._Unpickler):
     Extension codes (EXT1/2/4) are refused too: the registered ones resolve through
     :meth:`find_class`, unregistered ones are an error already. It is pickle's Python
     unpickler, so that a dict's keys are checked before they are inserted: int keys that all
-    hash alike would cost quadratic time to insert (40,000 of them, 12.6 s on 2c54bda)."""
+    hash alike would cost quadratic time to insert."""
 
     dispatch = dict(pickle._Unpickler.dispatch)
 

@@ -158,7 +158,7 @@ MAX_IMAGE_SIDE = 1024
 def _check_members(path: Path, entry: dict, camera) -> None:
     """Refuse a shard whose arrays are not what its manifest entry and the camera say, from
     the npy headers alone, before anything is decompressed: a small shard can otherwise
-    declare (and inflate to) gigabytes (0.64 MB grew data.load by 1,250 MiB on 2c54bda)."""
+    declare (and inflate to) gigabytes."""
     n = entry["count"]
     hw = None if camera is None else tuple(camera)
     with zipfile.ZipFile(path) as zf:

@@ -326,7 +326,7 @@ MAX_IMAGE_SIDE = 1024
 
 def _check_ae_meta(meta: dict, folder) -> None:
     """Every field of an autoencoder checkpoint's metadata that loading uses, before it is used
-    (``image_shape`` sizes the template: 4096 x 4096 cost 244 MiB before the check on 2c54bda)."""
+    (``image_shape`` sizes the template, and so the memory a load asks for)."""
     shape, eye, far = meta.get("image_shape"), meta.get("eye_height_m"), meta.get("depth_range_m")
     ckpt.require(type(meta.get("ae")) is dict, folder, "ae", "the autoencoder's settings (an object)", meta.get("ae"))
     ckpt.require(

@@ -221,7 +221,7 @@ def load_recipe(path: str | Path) -> Recipe:
 
 def check_name(recipe: Recipe, source: str | None = None) -> None:
     """A recipe file's ``name`` is a plain name: it names the default workdir ``runs/<name>``
-    (``"../../elsewhere"`` wrote outside ``runs/`` on 2c54bda). Recipes made in code with an
+    (``"../../elsewhere"`` would write outside ``runs/``). Recipes made in code with an
     explicit workdir (``jpg.ablation``'s variants) are not held to it."""
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,99}", recipe.name) or ".." in recipe.name:
         raise ConfigError(

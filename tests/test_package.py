@@ -140,3 +140,27 @@ def test_the_tests_mirror_the_modules():
         if not test.is_file():
             missing.append(f"{rel} -> {test.relative_to(ROOT)}")
     assert missing == []
+
+
+def test_the_project_speaks_of_the_project():
+    """No absolute path outside the repository in what a user reads (README, docs/, train/,
+    jpg/), and no issue number or commit-dated bug history in jpg/'s messages and comments:
+    those belong in commit messages and tests."""
+    outside = re.compile(r"(^|[^A-Za-z0-9_.~])/(work|root|home|Users|mnt)/")
+    issue = re.compile(r"\bissues? [0-9]+\b|\(#[0-9]+\)", re.IGNORECASE)
+    history = re.compile(r"\b(on|before|since|until) [0-9a-f]{7}\b")
+    found = []
+    files = [ROOT / "README.md", *(ROOT / "docs").rglob("*"), *(ROOT / "train").rglob("*"), *PACKAGE.rglob("*")]
+    for path in files:
+        if not path.is_file() or path.suffix not in (".md", ".toml", ".py", ".json", ".txt"):
+            continue
+        text = path.read_text(errors="replace")
+        rel = path.relative_to(ROOT).as_posix()
+        for i, line in enumerate(text.splitlines(), 1):
+            if outside.search(line):
+                found.append(f"{rel}:{i}: an absolute path outside the repository")
+            if (rel.startswith(("jpg/", "train/"))) and issue.search(line):
+                found.append(f"{rel}:{i}: an issue number")
+            if rel.startswith("jpg/") and history.search(line):
+                found.append(f"{rel}:{i}: bug history by commit")
+    assert not found, "\n".join(found)

@@ -36,7 +36,7 @@ def _workdir_recipe(wd: Workdir, args, gated_max_pushes: int | None = None) -> R
         if not 0 <= gated_max_pushes <= 50:
             raise ValueError(f"--gated-max-pushes must be in [0, 50], got {gated_max_pushes}")
         recipe = replace(recipe, eval=replace(recipe.eval, gated_max_pushes=gated_max_pushes))
-    # the overrides pass the recipe's own bounds (--workers 5000 went through on 2c54bda)
+    # the overrides pass the recipe's own bounds
     return from_dict(Recipe, to_dict(recipe), source=f"{wd.recipe} with the command line's options")
 
 

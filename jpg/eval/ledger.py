@@ -81,7 +81,7 @@ def line_of(results: dict, recipe: str, entry: str | None = None, reason: str | 
     ``models`` and ``commit``)."""
     for k in ("models", "commit", "seeds", "tau"):
         if k not in results:
-            raise ValueError(f"results.json lacks '{k}': it was written by code before the ledger (issue 31)")
+            raise ValueError(f"results.json lacks '{k}': it was written by code older than the ledger; run eval again")
     seeds = results["seeds"]
     return {
         "date": datetime.date.today().isoformat(),

@@ -80,7 +80,7 @@ PARTS = ("ae", "gsp", "policy/ours", "CARD.md")  # what an export writes under o
 def _export(wd: Workdir, out: Path) -> Path:
     """Everything is built first (the card included) in a temporary folder inside ``out``, and
     only then swapped in, part by part: a failure leaves the old weights and their card as they
-    were (on 2c54bda the GSP was already replaced when the card failed)."""
+    were."""
     for d, what in (
         (wd.ae, "ae"),
         (wd.gsp, "gsp"),
