@@ -107,12 +107,12 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
     return path
 
 
-def write_json(path: str | Path, obj: Any, indent: int | None = 1, strict: bool = False) -> Path:
-    """``obj`` as JSON, through :func:`write_bytes` (serialised first: a value JSON cannot hold
-    fails before any file is touched). ``strict``: standard JSON, which has no NaN or
-    infinity: such a float is written as ``null`` (:func:`finite`), so that any JSON reader
-    (``jq``, a browser) takes the file; without it they are Python's ``NaN`` and ``Infinity``."""
-    text = json.dumps(finite(obj), indent=indent, allow_nan=False) if strict else json.dumps(obj, indent=indent)
+def write_json(path: str | Path, obj: Any, indent: int | None = 1) -> Path:
+    """``obj`` as standard JSON, through :func:`write_bytes` (serialised first: a value JSON
+    cannot hold fails before any file is touched). Standard JSON has no NaN or infinity: such
+    a float is written as ``null`` (:func:`finite`), so that any JSON reader (``jq``, a
+    browser) takes every file the project writes."""
+    text = json.dumps(finite(obj), indent=indent, allow_nan=False)
     return write_bytes(path, text.encode())
 
 

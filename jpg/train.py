@@ -238,6 +238,11 @@ def _executor(recipe: Recipe, executor: Executor | None):
     return contextlib.nullcontext(executor) if executor is not None else Executor(recipe.run)
 
 
+def _fig(v, spec: str) -> str:
+    """A figure of a JSON file as text: null (an undefined figure, standard JSON's NaN) is n/a."""
+    return "n/a" if v is None else format(v, spec)
+
+
 def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
     """Table I on the recipe's evaluation scenes, the threshold sweep, the filmstrip and report.md."""
     wd = Workdir(workdir)
@@ -247,7 +252,7 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     gsp_cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
     results["calibration"] = {k: gsp_cal.get(k) for k in ("method", "ece_before", "ece_after")}
     results["seconds"] = time.perf_counter() - t0
-    files_lib.write_json(wd.results, results, strict=True)  # standard JSON: an undefined figure is null
+    files_lib.write_json(wd.results, results)  # standard JSON (every file is): an undefined figure is null
     eval_report.plot_sweep(results, wd.figure("threshold_sweep"))
     eval_report.plot_results_frontier(results, wd.figure("frontier"))
     eval_report.plot_at_grasp(results, wd.figure("at_grasp"))
@@ -261,7 +266,8 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
             extra[f"SAC training ({name})"] = (
                 f"{s['env_steps']} pushes over {s['episodes']} episodes ({s['skipped_scenes']} scenes skipped with "
                 f"P >= tau at the start), {s['seconds'] / 60:.1f} min; last fifth: return "
-                f"{s['mean_return_last_fifth']:.2f}, grasp success {s['grasp_success_last_fifth']:.2f}"
+                f"{_fig(s['mean_return_last_fifth'], '.2f')}, "
+                f"grasp success {_fig(s['grasp_success_last_fifth'], '.2f')}"
             )
     if film is not None:
         extra["Filmstrip"] = (
@@ -270,8 +276,9 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     if wd.gsp_metrics.exists():
         t = json.loads(wd.gsp_metrics.read_text()).get("test")
         if t:
-            extra["GSP on the test split"] = (
-                f"accuracy {t['accuracy']:.3f}, F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f}"
+            extra["GSP on the test split"] = ", ".join(
+                f"{k} {_fig(t[key], '.3f')}"
+                for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"), ("ECE", "ece"))
             )
     eval_report.write_report(workdir, results, recipe, extra)
     return {
@@ -545,8 +552,11 @@ def main(argv: list[str] | None = None) -> int:
     elif "gsp" in reports and "test" in reports["gsp"]:
         t = reports["gsp"]["test"]
         print(
-            f"GSP on the test split ({reports['gsp']['sizes']['test']} attempts): accuracy {t['accuracy']:.3f}, "
-            f"F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f}"
+            f"GSP on the test split ({reports['gsp']['sizes']['test']} attempts): "
+            + ", ".join(
+                f"{k} {_fig(t[key], '.3f')}" for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"))
+            )
+            + f", ECE {_fig(t['ece'], '.3f')}"
         )
     return 0
 

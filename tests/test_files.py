@@ -71,10 +71,9 @@ def test_a_second_lock_on_a_busy_workdir_is_refused_naming_the_holder(tmp_path):
         pass
 
 
-def test_strict_json_writes_null_for_nan_and_infinity_and_keeps_the_rest(tmp_path):
+def test_every_json_file_is_standard_null_for_nan_and_infinity_the_rest_kept(tmp_path):
     obj = {"psr": float("nan"), "ci": (float("-inf"), 0.5), "n": 3, "ok": [1.0, None, "a"], "t": True}
-    path = files.write_json(tmp_path / "r.json", obj, strict=True)
+    path = files.write_json(tmp_path / "r.json", obj)
     back = json.loads(path.read_text(), parse_constant=lambda c: pytest.fail(f"non-standard JSON: {c}"))
     assert back == {"psr": None, "ci": [None, 0.5], "n": 3, "ok": [1.0, None, "a"], "t": True}
-    # without strict, Python's own NaN stays (what the other JSON files of a workdir hold)
-    assert "NaN" in files.write_json(tmp_path / "p.json", obj).read_text()
+    assert "NaN" not in path.read_text() and "Infinity" not in path.read_text()

@@ -134,7 +134,7 @@ def _main(args) -> int:
                 print(compare_runs_text(res))
                 out["against"] = res
             if args.json:
-                files_lib.write_json(args.json, out, strict=True)
+                files_lib.write_json(args.json, out)
             if args.plot:
                 tau = res["a"]["tau"] if res else choose_tau(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold)
                 curves = [(curve_label(wd.root, recipe), sweep, tau)]
@@ -160,7 +160,7 @@ def _main(args) -> int:
         return 2
     print(compare_text(result))
     if args.json:
-        files_lib.write_json(args.json, result, strict=True)
+        files_lib.write_json(args.json, result)
     return 0
 
 

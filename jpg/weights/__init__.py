@@ -35,6 +35,11 @@ LATENTS = HERE / "latents.npz"  # the shipped encoder's latents of a data set, f
 SPLITS = ("train", "val", "test")
 
 
+def _fig(v) -> str:
+    """A figure of a JSON file: null (undefined, standard JSON's NaN) is n/a."""
+    return "n/a" if v is None else f"{v:.3f}"
+
+
 def write_latents(data_dir: str | Path, out: str | Path = LATENTS, ae_dir: str | Path = HERE / "ae") -> Path:
     """Encode every split of a collected data set (a run's ``DIR/data``) with the shipped
     encoder and write ``{z_<split>}`` as float16 with ``{y, seed, policy}_<split>`` beside
@@ -140,9 +145,9 @@ def card(wd: Workdir) -> str:
             "- `policy/ours/`: our push policy's actor (`jpg.policy.load(jpg.weights.POLICY)`), and its critic "
             "when the run kept it (`jpg.policy.load_critic()`).",
             "",
-            f"GSP on the test split ({gsp['sizes']['test']} attempts): accuracy {t['accuracy']:.3f}, "
-            f"F1 {t['f1']:.3f}, AUC {t['auc']:.3f}, ECE {t['ece']:.3f} ({cal.get('method', 'no')} calibration "
-            f"fitted on the validation split; ECE before {cal.get('ece_before', float('nan')):.3f}).",
+            f"GSP on the test split ({gsp['sizes']['test']} attempts): accuracy {_fig(t['accuracy'])}, "
+            f"F1 {_fig(t['f1'])}, AUC {_fig(t['auc'])}, ECE {_fig(t['ece'])} ({cal.get('method', 'no')} calibration "
+            f"fitted on the validation split; ECE before {_fig(cal.get('ece_before'))}).",
             "",
             f"Table I of that run, {len(results['seeds'])} test scenes (seeds {results['seeds'][0]}-"
             f"{results['seeds'][-1]}), tau = {tau['value']:g} chosen by "

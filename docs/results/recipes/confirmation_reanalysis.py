@@ -101,7 +101,7 @@ def main(out: Path) -> None:
         for m in gated:  # each alone, where the whole table cannot be made
             if "missing" in result["fixed_rule"]:
                 result["fixed_rule"][m] = table_at(wd, recipe, [REFERENCE, m], {REFERENCE: tau, m: fixed[m]})
-    files_lib.write_json(out, result, strict=True)
+    files_lib.write_json(out, result)
     print(f"wrote {out}")
     for m in gated:
         print(f"{m:18s} " + "  ".join(f"{r} {choices[m][r]:g}" for r in choices[m]))
