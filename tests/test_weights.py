@@ -59,7 +59,7 @@ def test_latents_written_from_a_data_set_are_the_encoders_in_float16(smoke_workd
     """python -m jpg.weights latents: every split of a data set through an encoder, stored
     as float16 beside the labels, seeds and splits; loaded back as float32."""
     from jpg import weights
-    from jpg.train import encode_splits
+    from jpg.stages import encode_splits
 
     out = tmp_path / "latents.npz"
     assert weights.write_latents(smoke_workdir / "data", out, ae_dir=smoke_workdir / "ckpt" / "ae") == out

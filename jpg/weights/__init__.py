@@ -44,7 +44,7 @@ def write_latents(data_dir: str | Path, out: str | Path = LATENTS, ae_dir: str |
     """Encode every split of a collected data set (a run's ``DIR/data``) with the shipped
     encoder and write ``{z_<split>}`` as float16 with ``{y, seed, policy}_<split>`` beside
     them: what a notebook on the GSP needs, without collecting and training first."""
-    from jpg.train import encode_data  # the training stages: only for this command
+    from jpg.stages import encode_data  # the training stages: only for this command
 
     lat = encode_data(Path(ae_dir), Path(data_dir))
     small = {k: v.astype(np.float16) if k.startswith("z_") else v for k, v in lat.items()}

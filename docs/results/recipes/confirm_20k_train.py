@@ -22,7 +22,7 @@ import sys
 from pathlib import Path
 
 from jpg import files as files_lib
-from jpg import train
+from jpg import stages
 from jpg.config import to_dict
 from jpg.executor import Executor, RunConfig
 from jpg.recipe import load_recipe
@@ -44,12 +44,12 @@ def main(workdir: Path, recipe_path: Path = HERE / "confirm_20k.toml") -> None:
         shutil.copytree(BUNDLE, workdir, ignore=_without_ours)
         files_lib.write_json(Workdir(workdir).recipe, to_dict(recipe))
     wd = Workdir(workdir)
-    mean, std = train._latent_norm(wd)
+    mean, std = stages._latent_norm(wd)
     specs = recipe.sac_runs("ours")
     scene = str(resolve_scene(recipe.collect.scene))
     jobs = [(scene, r.cfg, r.name, str(wd.root), None, mean, std, True, i) for i, r in enumerate(specs)]
     with Executor(RunConfig(executor="local", workers=len(jobs))) as ex:
-        for r, res in zip(specs, ex.map(train._train_policy, jobs)):
+        for r, res in zip(specs, ex.map(stages._train_policy, jobs)):
             s = res["summary"]
             print(f"{r.name}: {s['env_steps']} pushes, last fifth grasp success {s['grasp_success_last_fifth']:.3f}")
 
