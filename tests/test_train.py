@@ -57,6 +57,39 @@ def test_finished_stages_are_skipped(smoke_workdir, tmp_path, capsys):
     assert (work / "stages" / "gsp.json").read_text() == before
 
 
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ("[collect]\nscene = 'envs/nowhere.toml'\n", "envs/nowhere.toml, which does not exist"),
+        ("[gsp]\nlearning_rate = 'fast'\n", "gsp.learning_rate"),
+        ("[ae]\nepochs = 0\n", "ae.epochs"),
+        ("[sack]\nsteps = 1\n", "'sack' is not a known key"),
+        ("[collect]\nval_percent = 50\ntest_percent = 50\n", "leave a training split"),
+        ("[ae]\nchannels = [8, 8, 8, 8, 8, 8, 8]\n", "divisible by 128"),
+        ("[sac]\nreward = 'latent'\n", "'sac.reward' must be one of gsp .ours"),
+        ("[sac_no_gsp]\nreward = 'gsp'\n", "'sac_no_gsp.reward' must be 'latent'"),
+        (
+            "[seeds]\ntest = [1000010, 1000100]\n",
+            "the blocks 'train' .* and 'test' .* overlap",
+        ),
+        ("[collect]\nfirst_seed = 3000000\n", "of 'collect' .* leave the train block"),
+        ("[seeds]\ntest = [3000000, 3000099]\n", "of 'eval .test scenes.' .* leave the test block"),
+        ("[eval]\nmethods = ['ours', 'oracle']\n", "eval.methods"),
+        ("[sac.agent]\nbatch_size = 512\nbuffer_size = 100\n", "cannot exceed agent.buffer_size"),
+        ("[sac]\ntau_threshold = 2.0\n", "sac.tau_threshold"),
+        ("[eval]\nmax_pushes = 6\n", "'eval.max_pushes' is 6, but the scene"),
+        ("[sac_no_gsp]\nreward = 'latent'\nmax_pushes = 7\n", "'sac_no_gsp.max_pushes' is 7, but the scene"),
+        ("[sac]\nfirst_seed = 2500000\n", "overlap"),
+        ("[sac]\nstill_reward = -1.0\n", "'sac.still_reward' was removed on 2026-12-17"),
+        ("[sac_no_gsp]\nreward = 'latent'\nskip_threshold = 0.9\n", "'sac_no_gsp.skip_threshold' was removed"),
+        (
+            "[sac_no_gsp]\nreward = 'latent'\nreward_threshold = 0.7\n",
+            "reward_threshold = 0.7 is not used by reward = 'latent'",
+        ),
+        ("[sac]\nreward = 'gsp_gain'\n", "'sac.reward' must be one of 'gsp', 'latent', got 'gsp_gain'"),
+        ("[sac]\nlatent_delta = 0.05\n", "sac: latent_delta = 0.05 is not used by reward = 'gsp'"),
+    ],
+)
 def test_bad_recipe_fails_before_any_work(tmp_path, capsys, text, words):
     recipe = tmp_path / "r.toml"
     recipe.write_text(text)
