@@ -24,14 +24,14 @@ user data. numpy scalars are stored as 0-d arrays.
 Loading checks the sha256 recorded in the metadata: it proves that ``state.pkl`` is
 whole, as written by whoever wrote ``metadata.json``. It does not prove who that was:
 anyone who can write the folder can rewrite both files. So the payload is then read
-as hostile: its opcodes must be data opcodes with lengths that fit in the file, the
-unpickler refuses every global (numpy's included), extension code and persistent id,
-and each array is rebuilt with ``np.frombuffer`` from an allowed dtype after checking
-that its bytes match its shape. Anything else is a :class:`CheckpointError`, so a
-hostile file can at worst give wrong numbers: it can neither run code nor forge
-object pointers. Checkpoints of the old format ``jpg-ckpt-1`` (pickled numpy arrays,
-whose dtype state could forge pointers) are refused. Restoring into a ``template``
-checks every leaf's path, shape and dtype and names the first that differs.
+as hostile: its opcodes must be data opcodes, at most ``_MAX_OPCODES``, with lengths that
+fit in the file, the unpickler refuses every global (numpy's included), extension code
+and persistent id, and each array is rebuilt with ``np.frombuffer`` from an allowed dtype
+after checking that its bytes match its shape. Anything else is a :class:`CheckpointError`:
+a hostile file can at worst give wrong numbers, never run code or forge object pointers.
+The old format ``jpg-ckpt-1`` (pickled numpy arrays, whose dtype state could forge
+pointers) is refused. Restoring into a ``template`` checks every leaf's path, shape and
+dtype and names the first that differs.
 """
 
 from __future__ import annotations
@@ -78,10 +78,7 @@ _DTYPES = {
 }
 _MAX_DEPTH = 100  # containers nested deeper than this are refused (flax/optax trees nest ~10 deep)
 _MAX_NDIM = 64  # numpy's own limit
-# Opcodes a payload may hold. A checkpoint keeps its numbers in arrays, one bytes object each:
-# the shipped ones have 119-449 opcodes. Past this the scan stops before anything is built (a
-# 3 MB file of a million empty lists would cost seconds and hundreds of MB to build).
-_MAX_OPCODES = 100_000
+_MAX_OPCODES = 100_000  # numbers live in arrays: the shipped checkpoints have 119-449 opcodes
 # The opcodes that protocol 4 writes for the payload's types, and no others: no globals,
 # calls, object builds, extension codes, persistent ids, sets, or memo PUTs at chosen
 # indices (save memoizes with MEMOIZE only; a LONG_BINPUT index would size the memo).
@@ -162,11 +159,8 @@ def _scan(payload: bytes) -> None:
     stop = None
     try:
         for count, (op, arg, pos) in enumerate(pickletools.genops(payload)):
-            if count >= _MAX_OPCODES:
-                raise CheckpointError(
-                    f"{STATE} holds more than {_MAX_OPCODES:,} pickle opcodes (at byte {pos} of {len(payload):,}): "
-                    "a checkpoint keeps its numbers in arrays, a few hundred opcodes; refused before building them"
-                )
+            if count >= _MAX_OPCODES:  # refused before anything is built (a million empty lists: seconds, 270 MB)
+                raise CheckpointError(f"{STATE} holds more than {_MAX_OPCODES:,} pickle opcodes, unlike any checkpoint")
             if op.name not in _DATA_OPCODES:
                 what = f"{arg.replace(' ', '.')} ({op.name})" if op.name == "GLOBAL" else op.name
                 raise CheckpointError(
@@ -318,8 +312,6 @@ def _decode_array(x: tuple, path: tuple, budget: list[int]) -> np.ndarray:
 
 # -------------------------------------------------------------------- writing
 _fsync_dir = files.fsync_dir
-
-
 _STEP = re.compile(r"[0-9]+")  # a step folder's name: ASCII digits only ("²".isdigit() is true)
 
 

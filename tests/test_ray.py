@@ -88,7 +88,12 @@ def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "episodes.jsonl"))
     local = [json.loads(x) for x in (smoke_workdir / "eval" / "episodes.jsonl").read_text().splitlines()]
     # every method on the test scenes and on one hand-built case: what Ray's workers must reproduce
-    local = [e for e in local if e["seed"] in recipe.test_seeds() and "case" not in e or e.get("case") == "covered"]
+    local = [
+        e
+        for e in local
+        if "retry_actions" not in e
+        and (e["seed"] in recipe.test_seeds() and "case" not in e or e.get("case") == "covered")
+    ]
     assert {e["method"] for e in local} == set(recipe.eval.methods)
     runs = {r.name: r for m in recipe.eval.methods for r in episodes.runs_of(recipe, m)}
     jobs = [episodes.Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"], e.get("case")) for e in local]

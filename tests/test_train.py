@@ -57,6 +57,18 @@ def test_finished_stages_are_skipped(smoke_workdir, tmp_path, capsys):
     assert (work / "stages" / "gsp.json").read_text() == before
 
 
+def test_an_unregistered_method_stops_the_command_before_any_work(tmp_path, capsys):
+    """A recipe may name a plugin's method (it loads); without the plugin, the command stops
+    before the first stage, naming the method and --plugin."""
+    recipe = tmp_path / "r.toml"
+    recipe.write_text("[eval]\nmethods = ['ours', 'oracle']\n")
+    work = tmp_path / "work"
+    assert train.load_recipe(recipe).eval.methods == ("ours", "oracle")
+    assert train.main(["--recipe", str(recipe), "--workdir", str(work)]) == 2
+    err = capsys.readouterr().err
+    assert "eval.methods names 'oracle'" in err and "--plugin" in err and not work.exists()
+
+
 @pytest.mark.parametrize(
     "text, words",
     [
@@ -74,7 +86,6 @@ def test_finished_stages_are_skipped(smoke_workdir, tmp_path, capsys):
         ),
         ("[collect]\nfirst_seed = 3000000\n", "of 'collect' .* leave the train block"),
         ("[seeds]\ntest = [3000000, 3000099]\n", "of 'eval .test scenes.' .* leave the test block"),
-        ("[eval]\nmethods = ['ours', 'oracle']\n", "eval.methods"),
         ("[sac.agent]\nbatch_size = 512\nbuffer_size = 100\n", "cannot exceed agent.buffer_size"),
         ("[sac]\ntau_threshold = 2.0\n", "sac.tau_threshold"),
         ("[eval]\nmax_pushes = 6\n", "'eval.max_pushes' is 6, but the scene"),
