@@ -38,10 +38,15 @@ def test_the_card_names_the_shipped_training_seed():
             "paired": {"heuristic_gsp": {"diff": tcr - 0.8, "mcnemar_p": 0.04}},
         }
 
-    (line, _) = _shipped_seed({"per_seed": [seed(0, 0.883), seed(1, 0.5)]})
-    assert "training seed 0's, one of the 2" in line and "88.3%" in line and "+8.3 points" in line and "p 0.04" in line
-    assert _shipped_seed({"per_seed": [seed(0, 0.883)]}) == []  # one seed: the table is its own
-    assert _shipped_seed({"per_seed": [{"training_seed": 0, "methods": {}}, seed(1, 0.5)]}) == []  # no ours
+    tau = {"value": 0.8, "validation_scenes": 300, "sweep": [{"tau": 0.8, "per_seed_tcr": [0.86, 0.9]}]}
+    both = {"per_seed": [seed(3, 0.5), seed(4, 0.883)], "training_seeds": [3, 4], "tau": tau}
+    (line, _) = _shipped_seed(both)  # chosen on the validation scenes (seed 4's 90 %), never on the test table
+    assert "training seed 4's, one of the 2" in line and "88.3%" in line and "+8.3 points" in line and "p 0.04" in line
+    assert "highest validation TCR at tau 0.8 on 300 scenes (seed 3 86.0%, seed 4 90.0%)" in line
+    flat = {**tau, "sweep": [{"tau": 0.8, "per_seed_tcr": [0.9, 0.9]}]}
+    assert _shipped_seed({**both, "tau": flat})[0].count("training seed 3's") == 1  # a tie: the first
+    assert _shipped_seed({**both, "per_seed": [seed(3, 0.883)]}) == []  # one seed: the table is its own
+    assert _shipped_seed({**both, "per_seed": [seed(3, 0.5), {"training_seed": 4, "methods": {}}]}) == []  # no ours
 
 
 def test_shipped_weights_load_without_a_path(env):

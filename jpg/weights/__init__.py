@@ -27,6 +27,7 @@ from jpg import ckpt, files
 from jpg.data import DataError
 from jpg.eval.report import paired_table, table
 from jpg.files import BusyError, WorkdirLock
+from jpg.recipe import from_stored
 from jpg.workdir import Workdir
 
 HERE = Path(__file__).resolve().parent
@@ -70,32 +71,49 @@ def latents(path: str | Path = LATENTS) -> dict[str, np.ndarray]:
         return {k: d[k].astype(np.float32) if k[:2] in ("z_", "y_") else d[k] for k in need}
 
 
-def export(workdir: str | Path, out: str | Path = HERE) -> Path:
-    """Write ``out/{ae,gsp,policy/ours}`` and ``out/CARD.md`` from a finished run."""
+def export(workdir: str | Path, out: str | Path = HERE, previous: str | None = None) -> Path:
+    """Write ``out/{ae,gsp,policy/ours}`` and ``out/CARD.md`` from a finished run; ``previous``:
+    a line for the card on the weights these replace (where to find them)."""
     wd, out = Workdir(workdir), Path(out)
     if not wd.root.is_dir():
         raise FileNotFoundError(f"{wd.root} is not a folder: expected a finished python -m jpg.train workdir")
     with WorkdirLock(wd.root, "python -m jpg.weights export"):
-        return _export(wd, out)
+        return _export(wd, out, previous)
+
+
+def shipped_seed(results: dict) -> tuple[int, str]:
+    """Which training seed's policy ships (its index among the run's) and why: the one with
+    the highest TCR on the validation scenes at the table's tau (``tau.sweep``'s
+    ``per_seed_tcr``; ties to the first). Never the test table: that would choose on it."""
+    tau = results["tau"]["value"]
+    point = next((q for q in results["tau"].get("sweep") or [] if q["tau"] == tau), None)
+    per = (point or {}).get("per_seed_tcr") or []
+    if len(per) < 2:
+        return 0, "the run's only training seed" if len(per) == 1 else "the run's first training seed"
+    k = max(range(len(per)), key=lambda i: (per[i], -i))
+    seeds = results.get("training_seeds") or list(range(len(per)))
+    shown = ", ".join(f"seed {s} {t:.1%}" for s, t in zip(seeds, per))
+    why = f"the highest validation TCR at tau {tau:g} on {results['tau']['validation_scenes']} scenes ({shown})"
+    return k, why
 
 
 PARTS = ("ae", "gsp", "policy/ours", "CARD.md")  # what an export writes under out/
 
 
-def _export(wd: Workdir, out: Path) -> Path:
+def _export(wd: Workdir, out: Path, previous: str | None = None) -> Path:
     """Everything is built first (the card included) in a temporary folder inside ``out``, and
     only then swapped in, part by part: a failure leaves the old weights and their card as they
     were."""
-    for d, what in (
-        (wd.ae, "ae"),
-        (wd.gsp, "gsp"),
-        (wd.sac("ours").policy, "sac"),
-        (wd.results, "eval"),
-        (wd.recipe, "the run's recipe.json"),
-    ):
+    for d, what in ((wd.results, "eval"), (wd.recipe, "the run's recipe.json")):
         if not d.exists():
             raise FileNotFoundError(f"{d} is missing: the run's '{what}' stage has not finished")
-    text = card(wd)
+    k, _ = shipped_seed(json.loads(wd.results.read_text()))
+    recipe = from_stored(json.loads(wd.recipe.read_text()), source=str(wd.recipe))
+    policy = wd.sac(recipe.sac_runs("ours")[k].name).policy
+    for d, what in ((wd.ae, "ae"), (wd.gsp, "gsp"), (policy, "sac")):
+        if not d.exists():
+            raise FileNotFoundError(f"{d} is missing: the run's '{what}' stage has not finished")
+    text = card(wd, previous)
     ae_meta = ckpt.metadata(wd.ae)
     params = ckpt.restore(wd.ae)["params"]
     out.mkdir(parents=True, exist_ok=True)
@@ -110,7 +128,7 @@ def _export(wd: Workdir, out: Path) -> Path:
             keep=1,
         )
         shutil.copytree(wd.gsp, tmp / "gsp")
-        shutil.copytree(wd.sac("ours").policy, tmp / "policy" / "ours")
+        shutil.copytree(policy, tmp / "policy" / "ours")
         files.write_bytes(tmp / "CARD.md", text.encode())
         for part in PARTS:  # each part in one rename (an exchange where one is there already)
             new, old = tmp / part, out / part
@@ -126,7 +144,7 @@ def _export(wd: Workdir, out: Path) -> Path:
     return out
 
 
-def card(wd: Workdir) -> str:
+def card(wd: Workdir, previous: str | None = None) -> str:
     """The weights' card: where they come from and what they scored, from the run's own files."""
     recipe = json.loads(wd.recipe.read_text())
     gsp = json.loads(wd.gsp_metrics.read_text())
@@ -158,6 +176,7 @@ def card(wd: Workdir) -> str:
             paired_table(results),
             "",
             *_shipped_seed(results),
+            *([previous, ""] if previous else []),
         ]
     )
 
@@ -167,12 +186,14 @@ def _shipped_seed(results: dict) -> list[str]:
     per_seed = results.get("per_seed") or []
     if len(per_seed) < 2:
         return []
-    own = per_seed[0]  # the run's sac/ours: its first training seed
+    k, why = shipped_seed(results)
+    own = per_seed[k]
     if "ours" not in own.get("methods", {}):
         return []  # a run whose eval left ours out
     line = (
         f"The shipped policy is training seed {own['training_seed']}'s, one of the {len(per_seed)} "
-        f"the table averages; on the same test scenes its own TCR was {own['methods']['ours']['tcr']:.1%}"
+        f"the table averages, chosen for {why}; on the test scenes its own TCR was "
+        f"{own['methods']['ours']['tcr']:.1%}"
     )
     vs = own.get("paired", {}).get("heuristic_gsp")
     if vs:
@@ -186,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     ex = sub.add_parser("export", help="copy a finished run's inference weights and write their card")
     ex.add_argument("--workdir", required=True, help="a finished python -m jpg.train workdir")
     ex.add_argument("--out", default=str(HERE), help="where to write them (default: the package's jpg/weights)")
+    ex.add_argument("--previous", help="a line for the card: the weights these replace, and where they stay")
     la = sub.add_parser("latents", help="encode a data set with the shipped encoder, for the notebooks")
     la.add_argument("--data", required=True, help="a collected data set (a run's DIR/data)")
     la.add_argument("--out", default=str(LATENTS), help=f"where to write them (default: {LATENTS})")
@@ -195,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             out = write_latents(args.data, args.out)
             print(f"wrote {out}")
             return 0
-        out = export(args.workdir, args.out)
+        out = export(args.workdir, args.out, args.previous)
     except (FileNotFoundError, BusyError, ValueError, DataError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
