@@ -366,7 +366,7 @@ def test_a_plugins_method_reaches_table_one_and_an_edit_reruns_its_episodes(smok
     recipe.write_text(
         f'base = "{repo / "train" / "smoke.toml"}"\nname = "smoke"\n\n[run]\nexecutor = "inline"\n\n'
         '[eval]\nmethods = ["ours", "my_method"]\nbudgets = []\ncase_variants = 0\nretry_actions = 0\n'
-        "num_scenes = 2\n"
+        "num_scenes = 2\nvalidation_scenes = 1\nsweep_taus = [0.9]\n"
     )
     cmd = [sys.executable, "-m", "jpg.train", "--recipe", str(recipe), "--workdir", str(work)]
     cmd += ["--stages", "eval", "--no-progress", "--plugin", str(plugin)]

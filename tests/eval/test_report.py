@@ -57,8 +57,9 @@ def test_an_older_several_seed_table_names_its_statistics_for_what_they_are():
     assert "| heuristic_gsp | +3.8 [-0.1, +7.7] points | 108 / 74 | 0.532 |" in text
     one = {"training_seeds": [0], "paired": {"direct": {**old["paired"]["heuristic_gsp"]}}}
     assert "| McNemar p (exact) |" in report.paired_table(one)
+    # the shipped card (the confirmation's table) has the intervals and p-values over seeds and scenes
     card = (Path(jpg.weights.__file__).parent / "CARD.md").read_text()
-    assert "largest per-seed McNemar p (exact)" in card and "| ours vs | TCR difference [95%] |" not in card
+    assert "| ours vs | TCR difference [95%, scenes and seeds] | p (scenes) |" in card
 
 
 def test_a_strict_results_files_null_figures_read_as_not_available():
