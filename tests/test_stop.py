@@ -90,11 +90,12 @@ def test_the_stopped_line_names_the_signal_and_its_code():
         143,
     )
     assert stop.stopped_line(KeyboardInterrupt(), "runs/x")[1] == 130
+    before = signal.getsignal(signal.SIGTERM)  # whatever this process had (Ray installs its own)
     with stop.terminate_as_interrupt():
         with pytest.raises(stop.Terminated):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(5)
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # restored
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
 
 
 def _shards(workdir: Path) -> dict[str, str]:

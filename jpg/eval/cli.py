@@ -14,6 +14,7 @@ from jpg import files as files_lib
 from jpg import stop
 from jpg.config import ConfigError, from_dict, read_json, to_dict
 from jpg.eval import methods as methods_lib
+from jpg.eval.methods import REFERENCE
 from jpg.eval.protocol import choose_tau, compare, compare_runs, validation_sweep
 from jpg.eval.report import compare_runs_text, compare_text, curve_label, plot_frontier, sweep_text
 from jpg.recipe import Recipe, check_seeds, from_stored
@@ -48,7 +49,11 @@ def main(argv: list[str] | None = None) -> int:
         "Table I's test scenes are never used here). Episodes are cached in the run's eval/episodes.jsonl.",
     )
     parser.add_argument("--workdir", required=True, help="a python -m jpg.train workdir whose sac stage finished")
-    parser.add_argument("--methods", default="ours,heuristic_gsp", help="comma-separated; the first is the reference")
+    parser.add_argument(
+        "--methods",
+        help="comma-separated; the first is the reference (default: ours,heuristic_gsp); with --sweep, the "
+        "gated methods to sweep, each at every tau, each getting its own tau by the recipe's rule (default: ours)",
+    )
     parser.add_argument("--tau", type=float, help="the stop threshold (default: the run's chosen tau)")
     parser.add_argument(
         "--sweep",
@@ -123,10 +128,20 @@ def _main(args) -> int:
                 res = compare_runs(wd.root, recipe, other.root, other_recipe, not args.no_progress)
                 sweep = res["a"]["sweep"]
             else:
-                check_seeds(recipe, wd.root, require_sac=True)
-                sweep = validation_sweep(wd.root, recipe, progress=not args.no_progress)
-            print(sweep_text(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold))
+                names = [m.strip() for m in (args.methods or REFERENCE).split(",") if m.strip()]
+                for m in names:
+                    if m not in methods_lib.names() or not methods_lib.get(m).gated:
+                        raise ValueError(f"--sweep sweeps gated methods (they stop at tau); {m!r} is not one")
+                check_seeds(recipe, wd.root, require_sac=any(methods_lib.get(m).policy for m in names))
+                sweeps = {m: validation_sweep(wd.root, recipe, not args.no_progress, method=m) for m in names}
+                sweep = sweeps[names[0]]
+                for m in names[1:]:
+                    print(sweep_text(sweeps[m], recipe.eval.tau_rule, recipe.eval.tau_threshold, m) + "\n")
+            first = REFERENCE if args.against else names[0]
+            print(sweep_text(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold, first))
             out = {"block": "validation", "sweep": sweep}
+            if not args.against:
+                out["sweeps"] = sweeps
             if res is not None:
                 print(f"\n--against {args.against}:")
                 print(sweep_text(res["b"]["sweep"], other_recipe.eval.tau_rule, other_recipe.eval.tau_threshold))
@@ -138,6 +153,9 @@ def _main(args) -> int:
             if args.plot:
                 tau = res["a"]["tau"] if res else choose_tau(sweep, recipe.eval.tau_rule, recipe.eval.tau_threshold)
                 curves = [(curve_label(wd.root, recipe), sweep, tau)]
+                if res is None and len(sweeps) > 1:  # every method swept, each with its own tau
+                    rule, fixed = recipe.eval.tau_rule, recipe.eval.tau_threshold
+                    curves = [(m, sw, choose_tau(sw, rule, fixed)) for m, sw in sweeps.items()]
                 if res is not None:
                     curves.append((curve_label(other.root, other_recipe), res["b"]["sweep"], res["b"]["tau"]))
                 plot_frontier(curves, Path(args.plot), len(recipe.validation_seeds()))
@@ -150,7 +168,7 @@ def _main(args) -> int:
         result = compare(
             wd.root,
             recipe,
-            [m.strip() for m in args.methods.split(",") if m.strip()],
+            [m.strip() for m in (args.methods or "ours,heuristic_gsp").split(",") if m.strip()],
             tau,
             args.scenes,
             progress=not args.no_progress,

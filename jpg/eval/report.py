@@ -23,9 +23,9 @@ def _in_order(names) -> list[str]:
     return [m for m in methods_lib.names() if m in names]
 
 
-def sweep_text(sweep: list[dict], rule: str, fixed: float) -> str:
+def sweep_text(sweep: list[dict], rule: str, fixed: float, method: str = REFERENCE) -> str:
     """The validation sweep as lines (TCR per tau, per training seed) and the tau ``rule`` picks."""
-    lines = ["validation sweep of ours (TCR averaged over the training seeds; per seed in brackets)"]
+    lines = [f"validation sweep of {method} (TCR averaged over the training seeds; per seed in brackets)"]
     for q in sweep:
         seeds = ", ".join(f"{t:.0%}" for t in q["per_seed_tcr"])
         lines.append(f"  tau {q['tau']:.2f}: TCR {q['tcr']:.1%} [{seeds}]  GSR {q['gsr']:.1%}  APC {q['apc']:.2f}")

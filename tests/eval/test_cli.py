@@ -35,6 +35,17 @@ def test_validation_sweep_alone(smoke_workdir, tmp_path, capsys):
     by_tau = {t: [e for e in eps if e["tau"] == t] for t in taus}
     assert sweep[0]["tcr"] == np.mean([e["grasp_success"] for e in by_tau[taus[0]]])
     assert evaluate.main(["--workdir", str(work), "--sweep", "--scenes", "0"]) == 2
+    # any gated method, each at every tau, each with its own tau by the recipe's rule
+    argv = ["--workdir", str(work), "--sweep", "--scenes", "3", "--no-progress", "--methods", "ours,heuristic_gsp"]
+    assert evaluate.main([*argv, "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    both = json.loads(out.read_text())["sweeps"]
+    assert both["ours"] == sweep and [q["tau"] for q in both["heuristic_gsp"]] == taus
+    assert "validation sweep of heuristic_gsp" in text and "validation sweep of ours" in text
+    heur = [json.loads(x) for x in (work / "eval" / "episodes.jsonl").read_text().splitlines()]
+    assert len([e for e in heur if e["method"] == "heuristic_gsp"]) == 3 * len(taus)
+    assert evaluate.main(["--workdir", str(work), "--sweep", "--methods", "heuristic"]) == 2  # not gated
+    assert "not one" in capsys.readouterr().err
 
     # two runs, paired by validation scene at their own taus: a copy of the same run ties
     twin = tmp_path / "twin"
