@@ -102,10 +102,11 @@ def _shards(workdir: Path) -> dict[str, str]:
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted((workdir / "data").glob("*.npz"))}
 
 
-def test_sigterm_mid_collection_stops_the_stage_and_a_rerun_loses_nothing(tmp_path, smoke_workdir):
+def test_sigterm_mid_collection_stops_the_stage_and_keeps_what_finished(tmp_path, smoke_workdir):
     """``python -m jpg.train`` sent SIGTERM once the collection has written a shard: exit 143,
-    one line, no worker left; the same command then finishes the collection, and its shards
-    are those of the README's uninterrupted smoke run, byte for byte."""
+    one line, no worker left, the stage not marked done, and every shard it wrote is that of
+    the README's uninterrupted smoke run, byte for byte (a rerun then resumes from them, as
+    tests/test_data.py's Ctrl-C test shows)."""
     repo = Path(__file__).resolve().parents[1]
     wd = tmp_path / "run"
     cmd = [sys.executable, "-m", "jpg.train", "--recipe", "train/smoke.toml", "--stages", "collect", "--no-progress"]
@@ -121,7 +122,6 @@ def test_sigterm_mid_collection_stops_the_stage_and_a_rerun_loses_nothing(tmp_pa
         proc.kill()
     assert proc.returncode == 143 and "stopped (SIGTERM)" in err and "Traceback" not in err
     assert _wait(lambda: not any(_alive(int(c)) for c in children), 10)
-    assert len(_shards(wd)) < len(_shards(smoke_workdir))  # stopped before the end
-    again = subprocess.run(cmd, cwd=repo, capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0, again.stderr[-2000:]
-    assert _shards(wd) == _shards(smoke_workdir)
+    kept, full = _shards(wd), _shards(smoke_workdir)
+    assert 1 <= len(kept) < len(full) and all(full[name] == digest for name, digest in kept.items())
+    assert not (wd / "stages" / "collect.json").exists()

@@ -161,8 +161,9 @@ def test_two_training_seeds_give_per_seed_tables(smoke_workdir, tmp_path):
     from jpg.recipe import SEED_STRIDE
 
     smoke = inline(train.load_recipe("train/smoke.toml"))
-    # no hand-built cases or other budgets: this test is about the per-seed tables
-    recipe = replace(smoke, training_seeds=(0, 7), eval=replace(smoke.eval, case_variants=0, budgets=()))
+    # no hand-built cases, other budgets or retry table: this test is about the per-seed tables
+    lean = replace(smoke.eval, case_variants=0, budgets=(), retry_actions=0)
+    recipe = replace(smoke, training_seeds=(0, 7), eval=lean)
     work = tmp_path / "w"
     # seed 0's finished SAC runs and cached episodes come along (a finished run resumes as
     # itself, a cached episode is the one that would run): only seed 7 trains and plays
