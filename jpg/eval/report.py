@@ -411,16 +411,14 @@ def _cases(results: dict) -> list[str]:
     if not cases:
         return []
     names = _in_order(next(iter(cases.values())))
-    lines = [
+    cells = {c: [f"{100 * row[m]['tcr']:.0f}% ({row[m]['n']})" for m in names] for c, row in cases.items()}
+    return [
         "Hand-built cases (jpg/eval/cases.py; TCR over the variants, and over training seeds for a trained method; "
         "'lone' is the control, where a direct grasp should succeed):",
         "",
-        "| case | " + " | ".join(names) + " |",
-        "|---" * (len(names) + 1) + "|",
+        *yardstick.md_table("case", names, cells),
+        "",
     ]
-    for c, row in cases.items():
-        lines.append(f"| {c} | " + " | ".join(f"{100 * row[m]['tcr']:.0f}% ({row[m]['n']})" for m in names) + " |")
-    return [*lines, ""]
 
 
 def _own_taus(results: dict) -> str:

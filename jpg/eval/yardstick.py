@@ -30,6 +30,12 @@ def _signed(v, ci) -> str:
     return f"{100 * v:+.1f}{inner}"
 
 
+def md_table(head: str, names: list[str], rows: dict[str, list[str]]) -> list[str]:
+    """A markdown table: ``head`` over the row names, one column per name, ``rows`` their cells."""
+    lines = [f"| {head} | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    return lines + [f"| {r} | " + " | ".join(cells) + " |" for r, cells in rows.items()]
+
+
 def tau_choice_lines(results: dict) -> list[str]:
     choices = results.get("tau_choices") or {}
     if not choices:
@@ -138,17 +144,17 @@ def case_paired_lines(results: dict) -> list[str]:
     if not any(rows.values()):
         return []
     names = _order(next(r for r in rows.values() if r))
-    lines = [
+    cells = {
+        c: [f"{_signed(row[m]['diff'], row[m]['ci_scenes'])}, {row[m]['p_scenes']:.2g}" for m in names]
+        for c, row in rows.items()
+    }
+    return [
         "Ours against each method on every hand-built case, paired by variant (and over training seeds): the "
         "difference in TCR points [95%], p_scenes:",
         "",
-        "| case | " + " | ".join(names) + " |",
-        "|---" * (len(names) + 1) + "|",
+        *md_table("case", names, cells),
+        "",
     ]
-    for c, row in rows.items():
-        cells = [f"{_signed(row[m]['diff'], row[m]['ci_scenes'])}, {row[m]['p_scenes']:.2g}" for m in names]
-        lines.append(f"| {c} | " + " | ".join(cells) + " |")
-    return [*lines, ""]
 
 
 def lines(results: dict) -> list[str]:
