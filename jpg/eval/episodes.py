@@ -166,13 +166,7 @@ class Worker:
         while len(points) < n_push and not (method.gated and p >= tau):
             if frames:
                 shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push"})
-            a, extra = push(obs, info, z, p)
-            for k, v in extra.items():
-                extras.setdefault(k, []).append(v)
-            obs, info = self._push(run, seed, a, len(points))
-            points.append(np.asarray(a).tolist())
-            z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
-            ps.append(p)
+            obs, info, z, p = self._push(run, seed, push, obs, info, z, p, points, ps, extras)
             if not info["target_in_workspace"]:
                 in_ws = False
                 break
@@ -203,11 +197,19 @@ class Worker:
             rec["frames"] = shots
         return rec
 
-    def _push(self, run: Run, seed: int, a, done: int) -> tuple[dict, dict]:
+    def _push(self, run: Run, seed: int, push, obs, info, z, p, points: list, ps: list, extras: dict) -> tuple:
+        """One push where the method's ``push`` says: its point and extras recorded, and the
+        new ``(obs, info, z, p)``, P appended to ``ps``."""
+        a, extra = push(obs, info, z, p)
+        for k, v in extra.items():
+            extras.setdefault(k, []).append(v)
         obs, _, _, _, info = self.env.step({"primitive": 0, "point": a})
         if info.get("push_refused"):  # recipe.check bounds max_pushes by the scene's; this is a bug
-            raise RuntimeError(f"the env refused push {done + 1} of {run.name} on scene {seed}")
-        return obs, info
+            raise RuntimeError(f"the env refused push {len(points) + 1} of {run.name} on scene {seed}")
+        points.append(np.asarray(a).tolist())
+        z, p = self.predictor.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
+        ps.append(p)
+        return obs, info, z, p
 
     def _retry_episode(self, run: Run, seed: int, tau: float, max_pushes: int, case: str | None, actions: int) -> dict:
         """The retry protocol of Xu et al. 2021 and VFT: the method's one-grasp episode (push
@@ -229,14 +231,8 @@ class Worker:
             for _ in range(cycle):
                 if method.gated and p >= tau:
                     break
-                a, extra = push(obs, info, z, p)
-                for k, v in extra.items():
-                    extras.setdefault(k, []).append(v)
-                obs, info = self._push(run, seed, a, len(points))
-                points.append(np.asarray(a).tolist())
+                obs, info, z, p = self._push(run, seed, push, obs, info, z, p, points, ps, extras)
                 kinds.append("push")
-                z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
-                ps.append(p)
                 if not info["target_in_workspace"]:
                     in_ws = False
                     break

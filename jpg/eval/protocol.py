@@ -350,14 +350,13 @@ def cases_table(workdir: Path, recipe: Recipe, taus: dict, progress: bool = True
     flat = [j for per in jobs.values() for js in per for j in js]
     recs = run_jobs(workdir, recipe, list(dict.fromkeys(flat)), progress, executor)
     out: dict = {c: {} for c in cases_lib.CASES}
-    for (c, m), per in jobs.items():
-        eps = [[recs[j] for j in js] for js in per]
+    episodes = {key: [[recs[j] for j in js] for js in per] for key, per in jobs.items()}
+    for (c, m), eps in episodes.items():
         distinct = [e for js in _distinct(m, eps) for e in js]
         k = sum(e["grasp_success"] for e in distinct)
         out[c][m] = {"tcr": k / len(distinct), "ci": wilson(k, len(distinct)), "n": len(distinct)}
-        if m != REFERENCE and (c, REFERENCE) in jobs:
-            ref = [[recs[j] for j in js] for js in jobs[(c, REFERENCE)]]
-            both = paired_scenes(ref, eps)
+        if m != REFERENCE and (c, REFERENCE) in episodes:
+            both = paired_scenes(episodes[(c, REFERENCE)], eps)
             out[c][m]["paired"] = {k: both[k] for k in ("diff", "ci_scenes", "p_scenes", "n_scenes", "n_seeds")}
     return out
 

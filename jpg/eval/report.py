@@ -18,11 +18,6 @@ from jpg.recipe import TAU_RULES, Recipe
 from jpg.workdir import Workdir
 
 
-def _in_order(names) -> list[str]:
-    """``names`` in the registry's (table) order."""
-    return [m for m in methods_lib.names() if m in names]
-
-
 def sweep_text(sweep: list[dict], rule: str, fixed: float, method: str = REFERENCE) -> str:
     """The validation sweep as lines (TCR per tau, per training seed) and the tau ``rule`` picks."""
     lines = [f"validation sweep of {method} (TCR averaged over the training seeds; per seed in brackets)"]
@@ -163,7 +158,7 @@ def plot_results_frontier(results: dict, path: Path) -> None:
     if not any(fr.values()):
         return
     own = results.get("tau_per_method", {})
-    curves = [(m, fr[m], own.get(m, {}).get("value")) for m in _in_order(fr) if fr[m]]
+    curves = [(m, fr[m], own.get(m, {}).get("value")) for m in yardstick.in_table_order(fr) if fr[m]]
     plot_frontier(curves, path, results["tau"]["validation_scenes"], "every gated method")
 
 
@@ -175,7 +170,7 @@ def plot_at_grasp(results: dict, path: Path) -> None:
         return
     fig, ax = plots.subplots(figsize=(5.5, 5))
     ax.plot([0, 1], [0, 1], color="grey", lw=0.8, ls=":")
-    for m in _in_order(ag):
+    for m in yardstick.in_table_order(ag):
         bins = ag[m]["bins"]  # the non-empty ones: [low, high, grasps, mean P, success rate]
         ax.plot([b[3] for b in bins], [b[4] for b in bins], "o-", ms=4, label=f"{m} (ECE {ag[m]['ece']:.2f})")
     ax.set_xlabel("P just before the grasp (bin mean)")
@@ -209,7 +204,7 @@ def _fmt_apc(m: dict) -> str:
 def table(results: dict) -> str:
     """Markdown: our Table I (with 95% intervals) beside the paper's reported figures."""
     ms = results["methods"]
-    names = _in_order(ms)
+    names = yardstick.in_table_order(ms)
     head = "| Metric | " + " | ".join(names) + " | paper: ours | paper: baseline |"
     sep = "|---" * (len(names) + 3) + "|"
     rows = []
@@ -247,7 +242,7 @@ def paired_table(results: dict) -> str:
             f"| ours vs | TCR difference [95%, {over}] | p (scenes) | {counts} |{exact}",
             "|---|---|---|---|" + ("" if several else "---|"),
         ]
-        for m in _in_order(paired):
+        for m in yardstick.in_table_order(paired):
             q = paired[m]
             lo, hi = q["ci_scenes"]
             only = (q["ours_only_summed"], q["other_only_summed"]) if several else (q["ours_only"], q["other_only"])
@@ -267,7 +262,7 @@ def paired_table(results: dict) -> str:
         ]
     else:
         rows = ["| ours vs | TCR difference [95%] | ours only / other only | McNemar p (exact) |", "|---|---|---|---|"]
-    for m in _in_order(paired):
+    for m in yardstick.in_table_order(paired):
         q = paired[m]
         lo, hi = (_num(x) for x in q.get("ci", q.get("ci_across_seeds", (math.nan, math.nan))))
         rows.append(
@@ -283,7 +278,7 @@ def _per_seed_lines(results: dict) -> list[str]:
     per = results.get("per_seed", [])
     if len(per) < 2:
         return []
-    names = _in_order(results["methods"])
+    names = yardstick.in_table_order(results["methods"])
     lines = [
         f"Trained with {len(per)} seeds {results['training_seeds']}: the table gives the means over seeds with "
         "95% intervals over seeds and scenes (a trained method) or over the scenes (the others). Per "
@@ -303,7 +298,7 @@ def _per_seed_lines(results: dict) -> list[str]:
 def _diagnostics(results: dict) -> list[str]:
     """How the episodes ended, the GSP at the grasp (``at_grasp``) and the scenes where the
     methods can differ (``strata``), for the methods of the table; none for older results."""
-    names = _in_order(results["methods"])
+    names = yardstick.in_table_order(results["methods"])
     lines = [
         "How the test episodes ended (P >= tau: the gated methods' stop; the counts add up over training seeds):",
         "",
@@ -373,7 +368,7 @@ def _operating_points(results: dict) -> list[str]:
         "|---|---:|---:|---:|---:|---:|---|---:|",
     ]
     at = results.get("at_ours_tau") or {}
-    for m in _in_order(own):
+    for m in yardstick.in_table_order(own):
         v = results["methods"][m]
         row = f"| {m} | {own[m]['value']:g} | {100 * v['tcr']:.1f}% | {v['apc']:.2f} |"
         if m in at.get("methods", {}):
@@ -389,7 +384,7 @@ def _operating_points(results: dict) -> list[str]:
     budgets = results.get("budgets") or {}
     if budgets:
         first = next(iter(budgets.values()))
-        names = _in_order(first)
+        names = yardstick.in_table_order(first)
         lines += [
             "",
             "The gated methods at other push budgets, each at its own tau, on the validation scenes (a column's "
@@ -410,7 +405,7 @@ def _cases(results: dict) -> list[str]:
     cases = results.get("cases") or {}
     if not cases:
         return []
-    names = _in_order(next(iter(cases.values())))
+    names = yardstick.in_table_order(next(iter(cases.values())))
     cells = {c: [f"{100 * row[m]['tcr']:.0f}% ({row[m]['n']})" for m in names] for c, row in cases.items()}
     return [
         "Hand-built cases (jpg/eval/cases.py; TCR over the variants, and over training seeds for a trained method; "
@@ -435,8 +430,8 @@ def _own_taus(results: dict) -> str:
 def _budget_sentence(results: dict) -> str:
     """How many pushes each kind of method had, naming only the methods of the table."""
     ms = results["methods"]
-    gated = [m for m in _in_order(ms) if methods_lib.get(m).gated]
-    others = [m for m in _in_order(ms) if not methods_lib.get(m).gated and methods_lib.get(m).pushes]
+    gated = [m for m in yardstick.in_table_order(ms) if methods_lib.get(m).gated]
+    others = [m for m in yardstick.in_table_order(ms) if not methods_lib.get(m).gated and methods_lib.get(m).pushes]
     parts = []
     if gated:
         verb = "pushes" if len(gated) == 1 else "push"

@@ -10,12 +10,13 @@ from __future__ import annotations
 from pathlib import Path
 
 from jpg import plots
+from jpg.eval import methods as methods_lib
 from jpg.eval.methods import REFERENCE
 
 
-def _order(names) -> list[str]:
-    names = list(names)
-    return sorted(names, key=lambda m: (m != REFERENCE, names.index(m)))
+def in_table_order(names) -> list[str]:
+    """``names`` in the registry's (Table I's) order: ours first, then the others as registered."""
+    return [m for m in methods_lib.names() if m in names]
 
 
 def _pct(v, digits: int = 1) -> str:
@@ -49,7 +50,7 @@ def tau_choice_lines(results: dict) -> list[str]:
         "| method | " + " | ".join(rules) + " |",
         "|---" * (len(rules) + 1) + "|",
     ]
-    for m in _order(choices):
+    for m in in_table_order(choices):
         lines.append(f"| {m} | " + " | ".join(f"{choices[m][r]:g}" for r in rules) + " |")
     return [*lines, ""]
 
@@ -64,7 +65,7 @@ def at_max_tcr_lines(results: dict) -> list[str]:
         "| method | tau | TCR | APC | ours vs it [95%] | p_scenes |",
         "|---|---:|---:|---:|---|---:|",
     ]
-    for m in _order(at["methods"]):
+    for m in in_table_order(at["methods"]):
         v, q = at["methods"][m], at.get("paired", {}).get(m)
         tail = f" {_signed(q['diff'], q.get('ci_scenes'))} | {q['p_scenes']:.3g} |" if q else " | |"
         lines.append(f"| {m} | {at['taus'][m]:g} | {_pct(v['tcr'])} | {v['apc']:.2f} |" + tail)
@@ -85,7 +86,7 @@ def frontier_gap_lines(results: dict) -> list[str]:
         "| method | its TCR at ours' APC | ours ahead by [95%] | defined |",
         "|---|---:|---|---:|",
     ]
-    for m in _order(gaps):
+    for m in in_table_order(gaps):
         g = gaps[m]
         lines.append(f"| {m} | {_pct(g['other_tcr'])} | {_signed(g['diff'], g['ci'])} | {g['defined']:.0%} |")
     return [*lines, ""]
@@ -103,7 +104,7 @@ def psr_lines(results: dict) -> list[str]:
         "| method | all | " + " | ".join(f"{lo:.1f}-{hi:.1f}" for lo, hi in edges) + " | reached tau |",
         "|---" * (len(edges) + 3) + "|",
     ]
-    for m in _order(by):
+    for m in in_table_order(by):
         v = by[m]
         cells = [f"{_pct(b[4], 0)} ({b[2]})" if b[2] else "" for b in v["bins"]]
         lines.append(f"| {m} | {_pct(v['psr'])} | " + " | ".join(cells) + f" | {_pct(v['reach_tau'])} |")
@@ -115,7 +116,7 @@ def retry_lines(results: dict) -> list[str]:
     if not retry:
         return []
     ms = retry["methods"]
-    names = _order(ms)
+    names = in_table_order(ms)
     lines = [
         f"The retry protocol (Xu et al. 2021, VFT): after a missed grasp the episode goes on until the target is "
         f"lifted or {retry['actions']} actions (pushes and grasps) are spent, each method at its own tau. "
@@ -143,7 +144,7 @@ def case_paired_lines(results: dict) -> list[str]:
     rows = {c: {m: v["paired"] for m, v in row.items() if "paired" in v} for c, row in cases.items()}
     if not any(rows.values()):
         return []
-    names = _order(next(r for r in rows.values() if r))
+    names = in_table_order(next(r for r in rows.values() if r))
     cells = {
         c: [f"{_signed(row[m]['diff'], row[m]['ci_scenes'])}, {row[m]['p_scenes']:.2g}" for m in names]
         for c, row in rows.items()
@@ -178,7 +179,7 @@ def plot_frontier_gap(results: dict, path: Path) -> None:
     fig, ax = plots.subplots(figsize=(6.5, 4.5))
     first = next(iter(gaps.values()))
     ax.axvline(first["apc"], color="0.6", lw=1, ls="--")
-    for m in _order(fr):
+    for m in in_table_order(fr):
         pts = sorted(fr[m], key=lambda q: q["apc"])
         (line,) = ax.plot([q["apc"] for q in pts], [q["tcr"] for q in pts], "o-", ms=4, label=m)
         if m in gaps and gaps[m]["other_tcr"] is not None:
