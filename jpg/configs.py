@@ -132,6 +132,17 @@ class SACConfig:
     init_alpha: float = field(default=1.0, metadata=bounds(1e-8, 1e3))
     target_entropy: float | None = None  # None: -action_dim
     seed: int = field(default=0, metadata=bounds(0, 2**31 - 1))
+    # the critic ensemble (REDQ, Chen et al. 2021): `critics` Q-networks; the TD target is the
+    # min over `critic_subset` of the target copies drawn afresh each update, and the actor
+    # ascends the mean of all (the min of both when the two are equal: SAC's clipped double Q)
+    critics: int = field(default=2, metadata=bounds(1, 64))
+    critic_subset: int = field(default=2, metadata=bounds(1, 64))
+    layer_norm: bool = False  # LayerNorm after each hidden layer of the critics (RLPD)
+
+    def _check(self) -> str | None:
+        if self.critic_subset > self.critics:
+            return f"critic_subset ({self.critic_subset}) cannot exceed critics ({self.critics})"
+        return None
 
 
 # settings measured and not adopted, {key: why it is gone}: a config naming one is refused

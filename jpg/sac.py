@@ -6,7 +6,9 @@
   ``log pi(a) = log N(u) - sum log(1 - tanh(u)^2)``, computed in the stable form
   ``log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))``.
 * Critics: two Q-networks as one ensemble (``nn.vmap`` over the parameters), with
-  Polyak-averaged target copies, ``target <- (1 - tau) target + tau online``.
+  Polyak-averaged target copies, ``target <- (1 - tau) target + tau online``. Optionally
+  REDQ's larger ensemble (``critics``; the TD target the min over a random
+  ``critic_subset``, the actor on the mean of all) and LayerNorm in the critics.
 * Temperature: learnt, ``log alpha`` descends ``-log alpha (log pi + target_entropy)``;
   the target entropy is ``-action_dim`` unless set.
 
@@ -56,12 +58,14 @@ class Actor(nn.Module):
 
 class QNet(nn.Module):
     hidden: tuple[int, ...]
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
         for h in self.hidden:
-            x = nn.relu(nn.Dense(h)(x))
+            x = nn.Dense(h)(x)
+            x = nn.relu(nn.LayerNorm()(x) if self.layer_norm else x)
         return nn.Dense(1)(x)[..., 0]
 
 
@@ -70,6 +74,7 @@ class Critic(nn.Module):
 
     hidden: tuple[int, ...]
     n: int = 2
+    layer_norm: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -81,7 +86,7 @@ class Critic(nn.Module):
             out_axes=0,
             axis_size=self.n,
         )
-        return ensemble(self.hidden)(obs, action)
+        return ensemble(self.hidden, self.layer_norm)(obs, action)
 
 
 # ------------------------------------------------------------------ squashed Gaussian
@@ -132,7 +137,7 @@ class SAC:
 
     @property
     def critic_net(self) -> Critic:
-        return Critic(tuple(self.cfg.hidden))
+        return Critic(tuple(self.cfg.hidden), self.cfg.critics, self.cfg.layer_norm)
 
     @property
     def tx(self) -> optax.GradientTransformation:
@@ -187,6 +192,9 @@ class SAC:
         n_mean, n_log_std = self.dist(state.actor, next_obs)
         next_action, next_logp = sample_action(k_next, n_mean, n_log_std)
         q_next = self.critic_net.apply({"params": state.target}, next_obs, next_action)
+        if cfg.critic_subset < cfg.critics:  # REDQ: the min over a random subset of the targets
+            pick = jax.random.choice(jax.random.fold_in(key, 2), cfg.critics, (cfg.critic_subset,), replace=False)
+            q_next = q_next[pick]
         q_next = jnp.min(q_next, axis=0) - alpha * next_logp
         y = jax.lax.stop_gradient(reward + (1.0 - done) * cfg.gamma * q_next)
 
@@ -202,7 +210,8 @@ class SAC:
         def actor_loss_fn(params):
             m, ls = self.dist(params, obs)
             a, logp = sample_action(k_pi, m, ls)
-            q_pi = jnp.min(self.critic_net.apply({"params": critic}, obs, a), axis=0)
+            q_all = self.critic_net.apply({"params": critic}, obs, a)
+            q_pi = jnp.min(q_all, axis=0) if cfg.critic_subset == cfg.critics else jnp.mean(q_all, axis=0)
             return jnp.mean(alpha * logp - q_pi), logp
 
         (actor_loss, logp), g_actor = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor)
