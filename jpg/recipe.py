@@ -97,7 +97,8 @@ class EvalConfig:
     hand-built case every method plays (``cases``; 0: none). ``retry_actions``: the budget
     of the retry protocol's table (``retry``; 0: none): after a missed grasp the episode
     goes on, pushes and grasps both counted, until the target is lifted or that many
-    actions are spent (:meth:`jpg.eval.episodes.Worker.episode`).
+    actions are spent (:meth:`jpg.eval.episodes.Worker.episode`). ``look``: see
+    :mod:`jpg.eval.ledger` (every look at the test scenes is a line of the test ledger).
     """
 
     num_scenes: int = field(default=200, metadata=bounds(1, 1_000_000))  # test scenes: the block's first
@@ -112,6 +113,9 @@ class EvalConfig:
     budgets: tuple[int, ...] = field(default=(), metadata=bounds(1, 50))  # other gated budgets, on validation
     case_variants: int = field(default=12, metadata=bounds(0, 1000))  # per hand-built case (jpg.eval.cases)
     retry_actions: int = field(default=10, metadata=bounds(0, 50))  # the retry protocol's budget (0: no table)
+    # what the look at the test scenes is, where the ledger cannot find it (jpg.eval.ledger.GIVEN):
+    # "auto" finds it; "regression check" declares other models' look at used test scenes
+    look: str = field(default="auto", metadata=choices("auto", "regression check"))
 
     def _check(self) -> str | None:
         # whether each name is registered is checked where the methods are used, after any

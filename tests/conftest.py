@@ -1,3 +1,4 @@
+import contextlib
 import os
 import sys
 import tempfile
@@ -23,11 +24,39 @@ if "JPG_TEST_JAX_CACHE" in os.environ:
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
     )
 
+# Every look at test scenes is a line of the test ledger (jpg.eval.ledger): under pytest, a
+# ledger of the session's own (each test gets a fresh one, below), never the project's.
+if "pytest" in sys.modules:
+    os.environ["JPG_TEST_LEDGER"] = os.path.join(tempfile.mkdtemp(prefix="jpg-test-ledger-"), "ledger.jsonl")
+
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import jpg  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _own_test_ledger(tmp_path, monkeypatch):
+    """Each test's looks at test scenes go to a ledger of its own (processes it starts inherit it)."""
+    monkeypatch.setenv("JPG_TEST_LEDGER", str(tmp_path / "test_ledger.jsonl"))
+
+
+@contextlib.contextmanager
+def _open_test_look(work):
+    from jpg.eval import ledger
+
+    models = {"run": "tests", "ae": None, "gsp": None, "policies": {}}
+    with ledger.test_look(work, models, "train/tests.toml", [3000000, 3999999], "regression check") as look:
+        yield look
+        look["results"] = {"models": models, "commit": None, "seeds": [3000000], "tau": {"rule": "fixed", "value": 0}}
+
+
+@pytest.fixture
+def open_look():
+    """``with open_look(work):``: a look at run ``work``'s test scenes, for a test that reads
+    them through jpg.eval.episodes.run_jobs (a regression check in the test's own ledger)."""
+    return _open_test_look
 
 
 @pytest.fixture

@@ -82,7 +82,7 @@ def test_a_killed_worker_loses_no_shard(ray_executor, local_data, tmp_path):
     assert _shards(data.read_manifest(tmp_path)) == _shards(local_data)
 
 
-def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_path):
+def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_path, open_look):
     recipe = load_recipe("train/smoke.toml")
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "episodes.jsonl"))
@@ -97,7 +97,8 @@ def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_
     assert {e["method"] for e in local} == set(recipe.eval.methods)
     runs = {r.name: r for m in recipe.eval.methods for r in episodes.runs_of(recipe, m)}
     jobs = [episodes.Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"], e.get("case")) for e in local]
-    got = episodes.run_jobs(work, recipe, jobs, progress=False, executor=ray_executor)
+    with open_look(work):
+        got = episodes.run_jobs(work, recipe, jobs, progress=False, executor=ray_executor)
     assert list(got.values()) == local
 
 

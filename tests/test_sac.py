@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from jpg import replay, sac
+from jpg.config import ConfigError, from_dict
 
 
 def test_squashed_log_prob_matches_change_of_variables():
@@ -242,3 +243,37 @@ def test_sample_action_log_prob_is_that_of_its_own_u(mean, log_std):
     ref = _ref_squashed_log_prob(u, mean, log_std)
     np.testing.assert_allclose(logp, ref, rtol=1e-5, atol=1e-3)
     np.testing.assert_allclose(sac.squashed_log_prob(u, mean, log_std), ref, rtol=1e-5, atol=1e-3)
+
+
+def test_redq_ensemble_targets_a_random_subset_and_the_actor_the_mean():
+    """critics = 5, critic_subset = 2, layer_norm: five stacked Q-nets with LayerNorm; the TD
+    target is the min over two of the targets drawn per update (another key, another pair),
+    and the actor ascends the mean of all five (with the two equal: the min, as SAC)."""
+    agent = _agent(critics=5, critic_subset=2, layer_norm=True)
+    state = agent.init(jax.random.key(0))
+    assert all(leaf.shape[0] == 5 for leaf in jax.tree_util.tree_leaves(state.critic))
+    assert (
+        "LayerNorm_0" in state.critic["VmapQNet_0"]
+        and "LayerNorm_0" not in _agent().init(jax.random.key(0)).critic["VmapQNet_0"]
+    )
+    b = _batch(jax.random.key(1), 8)
+    # make the targets' heads far apart, so which pair the min is over shows in the critic loss
+    spread = jax.tree_util.tree_map(
+        lambda x: x * jnp.arange(1, 6, dtype=x.dtype).reshape((5,) + (1,) * (x.ndim - 1)), state.target
+    )
+    state = state.replace(target=spread)
+    update = jax.jit(agent.update)
+    losses = {float(update(state, b, jax.random.key(k))[1]["critic_loss"]) for k in range(8)}
+    assert len(losses) > 1  # the subset changes with the key
+    same = {float(update(state, b, jax.random.key(3))[1]["critic_loss"]) for _ in range(2)}
+    assert len(same) == 1  # and only with it
+    # the actor's loss is -mean over the five heads (+ alpha log pi): recompute it by hand
+    new, m = update(state, b, jax.random.key(4))
+    k_pi = jax.random.split(jax.random.key(4))[1]
+    mean, log_std = agent.dist(state.actor, b["obs"])
+    a, logp = sac.sample_action(k_pi, mean, log_std)
+    q_all = agent.critic_net.apply({"params": new.critic}, b["obs"], a)
+    want = jnp.mean(jnp.exp(state.log_alpha) * logp - jnp.mean(q_all, axis=0))
+    np.testing.assert_allclose(float(m["actor_loss"]), float(want), rtol=1e-5)
+    with pytest.raises(ConfigError, match=r"critic_subset \(3\) cannot exceed critics \(2\)"):
+        from_dict(sac.SACConfig, {"critic_subset": 3})

@@ -29,6 +29,7 @@ from jpg import executor as executor_lib
 from jpg import policy as policy_lib
 from jpg.config import config_hash
 from jpg.eval import cases as cases_lib
+from jpg.eval import ledger
 from jpg.eval import methods as methods_lib
 from jpg.executor import Executor
 from jpg.predictor import load_gsp
@@ -346,7 +347,12 @@ def run_jobs(
 ) -> dict[Job, dict]:
     """Run episode jobs on the executor's workers (default: one made from the recipe's
     ``[run]``), each finished episode appended to the cache at once; returns every job's
-    record, cached or new."""
+    record, cached or new. Jobs on the recipe's test scenes are refused outside an open
+    :func:`jpg.eval.ledger.test_look`, which records the look in the test ledger."""
+    lo, hi = recipe.seeds.test
+    test = [j for j in jobs if j.case is None and lo <= j.seed <= hi]
+    if test:
+        ledger.check_open(workdir, f"{len(test)} of these jobs' scenes (scene {test[0].seed}, ...)")
     wd = Workdir(workdir)
     cache_path = wd.eval_episodes
     cache_path.parent.mkdir(parents=True, exist_ok=True)

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from jpg.eval import cases as cases_lib
+from jpg.eval import ledger
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
 from jpg.eval.methods import REFERENCE
@@ -271,54 +272,62 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     own = {m: choose_tau(sw, cfg.tau_rule, cfg.tau_threshold) for m, sw in sweeps.items()}
     tau = own.get(REFERENCE, choose_tau([], "fixed", cfg.tau_threshold))
     taus = {m: own.get(m, tau) for m in cfg.methods}  # an ungated method never stops at tau: ours' for its record
-    per_seed, eps = _seed_tables(workdir, recipe, list(cfg.methods), test_seeds, taus, REFERENCE, progress, executor)
-    table, paired = _aggregate(per_seed, eps, cfg.methods)
-    others = [m for m in gated if m != REFERENCE]
-    at_ours = {}
-    if REFERENCE in cfg.methods and others:
-        both = [REFERENCE, *others]
-        per_ours, eps_ours = _seed_tables(workdir, recipe, both, test_seeds, tau, REFERENCE, progress, executor)
-        t_ours, p_ours = _aggregate(per_ours, eps_ours, both)
-        at_ours = {"tau": tau, "methods": {m: t_ours[m] for m in others}, "paired": p_ours}
-    rules = [r for r in TAU_RULES if r != "fixed"]
-    choices = {m: {r: choose_tau(sw, r, cfg.tau_threshold) for r in rules} for m, sw in sweeps.items()}
-    return {
-        "methods": table,
-        "per_seed": per_seed,
-        "training_seeds": list(recipe.training_seeds),
-        "seeds": test_seeds,
-        "seed_blocks": recipe.seeds.as_dict(),
-        "validation_seeds": [val_seeds[0], val_seeds[-1]] if val_seeds else [],
-        "tau": {
-            "value": tau,
-            "rule": cfg.tau_rule,
-            "validation_scenes": len(val_seeds),
-            "sweep": sweeps.get(REFERENCE, []),
-        },
-        "tau_per_method": {m: {"value": v, "rule": cfg.tau_rule} for m, v in own.items()},
-        "frontier": {
-            m: [{"tau": q["tau"], "tcr": q["tcr"], "apc": q["apc"], "n": q["episodes"]} for q in sw]
-            for m, sw in sweeps.items()
-        },
-        "at_ours_tau": at_ours,
-        "tau_choices": choices,
-        "at_max_tcr": _at_max_tcr(workdir, recipe, gated, choices, test_seeds, progress, executor),
-        "frontier_gap": frontier_gaps(recipe, {m: recs for m, (_, recs) in swept.items()}, tau),
-        "psr_by_p": {m: psr_by_p([e for per in _distinct(m, eps[m]) for e in per]) for m in cfg.methods},
-        "retry": retry_table(workdir, recipe, taus, test_seeds, progress, executor),
-        "paired": paired,
-        "max_pushes": cfg.max_pushes,
-        "gated_max_pushes": cfg.pushes(REFERENCE),
-        "budgets": _budgets(workdir, recipe, gated, own, progress, executor),
-        "paper": PAPER,
-        # a method without a trained policy has the same episodes for every seed: counted once
-        "at_grasp": {m: at_grasp([e for per in _distinct(m, eps[m]) for e in per]) for m in cfg.methods},
-        "strata": strata(eps, tau),
-        "cases": cases_table(workdir, recipe, taus, progress, executor),
-        "models": models_of(workdir, recipe, cfg.methods),
-        "commit": commit(),
-        "episodes_digest": episodes_digest(eps),
-    }
+    models = models_of(workdir, recipe, cfg.methods)
+    scenes = [test_seeds[0], test_seeds[-1]]
+    with ledger.test_look(workdir, models, f"train/{recipe.name}.toml", scenes, cfg.look) as look:
+        per_seed, eps = _seed_tables(
+            workdir, recipe, list(cfg.methods), test_seeds, taus, REFERENCE, progress, executor
+        )
+        table, paired = _aggregate(per_seed, eps, cfg.methods)
+        others = [m for m in gated if m != REFERENCE]
+        at_ours = {}
+        if REFERENCE in cfg.methods and others:
+            both = [REFERENCE, *others]
+            per_ours, eps_ours = _seed_tables(workdir, recipe, both, test_seeds, tau, REFERENCE, progress, executor)
+            t_ours, p_ours = _aggregate(per_ours, eps_ours, both)
+            at_ours = {"tau": tau, "methods": {m: t_ours[m] for m in others}, "paired": p_ours}
+        rules = [r for r in TAU_RULES if r != "fixed"]
+        choices = {m: {r: choose_tau(sw, r, cfg.tau_threshold) for r in rules} for m, sw in sweeps.items()}
+        results = {
+            "methods": table,
+            "per_seed": per_seed,
+            "training_seeds": list(recipe.training_seeds),
+            "seeds": test_seeds,
+            "seed_blocks": recipe.seeds.as_dict(),
+            "validation_seeds": [val_seeds[0], val_seeds[-1]] if val_seeds else [],
+            "tau": {
+                "value": tau,
+                "rule": cfg.tau_rule,
+                "validation_scenes": len(val_seeds),
+                "sweep": sweeps.get(REFERENCE, []),
+            },
+            "tau_per_method": {m: {"value": v, "rule": cfg.tau_rule} for m, v in own.items()},
+            "frontier": {
+                m: [{"tau": q["tau"], "tcr": q["tcr"], "apc": q["apc"], "n": q["episodes"]} for q in sw]
+                for m, sw in sweeps.items()
+            },
+            "at_ours_tau": at_ours,
+            "tau_choices": choices,
+            "at_max_tcr": _at_max_tcr(workdir, recipe, gated, choices, test_seeds, progress, executor),
+            "frontier_gap": frontier_gaps(recipe, {m: recs for m, (_, recs) in swept.items()}, tau),
+            "psr_by_p": {m: psr_by_p([e for per in _distinct(m, eps[m]) for e in per]) for m in cfg.methods},
+            "retry": retry_table(workdir, recipe, taus, test_seeds, progress, executor),
+            "paired": paired,
+            "max_pushes": cfg.max_pushes,
+            "gated_max_pushes": cfg.pushes(REFERENCE),
+            "budgets": _budgets(workdir, recipe, gated, own, progress, executor),
+            "paper": PAPER,
+            # a method without a trained policy has the same episodes for every seed: counted once
+            "at_grasp": {m: at_grasp([e for per in _distinct(m, eps[m]) for e in per]) for m in cfg.methods},
+            "strata": strata(eps, tau),
+            "cases": cases_table(workdir, recipe, taus, progress, executor),
+            "models": models,
+            "commit": commit(),
+            "episodes_digest": episodes_digest(eps),
+        }
+        look["results"] = results
+    # what the test ledger made of this look (left out of the digest it records)
+    return {**results, "ledger": look["recorded"]}
 
 
 def episodes_digest(eps: dict[str, list[list[dict]]]) -> str:

@@ -9,8 +9,8 @@ from pathlib import Path
 
 from jpg import files as files_lib
 from jpg import plots
-from jpg.eval import ledger, yardstick
 from jpg.eval import methods as methods_lib
+from jpg.eval import yardstick
 from jpg.eval.episodes import Worker, runs_of
 from jpg.eval.methods import REFERENCE
 from jpg.eval.protocol import PAPER, choose_tau
@@ -471,11 +471,9 @@ def write_report(workdir: Path, results: dict, recipe, extra: dict) -> Path:
         f"Test scenes: seeds {results['seeds'][0]} .. {results['seeds'][-1]} ({len(results['seeds'])}); seed "
         f"blocks {results['seed_blocks']} (training, validation and test disjoint, checked). "
         + (
-            f"This table is {again}."
-            if (again := ledger.reproduction(results))
-            else "No line of the test ledger "
-            "(docs/results/test_ledger.jsonl) has these models on these scenes: a first look "
-            "(`python -m jpg.eval.ledger append` records it)."
+            f"The test ledger recorded this look: {results['ledger']}."
+            if results.get("ledger")
+            else "No test ledger line was recorded for this table (results of code older than the ledger's gate)."
         ),
         "",
     ]

@@ -73,7 +73,7 @@ def test_the_retry_protocol_grasps_again_after_a_miss_within_its_budget(smoke_wo
         worker.close()
 
 
-def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path):
+def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path, open_look):
     """Half the cached episodes and a line cut mid-write: the rest run again and equal the originals."""
     recipe = inline(load_recipe("train/smoke.toml"))
     work = tmp_path / "w"
@@ -88,12 +88,13 @@ def test_interrupted_eval_resumes_with_the_same_episodes(smoke_workdir, tmp_path
     keep = lines[: len(lines) // 2]
     cache.write_text("\n".join(keep) + "\n" + lines[len(keep)][:25])
     original = [json.loads(x) for x in lines]
-    got = episodes.run_jobs(work, recipe, _jobs(recipe, original), progress=False)
+    with open_look(work):
+        got = episodes.run_jobs(work, recipe, _jobs(recipe, original), progress=False)
     assert list(got.values()) == original  # deterministic: the re-run episodes are the same
     assert len([x for x in cache.read_text().splitlines() if x.startswith("{") and x.endswith("}")]) >= len(lines)
 
 
-def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
+def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path, open_look):
     """An episode is reused only under the settings it ran with (the heuristic's depth below
     the top). Another value, or a record written before the setting was recorded, runs
     again; the other methods' episodes stay."""
@@ -120,28 +121,29 @@ def test_cached_episodes_carry_their_methods_settings(smoke_workdir, tmp_path):
             "settings": episodes.settings_of(job.run.method, rcp),
         }
 
-    ex = Recording(make)
-    assert episodes.run_jobs(work, recipe, jobs, progress=False, executor=ex) == dict(zip(jobs, cached))
-    assert ex.jobs == []  # the same settings: everything from the cache
+    with open_look(work):
+        ex = Recording(make)
+        assert episodes.run_jobs(work, recipe, jobs, progress=False, executor=ex) == dict(zip(jobs, cached))
+        assert ex.jobs == []  # the same settings: everything from the cache
 
-    deeper = replace(recipe, eval=replace(recipe.eval, heuristic_below_top_m=0.02))
-    got = episodes.run_jobs(work, deeper, jobs, progress=False, executor=ex)
-    assert sorted(j.index() for j in ex.jobs) == sorted(j.index() for j in _jobs(recipe, heur))
-    assert all(bool(got[j].get("new")) == j.run.method.startswith("heuristic") for j in jobs)
-    ex.jobs.clear()  # both values are in the cache now
-    episodes.run_jobs(work, recipe, jobs, progress=False, executor=ex)
-    episodes.run_jobs(work, deeper, jobs, progress=False, executor=ex)
-    assert ex.jobs == []
+        deeper = replace(recipe, eval=replace(recipe.eval, heuristic_below_top_m=0.02))
+        got = episodes.run_jobs(work, deeper, jobs, progress=False, executor=ex)
+        assert sorted(j.index() for j in ex.jobs) == sorted(j.index() for j in _jobs(recipe, heur))
+        assert all(bool(got[j].get("new")) == j.run.method.startswith("heuristic") for j in jobs)
+        ex.jobs.clear()  # both values are in the cache now
+        episodes.run_jobs(work, recipe, jobs, progress=False, executor=ex)
+        episodes.run_jobs(work, deeper, jobs, progress=False, executor=ex)
+        assert ex.jobs == []
 
-    # a record from before the setting was recorded is not taken for one with it
-    first = dict(heur[0], settings={})
-    cache.write_text("".join(json.dumps(first if e == heur[0] else e) + "\n" for e in cached))
-    job = _jobs(recipe, [first])[0]
-    episodes.run_jobs(work, recipe, [job], progress=False, executor=ex)
-    assert ex.jobs == [job]
+        # a record from before the setting was recorded is not taken for one with it
+        first = dict(heur[0], settings={})
+        cache.write_text("".join(json.dumps(first if e == heur[0] else e) + "\n" for e in cached))
+        job = _jobs(recipe, [first])[0]
+        episodes.run_jobs(work, recipe, [job], progress=False, executor=ex)
+        assert ex.jobs == [job]
 
 
-def test_cached_episodes_are_reused_only_with_the_models_and_scene_they_ran_with(smoke_workdir, tmp_path):
+def test_cached_episodes_are_reused_only_with_the_models_and_scene_they_ran_with(smoke_workdir, tmp_path, open_look):
     """After retraining in place (here: a GSP checkpoint saved again with other parameters),
     every cached episode runs again; on 2c54bda the old episodes were reused."""
     from jpg import ckpt
@@ -155,16 +157,17 @@ def test_cached_episodes_are_reused_only_with_the_models_and_scene_they_ran_with
     assert all(e["provenance"] == prov[e["method"]] for e in cached)
     assert prov["ours"]["policy"] and prov["direct"]["policy"] is None and len(prov["ours"]["gsp"]) == 64
 
-    nothing = Recording()
-    episodes.run_jobs(work, recipe, jobs, progress=False, executor=nothing)
-    assert nothing.jobs == []  # the same models: every episode comes from the cache
-    state = ckpt.restore(work / "ckpt" / "gsp")
-    meta = ckpt.metadata(work / "ckpt" / "gsp")
-    state["params"] = {k: {n: a + 1 for n, a in v.items()} for k, v in state["params"].items()}
-    ckpt.save(work / "ckpt" / "gsp", meta["step"], state, meta["user"], keep=1)  # retrained in place
-    again = Recording()
-    episodes.run_jobs(work, recipe, jobs, progress=False, executor=again)
-    assert sorted(j.index() for j in again.jobs) == sorted({j.index() for j in jobs})
+    with open_look(work):
+        nothing = Recording()
+        episodes.run_jobs(work, recipe, jobs, progress=False, executor=nothing)
+        assert nothing.jobs == []  # the same models: every episode comes from the cache
+        state = ckpt.restore(work / "ckpt" / "gsp")
+        meta = ckpt.metadata(work / "ckpt" / "gsp")
+        state["params"] = {k: {n: a + 1 for n, a in v.items()} for k, v in state["params"].items()}
+        ckpt.save(work / "ckpt" / "gsp", meta["step"], state, meta["user"], keep=1)  # retrained in place
+        again = Recording()
+        episodes.run_jobs(work, recipe, jobs, progress=False, executor=again)
+        assert sorted(j.index() for j in again.jobs) == sorted({j.index() for j in jobs})
 
 
 def test_an_episode_that_the_env_refuses_is_a_bug_not_a_result(smoke_workdir):

@@ -192,7 +192,12 @@ def test_smoke_results_table(smoke_workdir):
     report = (smoke_workdir / "report.md").read_text()
     assert "paper: ours" in report and "| GSR |" in report and str(res["seeds"][0]) in report
     assert "McNemar" in report and "| heuristic_gsp |" in report
-    assert "a first look" in report or "a reproduction of test ledger line" in report
+    # the look at the test scenes is in the test ledger (the session's, under pytest) and the run's own record
+    assert res["ledger"].startswith(("a regression check, line", "a repeat of test ledger line")), res["ledger"]
+    assert f"The test ledger recorded this look: {res['ledger']}" in report
+    own = [json.loads(x) for x in (smoke_workdir / "eval" / "test_looks.jsonl").read_text().splitlines()]
+    assert own[-1]["look"] == "regression check" and own[-1]["models"] == res["models"]
+    assert own[-1]["episodes"] == res["episodes_digest"] and own[-1]["scenes"] == [res["seeds"][0], res["seeds"][-1]]
     assert len(res["episodes_digest"]) == 64
     assert "at ours' tau" in report and "| sandwiched |" in report and "| budget |" in report
     for m, v in next(iter(res["budgets"].values())).items():  # each column says its own episodes

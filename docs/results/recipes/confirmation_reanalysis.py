@@ -25,8 +25,8 @@ from pathlib import Path
 
 from jpg import files as files_lib
 from jpg.config import read_json
+from jpg.eval import ledger, protocol
 from jpg.eval import methods as methods_lib
-from jpg.eval import protocol
 from jpg.eval.episodes import runs_of
 from jpg.eval.methods import REFERENCE
 from jpg.eval.stats import psr_by_p
@@ -79,32 +79,52 @@ def main(out: Path) -> None:
             for m, (sw, _) in swept.items()
         }
         tau = choices[REFERENCE][FIXED]
-        result = {
-            "what": "the confirmation's cached episodes read again under max_tcr_1se_scenes; no episode run",
-            "scenes": [recipe.test_seeds()[0], recipe.test_seeds()[-1]],
-            "validation_scenes": len(recipe.validation_seeds()),
-            "tau_choices": choices,
-            "frontier": {m: [{k: q[k] for k in ("tau", "tcr", "apc")} for q in sw] for m, (sw, _) in swept.items()},
-            "frontier_gap": {  # ours at the fixed rule's tau, and at the tau the confirmation used
-                f"at_{t:g}": protocol.frontier_gaps(recipe, {m: recs for m, (_, recs) in swept.items()}, t)
-                for t in (tau, choices[REFERENCE]["max_tcr_1se"])
-            },
-            "as_run": table_at(wd, recipe, gated, {m: choices[m]["max_tcr_1se"] for m in gated}),
-            "fixed_rule": {m: None for m in gated},
-            "policies": {m: [r.name for r in runs_of(recipe, m)] for m in gated},
-        }
-        fixed = {m: choices[m][FIXED] for m in gated}
-        result["fixed_rule"] = table_at(wd, recipe, gated, fixed) or {
-            "taus": fixed,
-            "missing": "some method's test episodes at its fixed-rule tau were never run",
-        }
-        for m in gated:  # each alone, where the whole table cannot be made
-            if "missing" in result["fixed_rule"]:
-                result["fixed_rule"][m] = table_at(wd, recipe, [REFERENCE, m], {REFERENCE: tau, m: fixed[m]})
+        bundle = read_json(BUNDLE / "eval" / "results.json", "the confirmation's results")
+        test = recipe.test_seeds()
+        name = f"train/{recipe.name}.toml"
+        with ledger.test_look(wd, bundle["models"], name, [test[0], test[-1]]) as look:
+            result = reanalysis(wd, recipe, gated, swept, choices, tau)
+            # NoRun read only cached episodes: those of the confirmation's table (its digest)
+            look["results"] = {
+                **result,
+                "models": bundle["models"],
+                "commit": protocol.commit(),
+                "seeds": test,
+                "tau": {"rule": FIXED, "value": tau},
+                "episodes_digest": bundle["episodes_digest"],
+            }
+        print(f"test ledger: {look['recorded']}")
     files_lib.write_json(out, result)
     print(f"wrote {out}")
     for m in gated:
         print(f"{m:18s} " + "  ".join(f"{r} {choices[m][r]:g}" for r in choices[m]))
+
+
+def reanalysis(wd: Path, recipe, gated: list[str], swept: dict, choices: dict, tau: float) -> dict:
+    """The figures the script writes (every test episode read from the cache)."""
+    result = {
+        "what": "the confirmation's cached episodes read again under max_tcr_1se_scenes; no episode run",
+        "scenes": [recipe.test_seeds()[0], recipe.test_seeds()[-1]],
+        "validation_scenes": len(recipe.validation_seeds()),
+        "tau_choices": choices,
+        "frontier": {m: [{k: q[k] for k in ("tau", "tcr", "apc")} for q in sw] for m, (sw, _) in swept.items()},
+        "frontier_gap": {  # ours at the fixed rule's tau, and at the tau the confirmation used
+            f"at_{t:g}": protocol.frontier_gaps(recipe, {m: recs for m, (_, recs) in swept.items()}, t)
+            for t in (tau, choices[REFERENCE]["max_tcr_1se"])
+        },
+        "as_run": table_at(wd, recipe, gated, {m: choices[m]["max_tcr_1se"] for m in gated}),
+        "fixed_rule": {m: None for m in gated},
+        "policies": {m: [r.name for r in runs_of(recipe, m)] for m in gated},
+    }
+    fixed = {m: choices[m][FIXED] for m in gated}
+    result["fixed_rule"] = table_at(wd, recipe, gated, fixed) or {
+        "taus": fixed,
+        "missing": "some method's test episodes at its fixed-rule tau were never run",
+    }
+    for m in gated:  # each alone, where the whole table cannot be made
+        if "missing" in result["fixed_rule"]:
+            result["fixed_rule"][m] = table_at(wd, recipe, [REFERENCE, m], {REFERENCE: tau, m: fixed[m]})
+    return result
 
 
 if __name__ == "__main__":
