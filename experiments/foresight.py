@@ -157,16 +157,16 @@ def _scorer():
     return score
 
 
-def _start(worker, run, seed):
-    score = worker.cached(("foresight", str(_model_folder())), _scorer)
-    below = worker.recipe.eval.heuristic_below_top_m
+def _start(ctx):
+    score = ctx.cached(("foresight", str(_model_folder())), _scorer)
+    below, seed, scene = ctx.eval.heuristic_below_top_m, ctx.seed, ctx.scene
     pushes = [0]
 
     def push(obs, info, z, p):
         rng = np.random.default_rng([seed, 23, pushes[0]])
         pushes[0] += 1
         cands = rng.uniform(-1.0, 1.0, (CANDIDATES, 3)).astype(np.float32)
-        cands = np.concatenate([cands, heuristic_point(obs, info, worker.env.cfg, below)[None]]).astype(np.float32)
+        cands = np.concatenate([cands, heuristic_point(obs, info, scene, below)[None]]).astype(np.float32)
         pred = np.asarray(score(np.asarray(z), float(p), obs["mask"], cands))
         best = int(np.argmax(pred))
         return cands[best], {"predicted_p": float(pred[best]), "heuristic_chosen": best == CANDIDATES}

@@ -18,12 +18,13 @@ from jpg.eval.methods import Method, register
 STILL_P = 0.01  # a push that moved P by less than this is taken to have changed nothing
 
 
-def _start(worker, run, seed):
+def _start(ctx):
     def make():
-        pol, actor = worker.policy(run)
+        pol, actor = ctx.policy(ctx.sac_run)
         return pol.point(actor)  # the mean action, or with a key a sample
 
-    point = worker.cached(("ours_resample", run), make)
+    point = ctx.cached(("ours_resample", ctx.sac_run), make)
+    seed = ctx.seed
     ps = []
 
     def push(obs, info, z, p):

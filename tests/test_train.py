@@ -344,8 +344,8 @@ PLUGIN = """
 from jpg.eval.methods import Method, register
 
 
-def start(worker, sac_run, seed):  # once per episode
-    greedy = worker.greedy(sac_run)  # the SAC run's mean action, jitted once per worker
+def start(ctx):  # once per episode: ctx is a jpg.eval.methods.Context
+    greedy = ctx.greedy(ctx.sac_run)  # the SAC run's mean action, jitted once per worker
     return lambda obs, info, z, p: (greedy(z, p, obs["mask"]), {"p": 0.0})  # an extra named like a field
 
 

@@ -139,6 +139,20 @@ class Worker:
 
         return self.cached(("greedy", sac_run), make)
 
+    def context(self, method: methods_lib.Method, sac_run: str | None, seed: int) -> methods_lib.Context:
+        """What ``method.start`` is given (:class:`jpg.eval.methods.Context`): the env itself
+        only when the method declares it reads simulator state (``privileged``)."""
+        return methods_lib.Context(
+            seed=seed,
+            sac_run=sac_run,
+            eval=self.recipe.eval,
+            scene=self.env.cfg,
+            greedy=self.greedy,
+            policy=self.policy,
+            cached=self.cached,
+            sim=self.env if method.privileged else methods_lib.SealedSim(method.name),
+        )
+
     def episode(
         self,
         run: Run,
@@ -163,7 +177,7 @@ class Worker:
         ps, points, shots, extras = [p], [], [], {}
         in_ws = True
         n_push = max_pushes if method.pushes else 0
-        push = method.start(self, run.sac_run, seed) if n_push else None
+        push = method.start(self.context(method, run.sac_run, seed)) if n_push else None
         while len(points) < n_push and not (method.gated and p >= tau):
             if frames:
                 shots.append({"obs": obs["rgb"].copy(), "mask": obs["mask"].copy(), "p": p, "what": "push"})
@@ -225,7 +239,7 @@ class Worker:
         obs, info = env.reset(seed=seed, options=options)
         z, p = pred.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
         kinds, ps, points, grasps, extras = [], [p], [], [], {}
-        push = method.start(self, run.sac_run, seed) if method.pushes and max_pushes else None
+        push = method.start(self.context(method, run.sac_run, seed)) if method.pushes and max_pushes else None
         lifted, in_ws = False, True
         while len(kinds) < actions:
             cycle = min(max_pushes if push is not None else 0, actions - len(kinds) - 1)

@@ -7,11 +7,14 @@ A :class:`Method` says
   times (``pushes=False``: not at all) and grasps;
 * which trained ``policy`` it acts with (a key of :data:`jpg.recipe.POLICIES`), if any: a
   method with a policy has one run per training seed, the others one run for all;
-* how it picks a push point: ``start(worker, run, seed)`` is called at the start of each
-  episode and returns a :data:`Pusher`, ``(obs, info, z, p) -> (point, extras)``, where
-  ``extras`` is a dict of what the method wants recorded for that push (each key becomes a
-  list under the episode record's ``extras``, so no extra can change a metric; empty:
-  nothing);
+* how it picks a push point: ``start(ctx)`` is called at the start of each episode with a
+  :class:`Context` (the scene seed, the SAC run, the eval settings, the scene's public
+  geometry, the trained policies, a per-worker cache) and returns a :data:`Pusher`,
+  ``(obs, info, z, p) -> (point, extras)``, where ``extras`` is a dict of what the method
+  wants recorded for that push (each key becomes a list under the episode record's
+  ``extras``, so no extra can change a metric; empty: nothing);
+* whether it is ``privileged``: it reads simulator state beyond the observation and info
+  (``ctx.sim``, the env, is given to such a method only), and the report marks it;
 * which ``settings`` its cached episodes depend on, besides the scene, tau, the budget and
   the trained models (``settings(eval_config) -> dict``; each is written into the record
   and compared before a cached episode is reused).
@@ -53,10 +56,46 @@ import numpy as np
 from jpg.heuristic import heuristic_point
 
 if TYPE_CHECKING:  # only for annotations: this module is imported by jpg.recipe
-    from jpg.eval.episodes import Worker
     from jpg.recipe import EvalConfig
 
 Pusher = Callable[[dict, dict, Any, float], tuple[np.ndarray, dict]]  # (obs, info, z, p) -> (point, extras)
+
+
+class SealedSim:
+    """``ctx.sim`` of a method that did not declare ``privileged=True``: any use says so."""
+
+    def __init__(self, method: str):
+        self._method = method
+
+    def __getattr__(self, name: str):
+        raise PermissionError(
+            f"method {self._method!r} read the simulator (ctx.sim.{name}): a method that reads simulator state "
+            "beyond the observation declares it, Method(..., privileged=True), and the report marks it"
+        )
+
+
+@dataclass(frozen=True)
+class Context:
+    """What a method's ``start`` is given at the start of each episode: all it may use.
+
+    ``seed``: the scene's seed (a hand-built case's variant); ``sac_run``: the SAC run it
+    acts with (None without a policy); ``eval``: the recipe's eval settings; ``scene``: the
+    scene's public configuration (``jpg.sim.config.SceneConfig``: the push box, camera and
+    tray, what :func:`jpg.heuristic.heuristic_point` reads); ``greedy(sac_run)``: the run's
+    jitted mean action, ``(z, p, mask) -> point``; ``policy(sac_run)``: ``(Policy, actor)``
+    (:func:`jpg.policy.load`); ``cached(key, make)``: ``make()`` made once per worker (a
+    method's jitted functions); ``sim``: the env, for a method registered with
+    ``privileged=True`` only (anything else that touches it gets a ``PermissionError``).
+    """
+
+    seed: int
+    sac_run: str | None
+    eval: EvalConfig
+    scene: Any
+    greedy: Callable[[str], Callable]
+    policy: Callable[[str], tuple]
+    cached: Callable[[Any, Callable[[], Any]], Any]
+    sim: Any = None
 
 
 def _no_settings(cfg: EvalConfig) -> dict:
@@ -68,11 +107,12 @@ class Method:
     """How one method of the evaluation behaves (see the module docstring)."""
 
     name: str
-    start: Callable[[Worker, str | None, int], Pusher]  # (worker, the SAC run it acts with, scene seed)
+    start: Callable[[Context], Pusher]  # called once per episode
     gated: bool = False  # pushes only while P < tau
     policy: str | None = None  # the trained policy it acts with (a key of jpg.recipe.POLICIES)
     pushes: bool = True  # False: grasps at once
     settings: Callable[[EvalConfig], dict] = _no_settings
+    privileged: bool = False  # reads simulator state beyond the observation (ctx.sim); the report marks it
     doc: str = ""  # one line for tables and --help
     plugin: str | None = field(default=None, compare=False)  # the plugin that registered it (None: jpg)
 
@@ -152,22 +192,22 @@ def _heuristic_settings(cfg: EvalConfig) -> dict:
     return {"heuristic_below_top_m": cfg.heuristic_below_top_m}
 
 
-def _policy_mean(worker: Worker, run: str | None, seed: int) -> Pusher:
-    greedy = worker.greedy(run)
+def _policy_mean(ctx: Context) -> Pusher:
+    greedy = ctx.greedy(ctx.sac_run)
     return lambda obs, info, z, p: (greedy(z, p, obs["mask"]), {})
 
 
-def _heuristic(worker: Worker, run: str | None, seed: int) -> Pusher:
-    below = worker.recipe.eval.heuristic_below_top_m
-    return lambda obs, info, z, p: (heuristic_point(obs, info, worker.env.cfg, below), {})
+def _heuristic(ctx: Context) -> Pusher:
+    below, scene = ctx.eval.heuristic_below_top_m, ctx.scene
+    return lambda obs, info, z, p: (heuristic_point(obs, info, scene, below), {})
 
 
-def _random(worker: Worker, run: str | None, seed: int) -> Pusher:
-    rng = np.random.default_rng([seed, 11])  # the same points for a scene, whatever runs it
+def _random(ctx: Context) -> Pusher:
+    rng = np.random.default_rng([ctx.seed, 11])  # the same points for a scene, whatever runs it
     return lambda obs, info, z, p: (rng.uniform(-1.0, 1.0, 3).astype(np.float32), {})
 
 
-def _never(worker: Worker, run: str | None, seed: int) -> Pusher:
+def _never(ctx: Context) -> Pusher:
     def push(obs, info, z, p):
         raise RuntimeError("direct does not push")
 

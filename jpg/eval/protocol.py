@@ -322,6 +322,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
             "strata": strata(eps, tau),
             "cases": cases_table(workdir, recipe, taus, progress, executor),
             "models": models,
+            "privileged": [m for m in cfg.methods if methods_lib.get(m).privileged],  # they read the simulator
             "commit": commit(),
             "episodes_digest": episodes_digest(eps),
         }

@@ -205,7 +205,9 @@ def table(results: dict) -> str:
     """Markdown: our Table I (with 95% intervals) beside the paper's reported figures."""
     ms = results["methods"]
     names = yardstick.in_table_order(ms)
-    head = "| Metric | " + " | ".join(names) + " | paper: ours | paper: baseline |"
+    privileged = [m for m in names if m in results.get("privileged", ())]
+    head = "| Metric | " + " | ".join(f"{m} (privileged)" if m in privileged else m for m in names)
+    head += " | paper: ours | paper: baseline |"
     sep = "|---" * (len(names) + 3) + "|"
     rows = []
     for k, label in (("gsr", "GSR"), ("tcr", "TCR"), ("apc", "APC"), ("psr", "PSR")):
@@ -221,8 +223,14 @@ def table(results: dict) -> str:
         if k > 1
         else " (brackets: 95% intervals)"
     )
+    marked = (
+        f" Privileged: {', '.join(privileged)} read simulator state beyond the observation (Method.privileged)."
+        if privileged
+        else ""
+    )
     return "\n".join([head, sep, *rows]) + (
         f"\n\nMeasured in this run on {n} test scenes{spread}; the 'paper:' columns are the paper's reported figures."
+        + marked
     )
 
 

@@ -67,11 +67,12 @@ def test_random_gsp_points_depend_on_the_scene_only(smoke_workdir):
     recipe = from_dict(Recipe, json.loads((smoke_workdir / "recipe.json").read_text()))
     worker = Worker(smoke_workdir, recipe)
     try:
-        push = methods.get("random_gsp").start(worker, None, 7)
+        rnd = methods.get("random_gsp")
+        push = rnd.start(worker.context(rnd, None, 7))
         a = [push({}, {}, None, 0.1)[0] for _ in range(3)]
-        again = methods.get("random_gsp").start(worker, None, 7)
+        again = rnd.start(worker.context(rnd, None, 7))
         assert all(np.array_equal(x, again({}, {}, None, 0.9)[0]) for x in a)  # P does not matter
-        other = methods.get("random_gsp").start(worker, None, 8)({}, {}, None, 0.1)[0]
+        other = rnd.start(worker.context(rnd, None, 8))({}, {}, None, 0.1)[0]
         assert not np.array_equal(a[0], other) and a[0].dtype == np.float32 and np.all(np.abs(a[0]) <= 1)
     finally:
         worker.close()
@@ -98,7 +99,7 @@ def test_a_plugin_outside_jpg_adds_a_method(smoke_workdir, tmp_path):
         obs, _ = worker.env.reset(seed=seed)
         z = worker.predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
         greedy = pol.greedy(actor)(z, 0.2, obs["mask"])
-        push = m.start(worker, "ours", seed)
+        push = m.start(worker.context(m, "ours", seed))
         a0, e0 = push(obs, {}, z, 0.2)
         a1, e1 = push(obs, {}, z, 0.2)  # P where it was: a sample
         a2, e2 = push(obs, {}, z, 0.5)  # P moved: the mean again
@@ -138,3 +139,39 @@ def test_no_module_outside_the_registry_names_a_method():
                 found.append(f"jpg/{rel}:{node.lineno}: {node.value!r}")
     assert names >= {"heuristic_gsp", "random_gsp", "sac_no_gsp_gated", "heuristic", "direct"}
     assert found == []
+
+
+def test_a_method_reads_the_simulator_only_when_it_declares_it(smoke_workdir):
+    """A method's start gets a narrow Context; ``ctx.sim`` (the env) only with
+    ``privileged=True``, and the report marks such a method."""
+    from jpg.eval import report
+
+    def peek(ctx):
+        target = ctx.sim.world  # simulator state beyond the observation
+        return lambda obs, info, z, p: (np.zeros(3, np.float32), {"blocks": len(target.blocks)})
+
+    recipe = from_dict(Recipe, json.loads((smoke_workdir / "recipe.json").read_text()))
+    worker = Worker(smoke_workdir, recipe)
+    try:
+        plain, marked = _unregistered("peek_plain", peek), _unregistered("peek_marked", peek, privileged=True)
+        ctx = worker.context(plain, None, 5)
+        assert ctx.seed == 5 and ctx.eval == recipe.eval and ctx.scene is worker.env.cfg and ctx.sac_run is None
+        with pytest.raises(
+            PermissionError, match=r"'peek_plain' read the simulator \(ctx.sim.world\).*privileged=True"
+        ):
+            plain.start(ctx)
+        assert worker.context(marked, None, 5).sim is worker.env
+        worker.env.reset(seed=recipe.seeds.validation[0])
+        _, extras = marked.start(worker.context(marked, None, 5))({}, {}, None, 0.1)
+        assert extras["blocks"] == len(worker.env.world.blocks)
+    finally:
+        worker.close()
+    row = {"tcr": 0.5, "gsr": 0.5, "apc": 1.0, "psr": 0.5, "episodes": 2}
+    row["ci"] = {k: [0.0, 1.0] for k in ("tcr", "gsr", "apc", "psr")}
+    text = report.table({"methods": {"ours": row, "heuristic": row}, "privileged": ["heuristic"], "seeds": [1, 2]})
+    assert "| ours | heuristic (privileged) |" in text and "Privileged: heuristic read simulator state" in text
+    assert "(privileged)" not in report.table({"methods": {"ours": row}, "seeds": [1, 2]})
+
+
+def _unregistered(name, start, **kw):  # a Method of the test's own, not in the registry
+    return methods.Method(name, start, gated=True, **kw)
