@@ -229,55 +229,17 @@ def _executor(recipe: Recipe, executor: Executor | None):
     return contextlib.nullcontext(executor) if executor is not None else Executor(recipe.run)
 
 
-def _fig(v, spec: str) -> str:
-    """A figure of a JSON file as text: null (an undefined figure, standard JSON's NaN) is n/a."""
-    return "n/a" if v is None else format(v, spec)
-
-
 def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
-    """Table I on the recipe's evaluation scenes, the threshold sweep, the filmstrip and report.md."""
-    wd = Workdir(workdir)
-    t0 = time.perf_counter()
+    """Table I on the recipe's evaluation scenes (jpg.eval.protocol), results.json and report.md."""
+    wd, t0 = Workdir(workdir), time.perf_counter()
     with _executor(recipe, executor) as ex:
         results = protocol.evaluate(workdir, recipe, progress=progress, executor=ex)
-    gsp_cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
-    results["calibration"] = {k: gsp_cal.get(k) for k in ("method", "ece_before", "ece_after")}
-    results["seconds"] = time.perf_counter() - t0
-    files_lib.write_json(wd.results, results)  # standard JSON (every file is): an undefined figure is null
-    eval_report.plot_sweep(results, wd.figure("threshold_sweep"))
-    eval_report.plot_results_frontier(results, wd.figure("frontier"))
-    eval_report.plot_at_grasp(results, wd.figure("at_grasp"))
-    eval_report.yardstick.plot_frontier_gap(results, wd.figure("frontier_gap"))
-    film = eval_report.filmstrip(workdir, recipe, wd.figure("filmstrip"), results["tau"]["value"])
-    extra = {}
-    for name in (r.name for r in recipe.sac_runs()):
-        summ = wd.sac(name).summary
-        if summ.exists():
-            s = json.loads(summ.read_text())
-            extra[f"SAC training ({name})"] = (
-                f"{s['env_steps']} pushes over {s['episodes']} episodes ({s['skipped_scenes']} scenes skipped with "
-                f"P >= tau at the start), {s['seconds'] / 60:.1f} min; last fifth: return "
-                f"{_fig(s['mean_return_last_fifth'], '.2f')}, "
-                f"grasp success {_fig(s['grasp_success_last_fifth'], '.2f')}"
-            )
-    if film is not None:
-        extra["Filmstrip"] = (
-            f"evaluation scene {film['seed']}, {film['pushes']} push(es), P {[round(p, 2) for p in film['p']]}"
-        )
-    if wd.gsp_metrics.exists():
-        t = json.loads(wd.gsp_metrics.read_text()).get("test")
-        if t:
-            extra["GSP on the test split"] = ", ".join(
-                f"{k} {_fig(t[key], '.3f')}"
-                for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"), ("ECE", "ece"))
-            )
-    eval_report.write_report(workdir, results, recipe, extra)
-    return {
-        "methods": {
-            m: {k: v[k] for k in ("gsr", "tcr", "apc", "psr", "episodes")} for m, v in results["methods"].items()
-        },
-        "seconds": time.perf_counter() - t0,
-    }
+    cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
+    results.calibration = {k: cal.get(k) for k in ("method", "ece_before", "ece_after")}
+    results.seconds = time.perf_counter() - t0
+    files_lib.write_json(wd.results, results.to_json())  # standard JSON: an undefined figure is null
+    eval_report.render(workdir, recipe, {**results.to_json(), "filmstrip": results.filmstrip})
+    return {"methods": results.summary(), "seconds": time.perf_counter() - t0}
 
 
 STAGE_FUNCS = {"collect": stage_collect, "ae": stage_ae, "gsp": stage_gsp, "sac": stage_sac, "eval": stage_eval}

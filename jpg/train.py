@@ -30,7 +30,7 @@ from jpg.eval import report as eval_report
 from jpg.executor import Executor, RunConfig, WorkerError
 from jpg.recipe import Recipe, check_methods, check_name, load_recipe
 from jpg.recipe import check as check_recipe
-from jpg.stages import STAGE_FUNCS, STAGES, StageClock, _check_unchanged, _fig
+from jpg.stages import STAGE_FUNCS, STAGES, StageClock, _check_unchanged
 from jpg.workdir import Workdir
 
 __all__ = ["STAGES", "Recipe", "load_recipe", "main", "run", "to_dict"]
@@ -181,9 +181,10 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"GSP on the test split ({reports['gsp']['sizes']['test']} attempts): "
             + ", ".join(
-                f"{k} {_fig(t[key], '.3f')}" for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"))
+                f"{k} {eval_report.fig(t[key], '.3f')}"
+                for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"))
             )
-            + f", ECE {_fig(t['ece'], '.3f')}"
+            + f", ECE {eval_report.fig(t['ece'], '.3f')}"
         )
     return 0
 

@@ -26,8 +26,9 @@ import numpy as np
 from jpg.eval import cases as cases_lib
 from jpg.eval import ledger
 from jpg.eval import methods as methods_lib
-from jpg.eval.episodes import Job, provenance, run_jobs, runs_of
+from jpg.eval.episodes import Job, Worker, provenance, run_jobs, runs_of
 from jpg.eval.methods import REFERENCE
+from jpg.eval.results import Results
 from jpg.eval.stats import (
     across_seeds,
     at_grasp,
@@ -249,7 +250,7 @@ def commit() -> str | None:
 
 def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Executor | None = None) -> dict:
     """Choose each gated method's tau on the validation scenes, then run every method once
-    on the test scenes; returns results.json's dict.
+    on the test scenes; returns :class:`jpg.eval.results.Results` (results.json's record).
 
     Every gated method is swept over the same taus on the validation scenes (``frontier``)
     and gets its own tau by the recipe's rule (``tau_per_method``); ``tau`` is ours'.
@@ -289,6 +290,7 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
         rules = [r for r in TAU_RULES if r != "fixed"]
         choices = {m: {r: choose_tau(sw, r, cfg.tau_threshold) for r in rules} for m, sw in sweeps.items()}
         results = {
+            "filmstrip": filmstrip_episode(workdir, recipe, eps.get(REFERENCE, []), tau),
             "methods": table,
             "per_seed": per_seed,
             "training_seeds": list(recipe.training_seeds),
@@ -326,9 +328,24 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
             "commit": commit(),
             "episodes_digest": episodes_digest(eps),
         }
-        look["results"] = results
-    # what the test ledger made of this look (left out of the digest it records)
-    return {**results, "ledger": look["recorded"]}
+        out = Results(**results)
+        look["results"] = out.to_json()
+    out.ledger = look["recorded"]  # what the test ledger made of this look (not in the digest it records)
+    return out
+
+
+def filmstrip_episode(workdir: Path, recipe: Recipe, ours: list[list[dict]], tau: float) -> dict | None:
+    """The paper's Fig. 5: ours' episode on the first test scene where it pushed (of its
+    first training seed's, among Table I's own episodes), played again with its frames (the
+    observations before each push and around the grasp); None if ours never pushed."""
+    first = next((e for e in (ours[0] if ours else []) if e["pushes"] >= 1), None)
+    if first is None:
+        return None
+    worker = Worker(workdir, recipe)
+    try:
+        return worker.episode(runs_of(recipe, REFERENCE)[0], first["seed"], tau, recipe.eval.pushes(REFERENCE), True)
+    finally:
+        worker.close()
 
 
 def episodes_digest(eps: dict[str, list[list[dict]]]) -> str:

@@ -4,6 +4,7 @@ text of the comparisons on validation scenes."""
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -11,7 +12,6 @@ from jpg import files as files_lib
 from jpg import plots
 from jpg.eval import methods as methods_lib
 from jpg.eval import yardstick
-from jpg.eval.episodes import Worker, runs_of
 from jpg.eval.methods import REFERENCE
 from jpg.eval.protocol import PAPER, choose_tau
 from jpg.recipe import TAU_RULES, Recipe
@@ -60,24 +60,9 @@ def compare_runs_text(res: dict) -> str:
     return "\n".join(lines)
 
 
-def filmstrip(workdir: Path, recipe, path: Path, tau: float, max_seeds: int = 30) -> dict | None:
-    """The paper's Fig. 5: one episode of ``ours`` (the first test scene that needs a push)."""
-    runner = Worker(workdir, recipe)
-    try:
-        cfg = recipe.eval
-        rec = None
-        ours = runs_of(recipe, REFERENCE)[0]
-        first = recipe.seeds.test[0]  # the test block's first scenes (an illustration, no figure of the table)
-        for s in range(first, min(first + max_seeds, recipe.seeds.test[1] + 1)):
-            r = runner.episode(ours, s, tau, cfg.pushes(REFERENCE), frames=True)
-            if r["pushes"] >= 1:
-                rec = r
-                break
-        if rec is None:
-            return None
-    finally:
-        runner.close()
-    shots = rec.pop("frames")
+def plot_filmstrip(rec: dict, path: Path) -> None:
+    """The paper's Fig. 5 from ours' episode with its frames (``Results.filmstrip``)."""
+    shots = rec["frames"]
     fig, axes = plots.subplots(1, len(shots), figsize=(2.8 * len(shots), 3.4), squeeze=False)
     for i, sh in enumerate(shots):
         ax = axes[0, i]
@@ -94,7 +79,44 @@ def filmstrip(workdir: Path, recipe, path: Path, tau: float, max_seeds: int = 30
         fontsize=10,
     )
     plots.save(fig, path, dpi=110, rect=(0, 0, 1, 0.9))
-    return rec
+
+
+def render(workdir: Path, recipe, results: dict) -> Path:
+    """The eval stage's figures and report.md from ``results`` (``Results.to_json()``, with
+    the filmstrip's frames where there are any), beside the run's SAC and GSP summaries."""
+    wd = Workdir(workdir)
+    plot_sweep(results, wd.figure("threshold_sweep"))
+    plot_results_frontier(results, wd.figure("frontier"))
+    plot_at_grasp(results, wd.figure("at_grasp"))
+    yardstick.plot_frontier_gap(results, wd.figure("frontier_gap"))
+    film = results.get("filmstrip")
+    if film and film.get("frames"):
+        plot_filmstrip(film, wd.figure("filmstrip"))
+    extra = {}
+    for name in (r.name for r in recipe.sac_runs()):
+        if wd.sac(name).summary.exists():
+            s = json.loads(wd.sac(name).summary.read_text())
+            extra[f"SAC training ({name})"] = (
+                f"{s['env_steps']} pushes over {s['episodes']} episodes ({s['skipped_scenes']} scenes skipped with "
+                f"P >= tau at the start), {s['seconds'] / 60:.1f} min; last fifth: return "
+                f"{fig(s['mean_return_last_fifth'], '.2f')}, grasp success {fig(s['grasp_success_last_fifth'], '.2f')}"
+            )
+    if film:
+        extra["Filmstrip"] = (
+            f"evaluation scene {film['seed']}, {film['pushes']} push(es), P {[round(p, 2) for p in film['p']]}"
+        )
+    t = json.loads(wd.gsp_metrics.read_text()).get("test") if wd.gsp_metrics.exists() else None
+    if t:
+        extra["GSP on the test split"] = ", ".join(
+            f"{k} {fig(t[key], '.3f')}"
+            for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"), ("ECE", "ece"))
+        )
+    return write_report(workdir, results, recipe, extra)
+
+
+def fig(v, spec: str) -> str:
+    """A figure of a JSON file as text: null (an undefined figure) is n/a."""
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
 
 
 def plot_sweep(results: dict, path: Path) -> None:
@@ -348,11 +370,11 @@ def _diagnostics(results: dict) -> list[str]:
             lines.append(f"| {label} ({st[key]['scenes']}) | " + " | ".join(cells) + " |")
         vt = st.get("visible_terciles")
         if vt:
-            lo, hi = vt["edges"]
+            lo, hi = (fig(v, ".2f") for v in vt["edges"])  # null: no target was partly hidden
             for key, label in (
-                ("low", f"partly hidden, visible <= {lo:.2f}"),
-                ("mid", f"partly hidden, {lo:.2f} < visible <= {hi:.2f}"),
-                ("high", f"partly hidden, visible > {hi:.2f}"),
+                ("low", f"partly hidden, visible <= {lo}"),
+                ("mid", f"partly hidden, {lo} < visible <= {hi}"),
+                ("high", f"partly hidden, visible > {hi}"),
                 ("whole", "seen whole (visible = 1)"),
             ):
                 if key not in vt:  # results of older code
