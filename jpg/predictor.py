@@ -13,37 +13,20 @@ leading batch shape for all three and the image size the autoencoder was trained
 
 from __future__ import annotations
 
-import os
-import threading
-import warnings
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import SingleDeviceSharding
 
 from jpg import autoencoder as ae_lib
 from jpg import calibration as calibration_lib
-from jpg import ckpt
+from jpg import ckpt, xla_cpu
 from jpg import gsp as gsp_lib
 from jpg.config import ConfigError, from_dict
 from jpg.workdir import Workdir
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights"
-SMALL_BATCH = 8  # batches up to this size use SMALL_BATCH_OPTIONS
-# XLA:CPU options for the small-batch predictor: Eigen's kernels in place of YNNPACK's fusions,
-# faster at batch 1 on this machine (measured interleaved in one process). Despite the name of
-# the second flag, XLA still hands parts of the work (the alignment's fusion, Eigen's
-# contractions) to its thread pool; no option found turns that off per executable (README).
-SMALL_BATCH_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
-
-# Batches above BATCH_CHUNK run as a loop over chunks of that many observations
-# (:func:`in_chunks`): a chunk's activations stay in the cache between the encoder's layers,
-# where a whole batch of 256 streams tens of MB through memory at every layer (1.4-1.6x the
-# throughput here, the same bits)
-BATCH_CHUNK = 32
-
 # One observation as the env gives it (numpy arrays of exactly the right dtypes and shapes, depth
 # within range, a 0/1 mask) is checked by type, dtype and shape tests and three bare ufunc reductions before
 # the compiled program; anything else takes the general checks (:meth:`GraspPredictor._check`),
@@ -51,55 +34,6 @@ BATCH_CHUNK = 32
 # Python and numpy call costs several times what it costs in a loop, so this path counts.
 _ND, _U8, _F32 = np.ndarray, np.dtype(np.uint8), np.dtype(np.float32)
 _MIN, _MAX = np.minimum.reduce, np.maximum.reduce
-
-_OWN = {"pid": None, "client": None}  # own_cpu_device()'s client, one per process
-_OWN_LOCK = threading.Lock()
-
-
-def own_cpu_device():
-    """The device of this process's private XLA CPU client for small batches, or None.
-
-    JAX's own CPU client hands each computation to a worker thread (async dispatch) and
-    splits its kernels over a pool of one thread per CPU: for one observation the hand-offs
-    and wake-ups cost more than the work (README, "Benchmarks"). This client dispatches
-    synchronously, so the work runs on the calling thread, and its intra-op pool has one
-    thread (XLA sizes it by the CPUs the creating thread may use, and the thread is pinned
-    to one of them only while the client is made), so no other thread is woken. JAX's
-    client, its settings and every other computation are left as they are.
-
-    None where it cannot be made (no ``os.sched_setaffinity``, i.e. not Linux; affinity
-    refused; a jaxlib without a working ``xla_client.make_cpu_client``; each but the first
-    with a warning): then small batches run on JAX's client, as before. Made on first use,
-    once per process (a forked child makes its own).
-    """
-    with _OWN_LOCK:
-        if _OWN["pid"] != os.getpid():
-            _OWN.update(pid=os.getpid(), client=_make_own_client())
-        client = _OWN["client"]
-    return None if client is None else client.devices()[0]
-
-
-def _make_own_client():
-    if not hasattr(os, "sched_setaffinity"):
-        return None
-    try:
-        from jaxlib import xla_client
-
-        make = xla_client.make_cpu_client
-    except (ImportError, AttributeError):
-        warnings.warn("this jaxlib has no xla_client.make_cpu_client: small batches use JAX's CPU client", stacklevel=3)
-        return None
-    jax.devices("cpu")  # JAX's own backend first, so that its start-up (and logging set-up) comes before
-    allowed = os.sched_getaffinity(0)
-    try:
-        os.sched_setaffinity(0, {min(allowed)})  # this thread only, and only while the client is made
-        try:
-            return make(asynchronous=False)
-        finally:
-            os.sched_setaffinity(0, allowed)
-    except (OSError, RuntimeError, TypeError) as e:  # a sandbox that refuses affinity, another jaxlib
-        warnings.warn(f"no CPU client of its own for small batches ({e}); they use JAX's", stacklevel=3)
-        return None
 
 
 def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
@@ -109,23 +43,6 @@ def without_target_is_zero(p: jax.Array, mask: jax.Array) -> jax.Array:
     the workspace), so it says nothing there; a target out of sight cannot be grasped.
     """
     return jnp.where(jnp.any(mask > 0, axis=(-2, -1)), p, 0.0)
-
-
-def in_chunks(fn, chunk: int = BATCH_CHUNK):
-    """``fn`` (arrays with a leading batch axis -> one array with it) run on chunks of ``chunk``
-    rows in a ``lax.map``, the last chunk padded with zeros and the padding cut off; batches
-    of at most ``chunk`` go to ``fn`` as they are. For row-wise ``fn`` the result is ``fn``'s."""
-
-    def run(*xs):
-        b = xs[0].shape[0]
-        if b <= chunk:
-            return fn(*xs)
-        n = -(-b // chunk)
-        xs = tuple(jnp.pad(x, [(0, n * chunk - b)] + [(0, 0)] * (x.ndim - 1)) for x in xs)
-        out = jax.lax.map(lambda a: fn(*a), tuple(x.reshape(n, chunk, *x.shape[1:]) for x in xs))
-        return out.reshape(n * chunk, *out.shape[2:])[:b]
-
-    return run
 
 
 class GraspPredictor:
@@ -181,30 +98,18 @@ class GraspPredictor:
         def prob_of(z):
             return prob(gsp_params, z)
 
-        self._prob = jax.jit(prob_of)
-        self._encode = jax.jit(in_chunks(latent))
-        self._predict = jax.jit(in_chunks(predict))
-        # Batches of up to SMALL_BATCH run on own_cpu_device() where it exists (own_client),
-        # compiled on first use: the same programs as on JAX's client (P with SMALL_BATCH_OPTIONS,
-        # python -m jpg.bench gsp; the latent and P from it with XLA's defaults), so the same bits
-        self.own_client = bool(own_client)
-        self._small_fns = (predict, latent, prob_of)
-        self._small = None
-        self.small_batch_device = None  # own_cpu_device() once small batches have compiled, if used
+        # the compiled programs (by batch size, on which client: jpg.xla_cpu, the one seam to XLA)
+        self._programs = xla_cpu.Programs(predict, latent, prob_of, own_client)
+        self.own_client = self._programs.own_client
+
+    @property
+    def small_batch_device(self):
+        """The private CPU client's device small batches run on, once they have compiled (None: JAX's)."""
+        return self._programs.device
 
     def _small_batch(self):
         """``(predict, encode, prob)`` compiled for batches of up to SMALL_BATCH."""
-        if self._small is None:
-            device = own_cpu_device() if self.own_client else None
-            self.small_batch_device = device
-            predict, latent, prob_of = self._small_fns
-            if device is None:  # JAX's client: the latent and P are the programs batches use
-                self._small = (jax.jit(predict, compiler_options=SMALL_BATCH_OPTIONS), self._encode, self._prob)
-            else:  # numpy inputs go straight to that client; results come back from it
-                on = {"in_shardings": SingleDeviceSharding(device), "out_shardings": SingleDeviceSharding(device)}
-                small = jax.jit(predict, compiler_options=SMALL_BATCH_OPTIONS, **on)
-                self._small = (small, jax.jit(latent, **on), jax.jit(prob_of, **on))
-        return self._small
+        return self._programs.small()
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -270,7 +175,7 @@ class GraspPredictor:
 
     def __call__(self, rgb, depth, mask):
         """P(success): a float for one observation, a (B,) numpy array for a batch."""
-        small = self._small
+        small = self._programs.compiled_small
         if small is not None and type(rgb) is _ND and type(depth) is _ND and type(mask) is _ND:
             rgb_shape, hw = self._shapes
             lo, hi = self._depth_bounds
@@ -289,7 +194,7 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]
-        fn = self._small_batch()[0] if rgb.shape[0] <= SMALL_BATCH else self._predict
+        fn = self._small_batch()[0] if rgb.shape[0] <= xla_cpu.SMALL_BATCH else self._programs.predict
         p = np.asarray(fn(rgb, depth, mask))
         return float(p[0]) if single else p
 
@@ -298,7 +203,7 @@ class GraspPredictor:
         _, single = self._check(rgb, depth, mask)
         if single:
             rgb, depth, mask = rgb[None], depth[None], mask[None]
-        fn = self._small_batch()[1] if rgb.shape[0] <= SMALL_BATCH else self._encode
+        fn = self._small_batch()[1] if rgb.shape[0] <= xla_cpu.SMALL_BATCH else self._programs.encode
         z = np.asarray(fn(rgb, depth, mask))
         return z[0] if single else z
 
@@ -317,7 +222,7 @@ class GraspPredictor:
     def predict_latent(self, z, mask=None):
         """P(success) from latents (B, latent_dim) (for code that encodes once); with the
         observations' masks (B, H, W), 0 for a view without target pixels."""
-        p = self._prob(jnp.asarray(z, jnp.float32))
+        p = self._programs.prob(jnp.asarray(z, jnp.float32))
         return np.asarray(p if mask is None else without_target_is_zero(p, jnp.asarray(mask)))
 
 

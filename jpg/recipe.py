@@ -106,7 +106,7 @@ class EvalConfig:
     tau_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.01))
     tau_rule: str = field(default="max_tcr", metadata=choices(*TAU_RULES))
     max_pushes: int = field(default=5, metadata=bounds(0, 50))  # at most the scene's max_pushes (checked)
-    gated_max_pushes: int | None = field(default=None, metadata=bounds(0, 50))  # the gated methods. budget
+    gated_max_pushes: int | None = field(default=None, metadata=bounds(0, 50))  # the gated methods' budget
     methods: tuple[str, ...] = methods_lib.TABLE_I
     sweep_taus: tuple[float, ...] = field(default=(0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9), metadata=bounds(0.0, 1.01))
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))

@@ -81,24 +81,26 @@ def stage_ae(recipe: Recipe, workdir: Path, progress: bool = True, executor: Exe
 
 
 def encode_splits(workdir: Path, progress: bool = True, batch: int = 512) -> dict[str, np.ndarray]:
-    """Latents and labels of every split with the trained encoder (cached in gsp/latents.npz)."""
+    """Latents and labels of every split of the run's data set with its trained encoder
+    (:func:`encode_data`; computed afresh, not cached), with a progress bar over the batches."""
     wd = Workdir(workdir)
-    return encode_data(wd.ae, wd.data, batch)
+    return encode_data(wd.ae, wd.data, batch, progress)
 
 
-def encode_data(ae_dir: Path, data_dir: Path, batch: int = 512) -> dict[str, np.ndarray]:
+def encode_data(ae_dir: Path, data_dir: Path, batch: int = 512, progress: bool = False) -> dict[str, np.ndarray]:
     """``{z_<split>, y_<split>, seed_<split>, policy_<split>}`` for every split of the data set
-    ``data_dir``, encoded by the autoencoder of ``ae_dir``."""
+    ``data_dir``, encoded by the autoencoder of ``ae_dir`` in batches of ``batch``."""
     cfg, params, meta = load_autoencoder(ae_dir)
     model = ae_lib.make_model(cfg, tuple(meta["image_shape"]))
     encode = ae_lib.make_encode(cfg, model, meta["eye_height_m"])
     out = {}
-    for split in ("train", "val", "test"):
+    for split in ("train", "val", "test"):  # one split in memory at a time
         d = data.load(data_dir, split)
-        zs = [
-            np.asarray(encode(params, d["rgb"][s : s + batch], d["depth"][s : s + batch], d["mask"][s : s + batch]))
-            for s in range(0, len(d["label"]), batch)
-        ]
+        zs = []
+        with progress_bar(total=len(d["label"]), desc=f"gsp: encode {split}", unit="obs", progress=progress) as bar:
+            for s in range(0, len(d["label"]), batch):
+                zs.append(np.asarray(encode(params, *(d[k][s : s + batch] for k in ("rgb", "depth", "mask")))))
+                bar.update(len(zs[-1]))
         out[f"z_{split}"] = np.concatenate(zs) if zs else np.zeros((0, cfg.latent_dim), np.float32)
         out[f"y_{split}"] = d["label"].astype(np.float32)
         out[f"seed_{split}"] = d["seed"]

@@ -8,7 +8,7 @@ import pytest
 
 import jpg
 from jpg import bench, data
-from jpg.predictor import SMALL_BATCH, own_cpu_device
+from jpg.xla_cpu import SMALL_BATCH, own_cpu_device
 
 
 @pytest.fixture(scope="module")
@@ -87,7 +87,7 @@ def test_one_bad_depth_pixel_in_a_batch_is_refused(predictor, obs):
 )
 def test_bad_input_is_refused(predictor, obs, change, exc, words):
     predictor(obs["rgb"][0], obs["depth"][0], obs["mask"][0])  # compiled: one observation may take the fast path
-    assert predictor._small is not None
+    assert predictor._programs.compiled_small is not None
     args = change(obs["rgb"][0], obs["depth"][0], obs["mask"][0])
     if exc is None:
         assert predictor(*args).shape == (1,)
@@ -100,9 +100,9 @@ def test_bad_input_is_refused(predictor, obs, change, exc, words):
 def test_one_good_observation_skips_the_general_checks_with_the_same_p(smoke_workdir, obs, monkeypatch, own_client):
     predictor = jpg.load_gsp(smoke_workdir, own_client=own_client)  # fresh: nothing compiled yet
     r, d, m = obs["rgb"], obs["depth"], obs["mask"]
-    assert predictor._small is None
+    assert predictor._programs.compiled_small is None
     first = predictor(r[0], d[0], m[0])  # the general path, which compiles the small-batch programs
-    assert predictor._small is not None
+    assert predictor._programs.compiled_small is not None
     general = [float(predictor(r[i : i + 1], d[i : i + 1], m[i : i + 1])[0]) for i in range(4)]
     lo, hi = predictor.depth_range_m
     edge = d[1].copy()
@@ -201,13 +201,13 @@ def test_one_observation_runs_on_the_calling_thread_alone(predictor, obs, smoke_
 def test_without_an_own_client_small_batches_use_jaxs(monkeypatch, obs, smoke_workdir):
     """Where the private client cannot be made (here: affinity refused), a warning says so
     and one observation runs on JAX's client with the same P."""
-    import jpg.predictor as predictor_lib
+    import jpg.xla_cpu as xla_cpu
 
     def refuse(*args):
         raise OSError("affinity refused")
 
-    monkeypatch.setattr(predictor_lib.os, "sched_setaffinity", refuse)
-    monkeypatch.setattr(predictor_lib, "_OWN", {"pid": None, "client": None})
+    monkeypatch.setattr(xla_cpu.os, "sched_setaffinity", refuse)
+    monkeypatch.setattr(xla_cpu, "_OWN", {"pid": None, "client": None})
     pred = jpg.load_gsp(smoke_workdir)
     one = (obs["rgb"][0], obs["depth"][0], obs["mask"][0])
     with pytest.warns(UserWarning, match="affinity refused"):
@@ -216,31 +216,8 @@ def test_without_an_own_client_small_batches_use_jaxs(monkeypatch, obs, smoke_wo
     assert p == jpg.load_gsp(smoke_workdir, own_client=False)(*one)
 
 
-def test_in_chunks_is_the_function_row_by_row():
-    import jax.numpy as jnp
-
-    from jpg.predictor import in_chunks
-
-    seen = []
-
-    def fn(x, y):
-        seen.append(x.shape[0])  # the batch each trace sees
-        return x * 2.0 + y.sum(-1)[:, None]
-
-    x = np.arange(70 * 3, dtype=np.float32).reshape(70, 3)
-    y = np.ones((70, 4), np.float32)
-    out = jax.jit(in_chunks(fn, 32))(x, y)
-    np.testing.assert_array_equal(out, x * 2.0 + 4.0)
-    assert out.shape == (70, 3) and seen == [32]  # three chunks of 32, the last one padded
-    seen.clear()
-    np.testing.assert_array_equal(jax.jit(in_chunks(fn, 32))(x[:32], y[:32]), x[:32] * 2.0 + 4.0)
-    assert seen == [32]  # at most one chunk: fn as it is
-    with pytest.raises(TypeError):
-        in_chunks(fn, 32)(jnp.ones((40, 3)))  # fn's own error for a missing argument
-
-
 def test_a_large_batch_in_chunks_gives_each_observations_p(predictor, obs):
-    from jpg.predictor import BATCH_CHUNK
+    from jpg.xla_cpu import BATCH_CHUNK
 
     n = len(obs["rgb"])
     reps = -(-(2 * BATCH_CHUNK + 5) // n)  # more than two chunks, the last one partial
@@ -253,5 +230,5 @@ def test_a_large_batch_in_chunks_gives_each_observations_p(predictor, obs):
     z_each = predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
     np.testing.assert_allclose(z, np.resize(z_each, z.shape), atol=1e-5)
     # and against the whole batch in one program (the predictor before chunking), to float rounding
-    whole = np.asarray(jax.jit(predictor._small_fns[0])(rgb, depth, mask))
+    whole = np.asarray(jax.jit(predictor._programs._fns[0])(rgb, depth, mask))
     np.testing.assert_allclose(p, whole, atol=1e-5)

@@ -94,3 +94,16 @@ def test_the_policies_standardisation_needs_only_the_small_norm_file(smoke_workd
     wd.latents.unlink()
     with pytest.raises(FileNotFoundError, match="neither latents.npz nor latent_norm.npz"):
         stages._latent_norm(wd)
+
+
+def test_encode_splits_shows_its_progress_when_asked(smoke_workdir, capfd):
+    from jpg import data
+
+    lat = stages.encode_splits(smoke_workdir, progress=True, batch=16)
+    err = capfd.readouterr().err
+    assert all(f"gsp: encode {s}" in err for s in ("train", "val", "test"))
+    for s in ("train", "val", "test"):
+        assert len(lat[f"z_{s}"]) == len(lat[f"y_{s}"]) == len(data.load(smoke_workdir / "data", s)["label"])
+    again = stages.encode_splits(smoke_workdir, progress=False, batch=512)
+    assert "gsp: encode" not in capfd.readouterr().err
+    np.testing.assert_allclose(again["z_train"], lat["z_train"], atol=1e-5)  # the batch size changes nothing

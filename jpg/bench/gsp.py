@@ -65,7 +65,7 @@ def bench_gsp(repeats: int = 30, progress: bool = True, configs: dict | None = N
 
     The latency is measured with calls back to back and ``SPACED_MS`` apart (``_spaced``: a
     control loop's pattern, in which an idle worker thread must be woken): as the package
-    runs it (``one_observation_ms``: on its own CPU client, :func:`jpg.predictor.own_cpu_device`),
+    runs it (``one_observation_ms``: on its own CPU client, :func:`jpg.xla_cpu.own_cpu_device`),
     on JAX's client as it runs by default (``_jax_client``), and on JAX's client in a child
     process that runs it without async dispatch (``_sync``:
     ``jax.config.update("jax_cpu_enable_async_dispatch", False)`` before JAX's first

@@ -258,7 +258,8 @@ def evaluate(workdir: Path, recipe: Recipe, progress: bool = True, executor: Exe
     gated methods at ours' tau (where ours' sweep alone would have put them). With several
     training seeds, tau is chosen on the validation TCR averaged over the seeds' policies;
     each seed's table is in ``per_seed``; ``methods`` are then the means over seeds, each
-    with a 95% t-interval across seeds, and ``paired`` the mean difference with an interval
+    with a 95% interval from a two-level bootstrap (seeds, then scenes; ``across``: the
+    t-interval across seeds with the scenes fixed), and ``paired`` the mean difference with an interval
     and a p-value over seeds and scenes (``ci_scenes``, ``p_scenes``). ``budgets`` holds the
     gated methods at other push budgets on the validation scenes, ``cases`` every method on
     the hand-built scenes of :mod:`jpg.eval.cases`.
