@@ -251,10 +251,12 @@ def test_redq_ensemble_targets_a_random_subset_and_the_actor_the_mean():
     and the actor ascends the mean of all five (with the two equal: the min, as SAC)."""
     agent = _agent(critics=5, critic_subset=2, layer_norm=True)
     state = agent.init(jax.random.key(0))
+    eager = agent.init_eager(jax.random.key(0))  # init is jitted: the same bits
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(eager)))
     assert all(leaf.shape[0] == 5 for leaf in jax.tree_util.tree_leaves(state.critic))
     assert (
         "LayerNorm_0" in state.critic["VmapQNet_0"]
-        and "LayerNorm_0" not in _agent().init(jax.random.key(0)).critic["VmapQNet_0"]
+        and "LayerNorm_0" not in jax.eval_shape(_agent().init, jax.random.key(0)).critic["VmapQNet_0"]
     )
     b = _batch(jax.random.key(1), 8)
     # make the targets' heads far apart, so which pair the min is over shows in the critic loss
@@ -269,11 +271,15 @@ def test_redq_ensemble_targets_a_random_subset_and_the_actor_the_mean():
     assert len(same) == 1  # and only with it
     # the actor's loss is -mean over the five heads (+ alpha log pi): recompute it by hand
     new, m = update(state, b, jax.random.key(4))
-    k_pi = jax.random.split(jax.random.key(4))[1]
-    mean, log_std = agent.dist(state.actor, b["obs"])
-    a, logp = sac.sample_action(k_pi, mean, log_std)
-    q_all = agent.critic_net.apply({"params": new.critic}, b["obs"], a)
-    want = jnp.mean(jnp.exp(state.log_alpha) * logp - jnp.mean(q_all, axis=0))
+
+    @jax.jit
+    def by_hand(actor, critic, log_alpha):
+        k_pi = jax.random.split(jax.random.key(4))[1]
+        a, logp = sac.sample_action(k_pi, *agent.dist(actor, b["obs"]))
+        q_all = agent.critic_net.apply({"params": critic}, b["obs"], a)
+        return jnp.mean(jnp.exp(log_alpha) * logp - jnp.mean(q_all, axis=0))
+
+    want = by_hand(state.actor, new.critic, state.log_alpha)
     np.testing.assert_allclose(float(m["actor_loss"]), float(want), rtol=1e-5)
     with pytest.raises(ConfigError, match=r"critic_subset \(3\) cannot exceed critics \(2\)"):
         from_dict(sac.SACConfig, {"critic_subset": 3})
