@@ -220,11 +220,11 @@ def test_the_command_lines_help_runs_without_torch():
 
 
 def test_sac_bench_reports_every_figure(monkeypatch):
-    """Every figure; the loops' encoder, GSP and agent made small and their chunks short
-    (their cost is the bench's to report, the figures' plumbing the test's), the updates
-    timed apart at the bench's own size."""
+    """Every figure; the loops' encoder, GSP and agent made small and their chunks short,
+    and the timed updates' networks narrower (their cost is the bench's to report, the
+    figures' plumbing the test's)."""
     monkeypatch.setattr(bench_sac, "random_predictor", tiny_predictor)
-    f = bench_sac.bench_sac(3, progress=False, chunk_ticks=4, loop_hidden=(16, 16))
+    f = bench_sac.bench_sac(3, progress=False, chunk_ticks=4, loop_hidden=(16, 16), update_hidden=(64, 64))
     assert set(f) == {
         "updates_per_s_1_per_call",
         "updates_per_s",
@@ -237,8 +237,8 @@ def test_sac_bench_reports_every_figure(monkeypatch):
         "update_gflop",
         "update_gflop_per_s",
     }
-    # at least the two critics' forward products on a batch of 256 (132 -> 256 -> 256 -> 1)
-    assert 2 * 256 * 2 * (132 * 256 + 256 * 256 + 256) / 1e9 < f["update_gflop"] < 10
+    # at least the two critics' forward products on a batch of 256 (132 -> 64 -> 64 -> 1)
+    assert 2 * 256 * 2 * (132 * 64 + 64 * 64 + 64) / 1e9 < f["update_gflop"] < 1
     assert f["update_gflop_per_s"] == pytest.approx(f["update_gflop"] * f["updates_per_s_1_per_call"])
     assert f["loop_updates_per_push"] == load_recipe("train/default.toml").sac.agent.updates_per_step
     for loop in ("sequential", "overlapped"):

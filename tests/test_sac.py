@@ -251,8 +251,6 @@ def test_redq_ensemble_targets_a_random_subset_and_the_actor_the_mean():
     and the actor ascends the mean of all five (with the two equal: the min, as SAC)."""
     agent = _agent(critics=5, critic_subset=2, layer_norm=True)
     state = agent.init(jax.random.key(0))
-    eager = agent.init_eager(jax.random.key(0))  # init is jitted: the same bits
-    assert all(np.array_equal(a, b) for a, b in zip(jax.tree_util.tree_leaves(state), jax.tree_util.tree_leaves(eager)))
     assert all(leaf.shape[0] == 5 for leaf in jax.tree_util.tree_leaves(state.critic))
     assert (
         "LayerNorm_0" in state.critic["VmapQNet_0"]

@@ -17,10 +17,10 @@ from jpg.sac import SAC, SACConfig
 from jpg.sim.env import PushGraspEnv
 
 
-def _updates(out: dict[str, float], repeats: int) -> None:
+def _updates(out: dict[str, float], repeats: int, hidden: tuple[int, ...] = (256, 256)) -> None:
     """``updates_per_s_1_per_call``, ``updates_per_s`` (10 per call) and XLA's count of one
     update's work (``update_gflop``, ``update_gflop_per_s``) into ``out``."""
-    agent = SAC(SACConfig(), 129, 3)
+    agent = SAC(SACConfig(hidden=tuple(hidden)), 129, 3)
     state = agent.init(jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     data = {
@@ -107,7 +107,11 @@ def _loops(out: dict[str, float], repeats: int, chunk_ticks: int = 12, hidden: t
 
 
 def bench_sac(
-    repeats: int = 30, progress: bool = True, chunk_ticks: int = 12, loop_hidden: tuple[int, ...] | None = None
+    repeats: int = 30,
+    progress: bool = True,
+    chunk_ticks: int = 12,
+    loop_hidden: tuple[int, ...] | None = None,
+    update_hidden: tuple[int, ...] = (256, 256),
 ) -> dict[str, float]:
     """SAC updates/s ([256, 256], batch 256, observation 129, action 3): one update per jitted
     call, and 10 per call in a ``lax.scan`` (``updates_per_s``). Then the whole training loop
@@ -123,8 +127,9 @@ def bench_sac(
     ``chunk_ticks``: the loops' ticks per chunk (fewer: a quicker, noisier figure; the tests').
     ``loop_hidden``: the loops' agent's layer widths, default the recipe's (the tests' are
     small: a loop's chunk compiles in seconds at [256, 256], and its figures' plumbing is the
-    same at any width)."""
+    same at any width). ``update_hidden``: the timed updates' layer widths (the benchmark's
+    [256, 256]; the tests' smaller)."""
     out: dict[str, float] = {}
-    _updates(out, repeats)
+    _updates(out, repeats, update_hidden)
     _loops(out, repeats, chunk_ticks, loop_hidden)
     return out
