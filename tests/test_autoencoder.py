@@ -123,9 +123,9 @@ def test_patch_ordered_input_gives_the_same_latent(mode):
         for t in range(-6, 7):
             mask[i, np.clip(r + t // 2, 0, 63), np.clip(c + t, 0, 63)] = 1
     model = ae.make_model(cfg, (64, 64))
-    params = model.init(jax.random.key(0), jnp.zeros((1, 64, 64, ae.IN_CHANNELS)))["params"]
+    params = jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 64, 64, ae.IN_CHANNELS)))["params"]
     image, patches = ae.make_inputs(cfg, 0.6), ae.make_inputs(cfg, 0.6, patch_order=True)
-    assert patches(rgb, depth, mask).shape == (n, 64 * 64, ae.IN_CHANNELS)
+    assert jax.eval_shape(patches, rgb, depth, mask).shape == (n, 64 * 64, ae.IN_CHANNELS)
 
     def encode(inputs, *obs):
         run = jax.jit(lambda *o: model.apply({"params": params}, inputs(*o), method=ae.AutoEncoder.encode))
