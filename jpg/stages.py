@@ -239,8 +239,9 @@ def stage_eval(recipe: Recipe, workdir: Path, progress: bool = True, executor: E
     cal = json.loads(wd.gsp_metrics.read_text()).get("calibration", {}) if wd.gsp_metrics.exists() else {}
     results.calibration = {k: cal.get(k) for k in ("method", "ece_before", "ece_after")}
     results.seconds = time.perf_counter() - t0
-    files_lib.write_json(wd.results, results.to_json())  # standard JSON: an undefined figure is null
-    eval_report.render(workdir, recipe, {**results.to_json(), "filmstrip": results.filmstrip})
+    data = results.to_json()  # standard JSON: an undefined figure is null
+    files_lib.write_json(wd.results, data)
+    eval_report.render(workdir, recipe, {**data, "filmstrip": results.filmstrip})  # with its frames
     return {"methods": results.summary(), "seconds": time.perf_counter() - t0}
 
 

@@ -181,10 +181,10 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"GSP on the test split ({reports['gsp']['sizes']['test']} attempts): "
             + ", ".join(
-                f"{k} {eval_report.fig(t[key], '.3f')}"
+                f"{k} {eval_report.fig_text(t[key], '.3f')}"
                 for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"))
             )
-            + f", ECE {eval_report.fig(t['ece'], '.3f')}"
+            + f", ECE {eval_report.fig_text(t['ece'], '.3f')}"
         )
     return 0
 

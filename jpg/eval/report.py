@@ -99,7 +99,8 @@ def render(workdir: Path, recipe, results: dict) -> Path:
             extra[f"SAC training ({name})"] = (
                 f"{s['env_steps']} pushes over {s['episodes']} episodes ({s['skipped_scenes']} scenes skipped with "
                 f"P >= tau at the start), {s['seconds'] / 60:.1f} min; last fifth: return "
-                f"{fig(s['mean_return_last_fifth'], '.2f')}, grasp success {fig(s['grasp_success_last_fifth'], '.2f')}"
+                f"{fig_text(s['mean_return_last_fifth'], '.2f')}, "
+                f"grasp success {fig_text(s['grasp_success_last_fifth'], '.2f')}"
             )
     if film:
         extra["Filmstrip"] = (
@@ -108,15 +109,15 @@ def render(workdir: Path, recipe, results: dict) -> Path:
     t = json.loads(wd.gsp_metrics.read_text()).get("test") if wd.gsp_metrics.exists() else None
     if t:
         extra["GSP on the test split"] = ", ".join(
-            f"{k} {fig(t[key], '.3f')}"
+            f"{k} {fig_text(t[key], '.3f')}"
             for k, key in (("accuracy", "accuracy"), ("F1", "f1"), ("AUC", "auc"), ("ECE", "ece"))
         )
     return write_report(workdir, results, recipe, extra)
 
 
-def fig(v, spec: str) -> str:
-    """A figure of a JSON file as text: null (an undefined figure) is n/a."""
-    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+def fig_text(v, spec: str) -> str:
+    """A figure as text: undefined (null in a file, NaN in memory; :func:`_num`) is n/a."""
+    return "n/a" if math.isnan(_num(v)) else format(v, spec)
 
 
 def plot_sweep(results: dict, path: Path) -> None:
@@ -370,7 +371,7 @@ def _diagnostics(results: dict) -> list[str]:
             lines.append(f"| {label} ({st[key]['scenes']}) | " + " | ".join(cells) + " |")
         vt = st.get("visible_terciles")
         if vt:
-            lo, hi = (fig(v, ".2f") for v in vt["edges"])  # null: no target was partly hidden
+            lo, hi = (fig_text(v, ".2f") for v in vt["edges"])  # null: no target was partly hidden
             for key, label in (
                 ("low", f"partly hidden, visible <= {lo}"),
                 ("mid", f"partly hidden, {lo} < visible <= {hi}"),
