@@ -168,6 +168,9 @@ class SACStageConfig:
     reward_threshold: float = field(default=0.5, metadata=bounds(0.0, 1.0))
     latent_delta: float = field(default=0.02, metadata=bounds(0.0, 10.0))  # latent reward
     grasp_reward: float = field(default=1.0, metadata=bounds(-100.0, 100.0))  # latent reward
+    # the reward of a push that sends the target out of the workspace (a terminal transition),
+    # with either reward; -1 is Eq. 2's failure value
+    out_reward: float = field(default=-1.0, metadata=bounds(-100.0, 0.0))
     chunk_ticks: int = field(default=50, metadata=bounds(1, 100_000))
     ckpt_every: int = field(default=2, metadata=bounds(1, 100_000))  # chunks
     first_seed: int = field(default=2_000_000, metadata=bounds(0, 2**62))

@@ -32,7 +32,7 @@ Two rewards (``SACStageConfig.reward``):
   pushes.
 
 With either reward, a push that sends the target out of the workspace is a failure: the
-transition is terminal with reward -1 (Eq. 2's failure value), and P of a view without
+transition is terminal with reward ``out_reward`` (-1, Eq. 2's failure value, unless set), and P of a view without
 target pixels is 0 (:func:`jpg.predictor.without_target_is_zero`), not the GSP's guess on
 a view it never saw. Options measured and not adopted are gone (:data:`REMOVED`; their
 findings are in docs/results/).
@@ -196,7 +196,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
 
 # the settings a chunk takes as values, not as constants of its computation (and the agent's
 # learning_starts)
-_KNOBS = ("tau_threshold", "reward_threshold", "latent_delta", "grasp_reward")
+_KNOBS = ("tau_threshold", "reward_threshold", "latent_delta", "grasp_reward", "out_reward")
 
 
 def _knobs(cfg: SACStageConfig) -> dict[str, jax.Array]:
@@ -255,7 +255,7 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
             moved = jnp.linalg.norm(z2 - c.z) > kn["latent_delta"] * (jnp.linalg.norm(c.z) + 1e-6)  # the scene changed
             r = jnp.where(moved, 1.0, -1.0) + jnp.where(reply.grasp_success, kn["grasp_reward"], 0.0)
             term = out
-        r = jnp.where(out, -1.0, r)  # pushing the target out of the workspace fails the episode
+        r = jnp.where(out, kn["out_reward"], r)  # pushing the target out of the workspace fails the episode
         trans = {
             "obs": o,
             "action": a,

@@ -203,10 +203,10 @@ def _q(x):
     return np.round(np.asarray(x) * 255) / 255
 
 
-@pytest.mark.parametrize("threshold", [0.5, 0.7])
-def test_gsp_rewards_and_terminal_transitions(threshold):
+@pytest.mark.parametrize("threshold, out_reward", [(0.5, -1.0), (0.7, -1.0), (0.5, -5.0)])
+def test_gsp_rewards_and_terminal_transitions(threshold, out_reward):
     """Scripted P: rewards follow Eq. 2 on both sides of P(s') = reward_threshold (0.5 is
-    the paper's, 0.7 this test's tau), -1 when the target left; a transition is terminal
+    the paper's, 0.7 this test's tau), out_reward (-1 unless set) when the target left; a transition is terminal
     when P(s') >= tau or the target left the workspace, and not when the episode is
     truncated."""
 
@@ -226,6 +226,7 @@ def test_gsp_rewards_and_terminal_transitions(threshold):
         total_steps=8,
         chunk_ticks=12,
         first_seed=seed0,
+        out_reward=out_reward,
     )
     d, host = _scripted_buffer(cfg, script)
     want_p = _q([0.3, 0.6, 0.4, 0.2, 0.3, 0.1, 0.2, 0.2])
@@ -234,6 +235,7 @@ def test_gsp_rewards_and_terminal_transitions(threshold):
     np.testing.assert_allclose(d["obs"][:, -1], want_p, atol=1e-6)
     np.testing.assert_allclose(d["next_obs"][:, -1], want_next, atol=1e-6)
     want_r = np.where(want_next > threshold, 1.0 + want_next - want_p, -1.0)
+    want_r[4] = out_reward  # the push that lost the target
     paid = 2 if threshold == 0.5 else 1  # 0.6 is paid above 0.5, not above 0.7; 0.8 is both
     assert (want_next > threshold).sum() == paid and (want_next <= threshold).sum() == 8 - paid
     np.testing.assert_allclose(d["reward"], want_r, atol=1e-5)
