@@ -47,22 +47,47 @@ class Policy:
     aligned: bool  # the autoencoder aligns its view to the target
     z_mean: np.ndarray
     z_std: np.ndarray
+    heights: Heights | None = None  # also the heights in the push box (None: the latent and P alone)
 
     @classmethod
-    def create(cls, agent_cfg: SACConfig, uses_p: bool, action_frame: str, aligned: bool, z_mean, z_std) -> Policy:
+    def create(
+        cls, agent_cfg: SACConfig, uses_p: bool, action_frame: str, aligned: bool, z_mean, z_std, heights=None
+    ) -> Policy:
         z_mean = np.asarray(z_mean, np.float32)
         z_std = np.asarray(z_std, np.float32)
-        agent = SAC(agent_cfg, len(z_mean) + (1 if uses_p else 0), ACTION_DIM)
-        return cls(agent, uses_p, action_frame, aligned, z_mean, z_std)
+        extra = heights.grid**2 if heights is not None else 0
+        agent = SAC(agent_cfg, len(z_mean) + (1 if uses_p else 0) + extra, ACTION_DIM)
+        return cls(agent, uses_p, action_frame, aligned, z_mean, z_std, heights)
 
     @property
     def latent_dim(self) -> int:
         return len(self.z_mean)
 
-    def features(self, z: jax.Array, p: jax.Array) -> jax.Array:
-        """The policy's observation from one latent ``z`` (latent_dim,) and P (scalar)."""
+    @property
+    def height_dim(self) -> int:
+        """The length of :meth:`heights_of`'s vector (0 without heights)."""
+        return 0 if self.heights is None else self.heights.grid**2
+
+    def heights_of(self, depth: jax.Array, mask: jax.Array) -> jax.Array:
+        """What the policy sees of the depth image (H, W) besides the latent: the push box's
+        heights (:func:`jpg.view.height_grid`) in the policy's frame, over the box's height,
+        flattened; an empty vector without heights."""
+        hs = self.heights
+        if hs is None:
+            return jnp.zeros((0,), jnp.float32)
+        grid = view.height_grid(jnp.asarray(depth, jnp.float32), mask, self.frame(mask), hs.grid, hs.half_px, hs.eye_m)
+        return (grid / hs.scale_m).reshape(-1)
+
+    def features(self, z: jax.Array, p: jax.Array, h: jax.Array | None = None) -> jax.Array:
+        """The policy's observation from one latent ``z`` (latent_dim,) and P (scalar), and
+        the heights ``h`` (:meth:`heights_of`) when the policy sees them."""
         zn = (z - self.z_mean) / self.z_std
-        return jnp.concatenate([zn, jnp.asarray(p, jnp.float32)[None]]) if self.uses_p else zn
+        parts = [zn, jnp.asarray(p, jnp.float32)[None]] if self.uses_p else [zn]
+        if self.heights is not None:
+            if h is None:
+                raise ValueError("this policy also sees the heights in the push box: give h (Policy.heights_of)")
+            parts.append(jnp.asarray(h, jnp.float32))
+        return jnp.concatenate(parts) if len(parts) > 1 else zn
 
     def frame(self, mask: jax.Array) -> jax.Array:
         """The angle that turns the policy's frame into the world's, for a mask (H, W)."""
@@ -74,22 +99,30 @@ class Policy:
         """A point in the policy's frame to the env's box coordinates."""
         return view.aligned_to_world(a, theta)
 
-    def act(self, actor, z, p, theta, key: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    def act(self, actor, z, p, theta, key: jax.Array | None = None, h=None) -> tuple[jax.Array, jax.Array]:
         """``(a, a_world)``: a sampled action (``key`` given) or the mean one, in the policy's
-        frame and in the env's."""
-        a = self.agent.act(actor, self.features(z, p), key)
+        frame and in the env's (``h``: :meth:`heights_of`, for a policy that sees them)."""
+        a = self.agent.act(actor, self.features(z, p, h), key)
         return a, self.to_world(a, theta)
 
     def point(self, actor):
-        """A jitted ``(z, p, mask, key=None) -> point (3,) float32 numpy``: the mean action, or
-        with ``key`` an action sampled from the policy's squashed Gaussian."""
-        fn = jax.jit(lambda actor, z, p, mask, key: self.act(actor, z, p, self.frame(mask), key)[1])
-        return _on_numpy(fn, actor)
+        """A jitted ``(z, p, mask, key=None, depth=None) -> point (3,) float32 numpy``: the mean
+        action, or with ``key`` an action sampled from the policy's squashed Gaussian. ``depth``
+        (the observation's depth image) is needed by a policy that sees the heights."""
+
+        def point(actor, z, p, mask, key, depth):
+            h = None if depth is None else self.heights_of(depth, mask)
+            return self.act(actor, z, p, self.frame(mask), key, h)[1]
+
+        fn = jax.jit(point)
+        needs_depth = self.heights is not None
+        return _on_numpy(fn, needs_depth, actor)
 
     def greedy(self, actor):
-        """A jitted ``(z, p, mask) -> point (3,) float32 numpy`` of the mean action (evaluation)."""
+        """A jitted ``(z, p, mask, depth=None) -> point (3,) float32 numpy`` of the mean action
+        (evaluation)."""
         act = self.point(actor)
-        return lambda z, p, mask: act(z, p, mask)
+        return lambda z, p, mask, depth=None: act(z, p, mask, depth=depth)
 
     def from_world(self, a_world: jax.Array, theta: jax.Array) -> jax.Array:
         """A point in the env's box coordinates (..., 3) to the policy's frame: the inverse of
@@ -105,15 +138,42 @@ class Policy:
             "aligned": self.aligned,
             "latent_mean": self.z_mean.tolist(),
             "latent_std": self.z_std.tolist(),
+            **({} if self.heights is None else {"heights": self.heights.settings()}),
         }
 
 
-def _on_numpy(fn, *params):
-    """``fn(*params, z, p, mask, key)`` (jitted) as ``(z, p, mask, key=None) -> float32 numpy``:
-    the latent and P given as arrays or floats, the result brought back to the host."""
+@dataclass(frozen=True)
+class Heights:
+    """How a policy reads the push box's heights off the depth image (:func:`jpg.view.height_grid`):
+    a ``grid`` x ``grid`` array, the box's half sides ``half_px`` (x, y) in pixels, the camera's
+    height ``eye_m`` and the box's height ``scale_m`` (the unit of what the policy sees)."""
 
-    def act(z, p, mask, key=None):
-        return np.asarray(fn(*params, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key), np.float32)
+    grid: int
+    half_px: tuple[float, float]
+    eye_m: float
+    scale_m: float
+
+    @classmethod
+    def of_scene(cls, grid: int, scene) -> Heights:
+        """The heights of a scene's camera and push box (a floor pixel's size at the floor)."""
+        cam, box = scene.camera, scene.push.box_m
+        per_m = cam.height / cam.view_m
+        return cls(int(grid), (box[0] / 2 * per_m, box[1] / 2 * per_m), float(cam.eye_height_m), float(box[2]))
+
+    def settings(self) -> dict:
+        return {"grid": self.grid, "half_px": list(self.half_px), "eye_m": self.eye_m, "scale_m": self.scale_m}
+
+
+def _on_numpy(fn, needs_depth: bool, *params):
+    """``fn(*params, z, p, mask, key, depth)`` (jitted) as ``(z, p, mask, key=None, depth=None)
+    -> float32 numpy``: the latent and P given as arrays or floats, the result brought back to
+    the host; ``depth`` is passed on only where the policy reads it."""
+
+    def act(z, p, mask, key=None, depth=None):
+        if needs_depth and depth is None:
+            raise ValueError("this policy also sees the heights in the push box: give the observation's depth")
+        d = jnp.asarray(depth, jnp.float32) if needs_depth else None
+        return np.asarray(fn(*params, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key, d), np.float32)
 
     return act
 
@@ -136,14 +196,18 @@ def pusher(workdir: str | Path | None = None, run: str = "ours"):
 
     def push(obs: dict) -> np.ndarray:
         z, p = predictor.encode_predict(obs["rgb"], obs["depth"], obs["mask"])
-        return greedy(z, p, obs["mask"])
+        return greedy(z, p, obs["mask"], obs["depth"])
 
     return push
 
 
 def from_settings(s: dict, source: str | None = None) -> Policy:
     agent_cfg = from_dict(SACConfig, s["agent"], source=source)
-    return Policy.create(agent_cfg, s["uses_p"], s["action_frame"], s["aligned"], s["latent_mean"], s["latent_std"])
+    hs = s.get("heights")
+    heights = None if hs is None else Heights(hs["grid"], tuple(hs["half_px"]), hs["eye_m"], hs["scale_m"])
+    return Policy.create(
+        agent_cfg, s["uses_p"], s["action_frame"], s["aligned"], s["latent_mean"], s["latent_std"], heights
+    )
 
 
 def save(directory: str | Path, policy: Policy, actor, step: int, extra: dict | None = None, critic=None) -> Path:
@@ -170,6 +234,14 @@ def _check_meta(meta: dict, folder) -> None:
     ckpt.require(
         ckpt.is_numbers(std, len(mean), 1e-12), folder, "policy.latent_std", f"{len(mean)} positive numbers", std
     )
+    hs = s.get("heights")
+    if hs is not None:
+        ckpt.require(type(hs) is dict, folder, "policy.heights", "an object", hs)
+        ok = type(hs.get("grid")) is int and 1 <= hs["grid"] <= 32
+        ckpt.require(ok, folder, "policy.heights.grid", "an integer in [1, 32]", hs.get("grid"))
+        ckpt.require(ckpt.is_numbers(hs.get("half_px"), 2, 1e-6), folder, "policy.heights.half_px", "2 positive numbers", hs.get("half_px"))
+        for key in ("eye_m", "scale_m"):
+            ckpt.require(ckpt.is_numbers([hs.get(key)], 1, 1e-6), folder, f"policy.heights.{key}", "a positive number", hs.get(key))
     has = meta.get("has_critic", False)
     ckpt.require(type(has) is bool, folder, "has_critic", "true or false", has)
 

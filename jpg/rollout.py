@@ -74,7 +74,7 @@ from jpg import policy as policy_lib
 from jpg.config import to_dict
 from jpg.configs import GSP_REWARDS, SACStageConfig
 from jpg.host import END, PUSH, SKIP, START, EpisodeStats, PushHost
-from jpg.policy import Policy
+from jpg.policy import Heights, Policy
 from jpg.predictor import without_target_is_zero
 from jpg.progress import bar as progress_bar
 from jpg.sac import SAC, SACState, transition_example
@@ -93,6 +93,7 @@ class Carry(struct.PyTreeNode):
     key: jax.Array
     z: jax.Array  # the latest observation's latent (latent_dim,)
     p: jax.Array  # its P
+    h: jax.Array  # the heights the policy sees in it (Policy.heights_of; empty without them)
     theta: jax.Array  # the angle of the policy's frame in that observation (Policy.frame)
     p_start: jax.Array  # P at the episode's first observation
     mode: jax.Array  # what the next tick asks of the host: PUSH, END, SKIP or START
@@ -102,14 +103,23 @@ class Carry(struct.PyTreeNode):
     metrics: dict  # the last update's figures (METRICS)
 
 
-def make_policy(cfg: SACStageConfig, latent_dim: int, aligned: bool = True, z_mean=None, z_std=None) -> Policy:
-    """The :class:`~jpg.policy.Policy` a run trains; ``z_mean``/``z_std`` default to 0 and 1."""
+def make_policy(
+    cfg: SACStageConfig, latent_dim: int, aligned: bool = True, z_mean=None, z_std=None, scene=None
+) -> Policy:
+    """The :class:`~jpg.policy.Policy` a run trains; ``z_mean``/``z_std`` default to 0 and 1.
+    ``scene`` (the env's :class:`~jpg.sim.config.SceneConfig`: its camera and push box) is
+    needed when the policy sees the heights (``cfg.heights``)."""
     z_mean = np.zeros(latent_dim, np.float32) if z_mean is None else z_mean
     z_std = np.ones(latent_dim, np.float32) if z_std is None else z_std
-    return Policy.create(cfg.agent, cfg.reward in GSP_REWARDS, cfg.action_frame, aligned, z_mean, z_std)
+    heights = None
+    if cfg.heights:
+        if scene is None:
+            raise ValueError(f"heights = {cfg.heights}: the policy reads the push box's heights; give the scene")
+        heights = Heights.of_scene(cfg.heights, scene)
+    return Policy.create(cfg.agent, cfg.reward in GSP_REWARDS, cfg.action_frame, aligned, z_mean, z_std, heights)
 
 
-def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array) -> Carry:
+def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array, height_dim: int = 0) -> Carry:
     k_init, k_run = jax.random.split(key)
     buf = replay.init(cfg.agent.buffer_size, transition_example(agent.obs_dim, agent.action_dim))
     return Carry(
@@ -118,6 +128,7 @@ def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array)
         key=k_run,
         z=jnp.zeros(latent_dim, jnp.float32),
         p=jnp.zeros((), jnp.float32),
+        h=jnp.zeros((height_dim,), jnp.float32),
         theta=jnp.zeros((), jnp.float32),
         p_start=jnp.zeros((), jnp.float32),
         mode=jnp.asarray(START, jnp.int32),
@@ -177,6 +188,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
     key = (
         json.dumps(to_dict(neutral)),
         policy.uses_p,
+        policy.heights,
         policy.action_frame,
         policy.aligned,
         policy.z_mean.tobytes(),
@@ -217,9 +229,9 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
     def tick(c: Carry, key, ae_params, gsp_params, host, kn) -> tuple[Carry, None]:
         k_rand, k_act, k_upd = jax.random.split(key, 3)
         is_push = c.mode == PUSH
-        o = policy.features(c.z, c.p)
+        o = policy.features(c.z, c.p, c.h)
         random_a = jax.random.uniform(k_rand, (agent.action_dim,), minval=-1.0, maxval=1.0)
-        policy_a, _ = policy.act(c.sac.actor, c.z, c.p, c.theta, k_act)
+        policy_a, _ = policy.act(c.sac.actor, c.z, c.p, c.theta, k_act, c.h)
         a = jnp.where(c.env_steps < kn["learning_starts"], random_a, policy_a)
         pushes2 = c.pushes + 1
         trunc = pushes2 >= cfg.max_pushes
@@ -247,6 +259,7 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
             reply = io_callback(_host_call, shapes, host, c.mode, world_a, grasp_after, stats, ordered=True)
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
+        h2 = policy.heights_of(reply.depth, reply.mask)
         out = reply.left_workspace
         if use_p:  # Eq. 2
             r = jnp.where(p2 > kn["reward_threshold"], 1.0 + (p2 - c.p), -1.0)
@@ -260,7 +273,7 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
             "obs": o,
             "action": a,
             "reward": r,
-            "next_obs": policy.features(z2, p2),
+            "next_obs": policy.features(z2, p2, h2),
             "done": term.astype(jnp.float32),
         }
         buf = replay.add(c.buf, trans, valid=is_push)
@@ -274,6 +287,7 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
             key=c.key,
             z=z2,
             p=p2,
+            h=h2,
             theta=policy.frame(reply.mask),
             p_start=jnp.where(is_push, c.p_start, p2),
             mode=next_mode,
@@ -329,19 +343,23 @@ def train(
         run = replace(run, ckpt=Path(ckpt_dir))
     run.root.mkdir(parents=True, exist_ok=True)
     latent_dim = predictor.ae_cfg.latent_dim
-    policy = make_policy(cfg, latent_dim, predictor.ae_cfg.align_to_target, z_mean, z_std)
+    scene = env.cfg if cfg.heights else None
+    policy = make_policy(cfg, latent_dim, predictor.ae_cfg.align_to_target, z_mean, z_std, scene)
     agent = policy.agent
     host = PushHost(env, cfg.first_seed, cfg.max_pushes, cfg.grasp_reward if cfg.reward == "latent" else 0.0)
     encode, prob = predictor.pure_functions()
     chunk = make_chunk(cfg, policy, host, encode, prob)
-    carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed))
+    carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed), policy.height_dim)
     chunks_done, seconds = 0, 0.0
     if ckpt.latest_step(run.ckpt) is not None:
         meta = ckpt.metadata(run.ckpt)["user"]
         # the buffer is saved with its stored rows only (older checkpoints: all of them)
         rows = int(meta.get("buffer_rows", carry.buf.capacity))
         small = carry.replace(buf=replay.first_rows(carry.buf, rows))
-        carry = ckpt.restore(run.ckpt, template={"carry": small})["carry"]
+        state = ckpt.restore(run.ckpt)
+        if "h" not in state["carry"]:  # saved before the policy could see heights: it saw none
+            state["carry"]["h"] = np.zeros((0,), np.float32)
+        carry = ckpt.fill({"carry": small}, state, run.ckpt)["carry"]
         if rows != cfg.agent.buffer_size:
             carry = carry.replace(buf=replay.pad(carry.buf, cfg.agent.buffer_size))
         host.restore(meta["host"])
@@ -389,8 +407,10 @@ def train(
                     "config": to_dict(cfg),
                     "buffer_rows": int(carry.buf.size),  # the buffer's stored rows: all it saves
                 }
-                kept = carry.replace(buf=replay.filled(carry.buf))
-                ckpt.save(run.ckpt, chunks_done, {"carry": jax.device_get(kept)}, meta, keep=2)
+                kept = ckpt.to_plain({"carry": carry.replace(buf=replay.filled(carry.buf))})
+                if not policy.height_dim:  # as saved before the policy could see heights
+                    del kept["carry"]["h"]
+                ckpt.save(run.ckpt, chunks_done, kept, meta, keep=2)
                 if stop_after_chunks is not None and ran >= stop_after_chunks:
                     break
     bar.close()

@@ -176,3 +176,24 @@ def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
         + flat[i0 + (w + 2)] * fr * (1 - fc)
         + flat[i0 + (w + 3)] * fr * fc
     )
+
+
+def height_grid(depth: jax.Array, mask: jax.Array, theta: jax.Array, grid: int, half_px: tuple, eye_m: float) -> jax.Array:
+    """The heights (metres above the floor) in the push box around the target, as a ``grid``
+    x ``grid`` array in the frame turned by ``theta`` (the push policy's, :func:`aligned_to_world`):
+    cell ``[i, j]`` covers the box's ``i``-th band from its top (+y of that frame) and ``j``-th
+    from its left (-x), and holds the highest of its 2 x 2 bilinear samples of the depth image
+    (H, W), read as ``eye_m - depth`` around the mask's centroid. ``half_px``: the box's half
+    sides (x, y) in pixels. Samples past the image's edge read its edge (clamped), not the zero
+    padding, which would read as a tower."""
+    h, w = depth.shape
+    cy, cx, _ = mask_frame(mask)
+    n = 2 * grid
+    u = (jnp.arange(n, dtype=jnp.float32) + 0.5) / n * 2 - 1  # cell centres in [-1, 1]
+    ax, ay = jnp.meshgrid(u, -u)  # rows run from the box's top (+y) down, columns from -x
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    wx, wy = ax * c + ay * s, -ax * s + ay * c  # the frame's point in world box units
+    rows = jnp.clip(cy - wy * half_px[1], 0.0, h - 1.0)  # image rows run down world y
+    cols = jnp.clip(cx + wx * half_px[0], 0.0, w - 1.0)
+    heights = eye_m - bilinear(depth[..., None], rows, cols)[..., 0]
+    return heights.reshape(grid, 2, grid, 2).max(axis=(1, 3))

@@ -67,3 +67,69 @@ def test_load_without_a_folder_is_the_shipped_policy():
     assert pol.uses_p and policy_lib.load_critic() is not None
     with pytest.raises(ValueError, match="the shipped weights hold the policy 'ours' only"):
         policy_lib.pusher(run="sac_no_gsp")
+
+
+def _heights_policy(grid=4, frame="target", aligned=True):
+    heights = policy_lib.Heights(grid, (8.0, 8.0), 0.6, 0.05)
+    pol = policy_lib.Policy.create(SACConfig(hidden=(16, 16)), True, frame, aligned, np.zeros(8), np.ones(8), heights)
+    return pol, pol.agent.init(jax.random.PRNGKey(0))
+
+
+def _scene_with_block(side: str) -> tuple[np.ndarray, np.ndarray]:
+    """A 32 x 32 depth image of the bare floor (0.6 m below the camera) with a 3 cm block 6
+    pixels to one side of a square target at the centre, and the target's mask."""
+    depth = np.full((32, 32), 0.6, np.float32)
+    mask = np.zeros((32, 32), np.uint8)
+    mask[14:18, 14:18] = 1
+    depth[14:18, 14:18] = 0.58  # the target, 2 cm high
+    rows, cols = {"right": (slice(14, 18), slice(21, 24)), "up": (slice(7, 10), slice(14, 18))}[side]
+    depth[rows, cols] = 0.57
+    return depth, mask
+
+
+def test_heights_read_the_push_box_in_the_policys_frame():
+    """The grid's cells are the box's bands from its top and from its left, in the policy's
+    frame, in units of the box's height: a block right of the target lights the right-hand
+    middle cells; in a frame turned a quarter turn, the same block is at the frame's top, where
+    the policy's +y push point lands in the world."""
+    pol, _ = _heights_policy(grid=4, frame="world", aligned=False)
+    depth, mask = _scene_with_block("right")
+    h = np.asarray(pol.heights_of(depth, mask)).reshape(4, 4)
+    np.testing.assert_allclose(h[1:3, 3], 0.03 / 0.05, atol=1e-5)  # the block, right of centre
+    np.testing.assert_allclose(h[1:3, 1:3], 0.02 / 0.05, atol=1e-5)  # the target itself
+    assert np.all(h[0] < 1e-5) and np.all(h[3] < 1e-5) and np.all(h[:, 0] < 1e-5)  # floor elsewhere
+    from jpg import view
+
+    turned = np.asarray(view.height_grid(jnp.asarray(depth), mask, jnp.float32(np.pi / 2), 4, (8.0, 8.0), 0.6))
+    # turned by theta, the frame's +y is world (sin, cos) (jpg.view.aligned_to_world): world +x here
+    np.testing.assert_allclose(turned[0, 1:3], 0.03, atol=1e-5)
+    assert turned[1:3, 3].max() < 0.021  # no block to its right any more
+    up_depth, _ = _scene_with_block("up")
+    up = np.asarray(pol.heights_of(up_depth, mask)).reshape(4, 4)
+    np.testing.assert_allclose(up[0, 1:3], 0.03 / 0.05, atol=1e-5)  # up the image is the box's top
+
+
+def test_a_policy_that_sees_heights_needs_the_depth_and_keeps_them_through_a_checkpoint(tmp_path):
+    pol, state = _heights_policy()
+    assert pol.agent.obs_dim == 8 + 1 + 16
+    depth, mask = _scene_with_block("right")
+    z = np.linspace(-1, 1, 8).astype(np.float32)
+    greedy = pol.greedy(state.actor)
+    with pytest.raises(ValueError, match="give the observation's depth"):
+        greedy(z, 0.3, mask)
+    with pytest.raises(ValueError, match="give h"):
+        pol.features(jnp.asarray(z), 0.3)
+    point = greedy(z, 0.3, mask, depth)
+    # the heights change what it does: the same latent and P beside another scene's heights
+    other, _ = _scene_with_block("up")
+    assert np.abs(point - greedy(z, 0.3, mask, other)).max() > 1e-4
+    policy_lib.save(tmp_path / "p", pol, state.actor, 3)
+    back, actor = policy_lib.load(tmp_path / "p")
+    assert back.heights == pol.heights and back.agent.obs_dim == pol.agent.obs_dim
+    np.testing.assert_array_equal(back.greedy(actor)(z, 0.3, mask, depth), point)
+    meta = ckpt.metadata(tmp_path / "p")["user"]
+    assert "heights" not in policy_lib.Policy.create(SACConfig(), True, "world", False, np.zeros(8), np.ones(8)).settings()
+    meta["policy"]["heights"]["grid"] = 0  # a tampered grid is refused by name
+    ckpt.save(tmp_path / "bad", 3, ckpt.restore(tmp_path / "p"), meta, keep=1)
+    with pytest.raises(ckpt.CheckpointError, match="policy.heights.grid"):
+        policy_lib.load(tmp_path / "bad")

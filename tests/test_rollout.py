@@ -179,15 +179,21 @@ def _scripted_prob(params, z):
     return z[:, 0]
 
 
+_SCRIPTED_SCENE = SimpleNamespace(  # the scripted env's camera and push box, for a policy that sees heights
+    camera=SimpleNamespace(height=8, width=8, view_m=0.26, eye_height_m=0.6), push=SimpleNamespace(box_m=(0.1, 0.1, 0.05))
+)
+
+
 def _scripted_chunk(cfg, host):
     """The jitted chunk over a :class:`_ScriptedEnv` host (the latent is the pixels' P,
     which the "GSP" reads back), and the carry after its first run from START. The same
     functions each time: chunks whose settings match are compiled once (rollout.make_chunk)."""
     import jax
 
-    policy = rollout.make_policy(cfg, _SCRIPTED_LATENT, aligned=False)
+    policy = rollout.make_policy(cfg, _SCRIPTED_LATENT, aligned=False, scene=_SCRIPTED_SCENE)
     chunk = rollout.make_chunk(cfg, policy, host, _scripted_encode, _scripted_prob)
-    return chunk, chunk(rollout.init_carry(cfg, policy.agent, _SCRIPTED_LATENT, jax.random.PRNGKey(0)), None, None)
+    carry = rollout.init_carry(cfg, policy.agent, _SCRIPTED_LATENT, jax.random.PRNGKey(0), policy.height_dim)
+    return chunk, chunk(carry, None, None)
 
 
 def _scripted_buffer(cfg, script):
@@ -247,6 +253,22 @@ def test_gsp_rewards_and_terminal_transitions(threshold, out_reward):
         (seed0 + 2, 2, True, False),
     ]
     assert eps[0]["return"] == pytest.approx(float(want_r[:3].sum()), abs=1e-5)
+
+
+def test_a_policy_that_sees_heights_stores_them_in_every_transition():
+    """heights = 2: each observation ends with the 2 x 2 grid of the push box's heights (the
+    scripted floor lies 0.6 m below the camera, 12 box heights), after the latent and P; the
+    run needs the scene's camera and push box."""
+    seed0 = 2_000_000
+    script = {seed0: [0.2, 0.3, 0.4, 0.45], seed0 + 1: [0.1, 0.2, 0.3, 0.35]}
+    cfg = _cfg(reward="gsp", heights=2, max_pushes=3, total_steps=4, chunk_ticks=8, first_seed=seed0)
+    d, _ = _scripted_buffer(cfg, script)
+    assert d["obs"].shape == (6, _SCRIPTED_LATENT + 1 + 4) == d["next_obs"].shape  # two episodes of 3
+    np.testing.assert_allclose(d["obs"][:, -4:], 12.0, atol=1e-5)
+    np.testing.assert_allclose(d["next_obs"][:, -4:], 12.0, atol=1e-5)
+    np.testing.assert_allclose(d["obs"][:, -5], _q([0.2, 0.3, 0.4, 0.1, 0.2, 0.3]), atol=1e-6)  # P before the heights
+    with pytest.raises(ValueError, match="give the scene"):
+        rollout.make_policy(cfg, _SCRIPTED_LATENT)
 
 
 @pytest.mark.parametrize("name, value", [("heuristic_share", 0.0), ("still_reward", -1.0), ("skip_threshold", 0.9)])
@@ -317,7 +339,7 @@ def test_overlapped_updates_learn_from_the_buffer_before_the_push(overlap):
 
 
 def test_runs_that_differ_in_thresholds_rewards_or_learning_start_share_one_compiled_chunk(predictor):
-    """tau, the reward threshold and the learning start are values the chunk takes, not
+    """tau, the reward threshold, the out-of-workspace reward and the learning start are values the chunk takes, not
     constants compiled into it (test_threshold_zero_skips_every_scene runs tau = 0 on the
     chunk compiled for tau > 1); the layers' widths are part of the computation."""
     env = PushGraspEnv()
@@ -325,7 +347,7 @@ def test_runs_that_differ_in_thresholds_rewards_or_learning_start_share_one_comp
     latent = predictor.ae_cfg.latent_dim
     before = set(rollout._CHUNKS)
     agent = SACConfig(hidden=(16, 16), batch_size=8, buffer_size=64, learning_starts=50)
-    for kw in ({}, {"tau_threshold": 0.0}, {"reward_threshold": 0.7}, {"agent": agent}):
+    for kw in ({}, {"tau_threshold": 0.0}, {"reward_threshold": 0.7}, {"out_reward": -5.0}, {"agent": agent}):
         cfg = _cfg(**kw)
         rollout.make_chunk(cfg, rollout.make_policy(cfg, latent), rollout.PushHost(env, 0, 3), enc, prob)
     assert len(set(rollout._CHUNKS) - before) <= 1  # one, or none if an earlier test made it
@@ -334,6 +356,7 @@ def test_runs_that_differ_in_thresholds_rewards_or_learning_start_share_one_comp
         "reward_threshold": 0.5,
         "latent_delta": 0.02,
         "grasp_reward": 1.0,
+        "out_reward": -1.0,
         "learning_starts": 50,
     }
     shared = set(rollout._CHUNKS)

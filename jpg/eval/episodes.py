@@ -140,7 +140,7 @@ class Worker:
         return self.cached(("policy", sac_run), lambda: policy_lib.load(self.workdir.sac(sac_run).policy))
 
     def greedy(self, sac_run: str):
-        """The jitted ``(z, p, mask) -> point`` of the SAC run's mean action."""
+        """The jitted ``(z, p, mask, depth=None) -> point`` of the SAC run's mean action."""
 
         def make():
             pol, actor = self.policy(sac_run)

@@ -194,7 +194,7 @@ def _heuristic_settings(cfg: EvalConfig) -> dict:
 
 def _policy_mean(ctx: Context) -> Pusher:
     greedy = ctx.greedy(ctx.sac_run)
-    return lambda obs, info, z, p: (greedy(z, p, obs["mask"]), {})
+    return lambda obs, info, z, p: (greedy(z, p, obs["mask"], obs["depth"]), {})
 
 
 def _heuristic(ctx: Context) -> Pusher:
