@@ -181,6 +181,8 @@ class SACStageConfig:
     # N > 0: the policy also sees an N x N grid of the heights in the push box, read off the
     # depth image in its own frame (jpg.policy.Heights); 0: the latent (and P) alone
     heights: int = field(default=0, metadata=bounds(0, 32))
+    # true: the policy also sees where the target is in the view (the workspace), in its frame
+    position: bool = False
     # true: a push's SAC updates run while the env pushes (the env in a host thread, the
     # updates on the jitted side), on the buffer before that push's transition, which they
     # would otherwise include; false: one after the other, as runs made before it was added

@@ -48,44 +48,59 @@ class Policy:
     z_mean: np.ndarray
     z_std: np.ndarray
     heights: Heights | None = None  # also the heights in the push box (None: the latent and P alone)
+    position: bool = False  # also where the target is in the view (the workspace)
 
     @classmethod
     def create(
-        cls, agent_cfg: SACConfig, uses_p: bool, action_frame: str, aligned: bool, z_mean, z_std, heights=None
+        cls,
+        agent_cfg: SACConfig,
+        uses_p: bool,
+        action_frame: str,
+        aligned: bool,
+        z_mean,
+        z_std,
+        heights=None,
+        position: bool = False,
     ) -> Policy:
         z_mean = np.asarray(z_mean, np.float32)
         z_std = np.asarray(z_std, np.float32)
-        extra = heights.grid**2 if heights is not None else 0
+        extra = (heights.grid**2 if heights is not None else 0) + (2 if position else 0)
         agent = SAC(agent_cfg, len(z_mean) + (1 if uses_p else 0) + extra, ACTION_DIM)
-        return cls(agent, uses_p, action_frame, aligned, z_mean, z_std, heights)
+        return cls(agent, uses_p, action_frame, aligned, z_mean, z_std, heights, bool(position))
 
     @property
     def latent_dim(self) -> int:
         return len(self.z_mean)
 
     @property
-    def height_dim(self) -> int:
-        """The length of :meth:`heights_of`'s vector (0 without heights)."""
-        return 0 if self.heights is None else self.heights.grid**2
+    def image_dim(self) -> int:
+        """The length of :meth:`image_features`' vector (0 for a policy that sees the latent alone)."""
+        return (0 if self.heights is None else self.heights.grid**2) + (2 if self.position else 0)
 
-    def heights_of(self, depth: jax.Array, mask: jax.Array) -> jax.Array:
-        """What the policy sees of the depth image (H, W) besides the latent: the push box's
-        heights (:func:`jpg.view.height_grid`) in the policy's frame, over the box's height,
-        flattened; an empty vector without heights."""
-        hs = self.heights
-        if hs is None:
-            return jnp.zeros((0,), jnp.float32)
-        grid = view.height_grid(jnp.asarray(depth, jnp.float32), mask, self.frame(mask), hs.grid, hs.half_px, hs.eye_m)
-        return (grid / hs.scale_m).reshape(-1)
+    def image_features(self, depth: jax.Array, mask: jax.Array) -> jax.Array:
+        """What the policy sees of the observation besides the latent (and P), from its depth
+        image and mask (H, W): the push box's heights (:func:`jpg.view.height_grid`) in the
+        policy's frame over the box's height, flattened, when it sees them; then, when it sees
+        the position, where the target is in the view (:func:`jpg.view.view_position`) in the
+        policy's frame; an empty vector when it sees neither."""
+        parts = []
+        theta = self.frame(mask)
+        if self.heights is not None:
+            hs = self.heights
+            grid = view.height_grid(jnp.asarray(depth, jnp.float32), mask, theta, hs.grid, hs.half_px, hs.eye_m)
+            parts.append((grid / hs.scale_m).reshape(-1))
+        if self.position:
+            parts.append(view.view_position(mask, theta))
+        return jnp.concatenate(parts) if parts else jnp.zeros((0,), jnp.float32)
 
     def features(self, z: jax.Array, p: jax.Array, h: jax.Array | None = None) -> jax.Array:
         """The policy's observation from one latent ``z`` (latent_dim,) and P (scalar), and
-        the heights ``h`` (:meth:`heights_of`) when the policy sees them."""
+        ``h`` (:meth:`image_features`) for a policy that sees more of the image."""
         zn = (z - self.z_mean) / self.z_std
         parts = [zn, jnp.asarray(p, jnp.float32)[None]] if self.uses_p else [zn]
-        if self.heights is not None:
+        if self.image_dim:
             if h is None:
-                raise ValueError("this policy also sees the heights in the push box: give h (Policy.heights_of)")
+                raise ValueError("this policy also sees the depth image or the mask: give h (Policy.image_features)")
             parts.append(jnp.asarray(h, jnp.float32))
         return jnp.concatenate(parts) if len(parts) > 1 else zn
 
@@ -101,7 +116,7 @@ class Policy:
 
     def act(self, actor, z, p, theta, key: jax.Array | None = None, h=None) -> tuple[jax.Array, jax.Array]:
         """``(a, a_world)``: a sampled action (``key`` given) or the mean one, in the policy's
-        frame and in the env's (``h``: :meth:`heights_of`, for a policy that sees them)."""
+        frame and in the env's (``h``: :meth:`image_features`, for a policy that sees more than z and P)."""
         a = self.agent.act(actor, self.features(z, p, h), key)
         return a, self.to_world(a, theta)
 
@@ -111,11 +126,11 @@ class Policy:
         (the observation's depth image) is needed by a policy that sees the heights."""
 
         def point(actor, z, p, mask, key, depth):
-            h = None if depth is None else self.heights_of(depth, mask)
+            h = None if depth is None else self.image_features(depth, mask)
             return self.act(actor, z, p, self.frame(mask), key, h)[1]
 
         fn = jax.jit(point)
-        needs_depth = self.heights is not None
+        needs_depth = self.image_dim > 0
         return _on_numpy(fn, needs_depth, actor)
 
     def greedy(self, actor):
@@ -139,6 +154,7 @@ class Policy:
             "latent_mean": self.z_mean.tolist(),
             "latent_std": self.z_std.tolist(),
             **({} if self.heights is None else {"heights": self.heights.settings()}),
+            **({"position": True} if self.position else {}),
         }
 
 
@@ -171,7 +187,7 @@ def _on_numpy(fn, needs_depth: bool, *params):
 
     def act(z, p, mask, key=None, depth=None):
         if needs_depth and depth is None:
-            raise ValueError("this policy also sees the heights in the push box: give the observation's depth")
+            raise ValueError("this policy also sees the depth image or the mask: give the observation's depth")
         d = jnp.asarray(depth, jnp.float32) if needs_depth else None
         return np.asarray(fn(*params, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key, d), np.float32)
 
@@ -206,7 +222,14 @@ def from_settings(s: dict, source: str | None = None) -> Policy:
     hs = s.get("heights")
     heights = None if hs is None else Heights(hs["grid"], tuple(hs["half_px"]), hs["eye_m"], hs["scale_m"])
     return Policy.create(
-        agent_cfg, s["uses_p"], s["action_frame"], s["aligned"], s["latent_mean"], s["latent_std"], heights
+        agent_cfg,
+        s["uses_p"],
+        s["action_frame"],
+        s["aligned"],
+        s["latent_mean"],
+        s["latent_std"],
+        heights,
+        s.get("position", False),
     )
 
 
@@ -242,6 +265,8 @@ def _check_meta(meta: dict, folder) -> None:
         ckpt.require(ckpt.is_numbers(hs.get("half_px"), 2, 1e-6), folder, "policy.heights.half_px", "2 positive numbers", hs.get("half_px"))
         for key in ("eye_m", "scale_m"):
             ckpt.require(ckpt.is_numbers([hs.get(key)], 1, 1e-6), folder, f"policy.heights.{key}", "a positive number", hs.get(key))
+    pos = s.get("position", False)
+    ckpt.require(type(pos) is bool, folder, "policy.position", "true or false", pos)
     has = meta.get("has_critic", False)
     ckpt.require(type(has) is bool, folder, "has_critic", "true or false", has)
 

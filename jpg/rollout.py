@@ -93,7 +93,7 @@ class Carry(struct.PyTreeNode):
     key: jax.Array
     z: jax.Array  # the latest observation's latent (latent_dim,)
     p: jax.Array  # its P
-    h: jax.Array  # the heights the policy sees in it (Policy.heights_of; empty without them)
+    h: jax.Array  # what the policy sees of it besides z and P (Policy.image_features; often empty)
     theta: jax.Array  # the angle of the policy's frame in that observation (Policy.frame)
     p_start: jax.Array  # P at the episode's first observation
     mode: jax.Array  # what the next tick asks of the host: PUSH, END, SKIP or START
@@ -116,10 +116,11 @@ def make_policy(
         if scene is None:
             raise ValueError(f"heights = {cfg.heights}: the policy reads the push box's heights; give the scene")
         heights = Heights.of_scene(cfg.heights, scene)
-    return Policy.create(cfg.agent, cfg.reward in GSP_REWARDS, cfg.action_frame, aligned, z_mean, z_std, heights)
+    uses_p = cfg.reward in GSP_REWARDS
+    return Policy.create(cfg.agent, uses_p, cfg.action_frame, aligned, z_mean, z_std, heights, cfg.position)
 
 
-def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array, height_dim: int = 0) -> Carry:
+def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array, image_dim: int = 0) -> Carry:
     k_init, k_run = jax.random.split(key)
     buf = replay.init(cfg.agent.buffer_size, transition_example(agent.obs_dim, agent.action_dim))
     return Carry(
@@ -128,7 +129,7 @@ def init_carry(cfg: SACStageConfig, agent: SAC, latent_dim: int, key: jax.Array,
         key=k_run,
         z=jnp.zeros(latent_dim, jnp.float32),
         p=jnp.zeros((), jnp.float32),
-        h=jnp.zeros((height_dim,), jnp.float32),
+        h=jnp.zeros((image_dim,), jnp.float32),
         theta=jnp.zeros((), jnp.float32),
         p_start=jnp.zeros((), jnp.float32),
         mode=jnp.asarray(START, jnp.int32),
@@ -189,6 +190,7 @@ def make_chunk(cfg: SACStageConfig, policy: Policy, host: PushHost, encode, prob
         json.dumps(to_dict(neutral)),
         policy.uses_p,
         policy.heights,
+        policy.position,
         policy.action_frame,
         policy.aligned,
         policy.z_mean.tobytes(),
@@ -259,7 +261,7 @@ def _compile_chunk(cfg: SACStageConfig, policy: Policy, shapes, encode, prob):
             reply = io_callback(_host_call, shapes, host, c.mode, world_a, grasp_after, stats, ordered=True)
         z2 = encode(ae_params, reply.rgb[None], reply.depth[None], reply.mask[None])[0]
         p2 = without_target_is_zero(prob(gsp_params, z2[None]), reply.mask[None])[0]
-        h2 = policy.heights_of(reply.depth, reply.mask)
+        h2 = policy.image_features(reply.depth, reply.mask)
         out = reply.left_workspace
         if use_p:  # Eq. 2
             r = jnp.where(p2 > kn["reward_threshold"], 1.0 + (p2 - c.p), -1.0)
@@ -349,7 +351,7 @@ def train(
     host = PushHost(env, cfg.first_seed, cfg.max_pushes, cfg.grasp_reward if cfg.reward == "latent" else 0.0)
     encode, prob = predictor.pure_functions()
     chunk = make_chunk(cfg, policy, host, encode, prob)
-    carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed), policy.height_dim)
+    carry = init_carry(cfg, agent, latent_dim, jax.random.PRNGKey(cfg.agent.seed), policy.image_dim)
     chunks_done, seconds = 0, 0.0
     if ckpt.latest_step(run.ckpt) is not None:
         meta = ckpt.metadata(run.ckpt)["user"]
@@ -357,7 +359,7 @@ def train(
         rows = int(meta.get("buffer_rows", carry.buf.capacity))
         small = carry.replace(buf=replay.first_rows(carry.buf, rows))
         state = ckpt.restore(run.ckpt)
-        if "h" not in state["carry"]:  # saved before the policy could see heights: it saw none
+        if "h" not in state["carry"]:  # saved before the policy could see more than z and P: it saw nothing else
             state["carry"]["h"] = np.zeros((0,), np.float32)
         carry = ckpt.fill({"carry": small}, state, run.ckpt)["carry"]
         if rows != cfg.agent.buffer_size:
@@ -408,7 +410,7 @@ def train(
                     "buffer_rows": int(carry.buf.size),  # the buffer's stored rows: all it saves
                 }
                 kept = ckpt.to_plain({"carry": carry.replace(buf=replay.filled(carry.buf))})
-                if not policy.height_dim:  # as saved before the policy could see heights
+                if not policy.image_dim:  # as saved before the policy could see more than z and P
                     del kept["carry"]["h"]
                 ckpt.save(run.ckpt, chunks_done, kept, meta, keep=2)
                 if stop_after_chunks is not None and ran >= stop_after_chunks:

@@ -197,3 +197,14 @@ def height_grid(depth: jax.Array, mask: jax.Array, theta: jax.Array, grid: int, 
     cols = jnp.clip(cx + wx * half_px[0], 0.0, w - 1.0)
     heights = eye_m - bilinear(depth[..., None], rows, cols)[..., 0]
     return heights.reshape(grid, 2, grid, 2).max(axis=(1, 3))
+
+
+def view_position(mask: jax.Array, theta: jax.Array) -> jax.Array:
+    """Where the mask's (H, W) centroid is in the view, (x, y) in [-1, 1] from the image's
+    centre to its edges (x along world +x, y along world +y), turned into the frame of
+    ``theta`` (:func:`world_to_aligned`'s turn, unclipped). An empty mask gives (0, 0)."""
+    h, w = mask.shape
+    cy, cx, _ = mask_frame(mask)
+    wx, wy = (cx - (w - 1) / 2) / (w / 2), -(cy - (h - 1) / 2) / (h / 2)
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    return jnp.stack([wx * c - wy * s, wx * s + wy * c])

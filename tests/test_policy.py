@@ -94,7 +94,7 @@ def test_heights_read_the_push_box_in_the_policys_frame():
     the policy's +y push point lands in the world."""
     pol, _ = _heights_policy(grid=4, frame="world", aligned=False)
     depth, mask = _scene_with_block("right")
-    h = np.asarray(pol.heights_of(depth, mask)).reshape(4, 4)
+    h = np.asarray(pol.image_features(depth, mask)).reshape(4, 4)
     np.testing.assert_allclose(h[1:3, 3], 0.03 / 0.05, atol=1e-5)  # the block, right of centre
     np.testing.assert_allclose(h[1:3, 1:3], 0.02 / 0.05, atol=1e-5)  # the target itself
     assert np.all(h[0] < 1e-5) and np.all(h[3] < 1e-5) and np.all(h[:, 0] < 1e-5)  # floor elsewhere
@@ -105,7 +105,7 @@ def test_heights_read_the_push_box_in_the_policys_frame():
     np.testing.assert_allclose(turned[0, 1:3], 0.03, atol=1e-5)
     assert turned[1:3, 3].max() < 0.021  # no block to its right any more
     up_depth, _ = _scene_with_block("up")
-    up = np.asarray(pol.heights_of(up_depth, mask)).reshape(4, 4)
+    up = np.asarray(pol.image_features(up_depth, mask)).reshape(4, 4)
     np.testing.assert_allclose(up[0, 1:3], 0.03 / 0.05, atol=1e-5)  # up the image is the box's top
 
 
@@ -117,7 +117,7 @@ def test_a_policy_that_sees_heights_needs_the_depth_and_keeps_them_through_a_che
     greedy = pol.greedy(state.actor)
     with pytest.raises(ValueError, match="give the observation's depth"):
         greedy(z, 0.3, mask)
-    with pytest.raises(ValueError, match="give h"):
+    with pytest.raises(ValueError, match=r"give h \(Policy.image_features\)"):
         pol.features(jnp.asarray(z), 0.3)
     point = greedy(z, 0.3, mask, depth)
     # the heights change what it does: the same latent and P beside another scene's heights
@@ -133,3 +133,30 @@ def test_a_policy_that_sees_heights_needs_the_depth_and_keeps_them_through_a_che
     ckpt.save(tmp_path / "bad", 3, ckpt.restore(tmp_path / "p"), meta, keep=1)
     with pytest.raises(ckpt.CheckpointError, match="policy.heights.grid"):
         policy_lib.load(tmp_path / "bad")
+
+
+def test_position_says_where_the_target_is_in_the_view_in_the_policys_frame(tmp_path):
+    """A target in the view's right-hand half, near its edge, is at x > 0.5 in the world's frame
+    and, turned a quarter turn, at the frame's +y (world_to_aligned); with heights as well, the
+    position follows the grid; the setting survives a checkpoint."""
+    from jpg import view
+
+    mask = np.zeros((32, 32), np.uint8)
+    mask[14:18, 26:30] = 1  # centroid at row 15.5 (the middle), column 27.5
+    pos = np.asarray(view.view_position(jnp.asarray(mask), jnp.float32(0.0)))
+    np.testing.assert_allclose(pos, [(27.5 - 15.5) / 16, 0.0], atol=1e-6)
+    turned = np.asarray(view.view_position(jnp.asarray(mask), jnp.float32(np.pi / 2)))
+    np.testing.assert_allclose(turned, [0.0, (27.5 - 15.5) / 16], atol=1e-6)
+    want = np.asarray(view.world_to_aligned(np.array([0.75, 0.0, 0.0]), np.pi / 2))[:2]
+    np.testing.assert_allclose(turned, want, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(view.view_position(jnp.zeros((32, 32)), jnp.float32(0.3))), 0.0)
+    heights = policy_lib.Heights(2, (8.0, 8.0), 0.6, 0.05)
+    pol = policy_lib.Policy.create(SACConfig(hidden=(16, 16)), True, "world", False, np.zeros(8), np.ones(8), heights, True)
+    assert pol.image_dim == 4 + 2 and pol.agent.obs_dim == 8 + 1 + 6
+    depth = np.full((32, 32), 0.6, np.float32)
+    feats = np.asarray(pol.image_features(depth, mask))
+    np.testing.assert_allclose(feats[4:], pos, atol=1e-6)
+    state = pol.agent.init(jax.random.PRNGKey(0))
+    policy_lib.save(tmp_path / "pos", pol, state.actor, 1)
+    back, _ = policy_lib.load(tmp_path / "pos")
+    assert back.position and back.image_dim == 6

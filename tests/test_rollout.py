@@ -192,7 +192,7 @@ def _scripted_chunk(cfg, host):
 
     policy = rollout.make_policy(cfg, _SCRIPTED_LATENT, aligned=False, scene=_SCRIPTED_SCENE)
     chunk = rollout.make_chunk(cfg, policy, host, _scripted_encode, _scripted_prob)
-    carry = rollout.init_carry(cfg, policy.agent, _SCRIPTED_LATENT, jax.random.PRNGKey(0), policy.height_dim)
+    carry = rollout.init_carry(cfg, policy.agent, _SCRIPTED_LATENT, jax.random.PRNGKey(0), policy.image_dim)
     return chunk, chunk(carry, None, None)
 
 
