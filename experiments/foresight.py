@@ -60,6 +60,13 @@ def _ensemble_logits(params, obs, point):
 
 
 # ------------------------------------------------------------------ the data and the training
+def _p_column(sac_ckpt: Path, width: int) -> int:
+    """Where P is in the stored observations (``width`` numbers) of a SAC run of ours: right
+    after the latent; a policy that sees more of the image has that after P."""
+    cfg = ckpt.metadata(sac_ckpt)["user"]["config"]
+    return width - 1 - cfg.get("heights", 0) ** 2 - (2 if cfg.get("position", False) else 0)
+
+
 def load_pushes(workdir: Path, tau: float) -> dict:
     """Every push stored in the replay buffers of ``workdir``'s SAC runs of ours: ``obs``,
     ``point`` (the policy's frame), ``p_after`` (0 where the push sent the target out of the
@@ -72,7 +79,7 @@ def load_pushes(workdir: Path, tau: float) -> dict:
         buf = ckpt.restore(folder)["carry"]["buf"]
         n = int(buf["size"])
         d = {k: np.asarray(v)[:n] for k, v in buf["data"].items()}
-        p2 = d["next_obs"][:, -1]
+        p2 = d["next_obs"][:, _p_column(folder, d["next_obs"].shape[1])]
         lost = (d["done"] > 0.5) & (p2 < tau)
         out["obs"].append(d["obs"])
         out["point"].append(d["action"])

@@ -31,7 +31,7 @@ def _start(ctx):
         ps.append(p)
         still = len(ps) >= 2 and abs(ps[-1] - ps[-2]) < STILL_P
         key = jax.random.fold_in(jax.random.PRNGKey(seed), len(ps) - 1)
-        return point(z, p, obs["mask"], key if still else None), {"resampled": still}
+        return point(z, p, obs["mask"], key if still else None, depth=obs["depth"]), {"resampled": still}
 
     return push
 

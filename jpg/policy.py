@@ -3,9 +3,12 @@
 The SAC step loop (:mod:`jpg.rollout`) and the evaluation (:mod:`jpg.eval`) both act
 through a :class:`Policy`:
 
-* :meth:`Policy.features` ``(z, p) -> obs``: the latent standardised with the training
-  split's statistics, with P appended for the GSP-rewarded agent (``ours``);
-* :meth:`Policy.act` ``(actor, z, p, theta, key=None) -> (a, a_world)``: the action in the
+* :meth:`Policy.features` ``(z, p, h=None) -> obs``: the latent standardised with the
+  training split's statistics, with P appended for the GSP-rewarded agent (``ours``), and
+  then ``h`` (:meth:`Policy.image_features` of the depth image and mask) for a policy that
+  also sees the push box's heights or the target's place in the view (``[sac] heights``,
+  ``position``; off by default);
+* :meth:`Policy.act` ``(actor, z, p, theta, key=None, h=None) -> (a, a_world)``: the action in the
   policy's frame (a sample, or the mean ``tanh(mu)`` without a key) and the same point in
   the env's box coordinates. With the ``target`` action frame and an aligned autoencoder,
   the policy's frame is the aligned view's, turned by ``theta`` (:meth:`Policy.frame` of
@@ -77,7 +80,7 @@ class Policy:
         """The length of :meth:`image_features`' vector (0 for a policy that sees the latent alone)."""
         return (0 if self.heights is None else self.heights.grid**2) + (2 if self.position else 0)
 
-    def image_features(self, depth: jax.Array, mask: jax.Array) -> jax.Array:
+    def image_features(self, depth: jax.Array | None, mask: jax.Array) -> jax.Array:
         """What the policy sees of the observation besides the latent (and P), from its depth
         image and mask (H, W): the push box's heights (:func:`jpg.view.height_grid`) in the
         policy's frame over the box's height, flattened, when it sees them; then, when it sees
@@ -116,7 +119,8 @@ class Policy:
 
     def act(self, actor, z, p, theta, key: jax.Array | None = None, h=None) -> tuple[jax.Array, jax.Array]:
         """``(a, a_world)``: a sampled action (``key`` given) or the mean one, in the policy's
-        frame and in the env's (``h``: :meth:`image_features`, for a policy that sees more than z and P)."""
+        frame and in the env's (``h``: :meth:`image_features`, for a policy that sees more than
+        z and P)."""
         a = self.agent.act(actor, self.features(z, p, h), key)
         return a, self.to_world(a, theta)
 
@@ -126,11 +130,11 @@ class Policy:
         (the observation's depth image) is needed by a policy that sees the heights."""
 
         def point(actor, z, p, mask, key, depth):
-            h = None if depth is None else self.image_features(depth, mask)
+            h = self.image_features(depth, mask) if self.image_dim else None
             return self.act(actor, z, p, self.frame(mask), key, h)[1]
 
         fn = jax.jit(point)
-        needs_depth = self.image_dim > 0
+        needs_depth = self.heights is not None  # the position is read off the mask
         return _on_numpy(fn, needs_depth, actor)
 
     def greedy(self, actor):
@@ -169,6 +173,9 @@ class Heights:
     eye_m: float
     scale_m: float
 
+    def __post_init__(self):  # hashable (the compiled chunk's key) whatever it was given
+        object.__setattr__(self, "half_px", tuple(float(v) for v in self.half_px))
+
     @classmethod
     def of_scene(cls, grid: int, scene) -> Heights:
         """The heights of a scene's camera and push box (a floor pixel's size at the floor)."""
@@ -187,7 +194,7 @@ def _on_numpy(fn, needs_depth: bool, *params):
 
     def act(z, p, mask, key=None, depth=None):
         if needs_depth and depth is None:
-            raise ValueError("this policy also sees the depth image or the mask: give the observation's depth")
+            raise ValueError("this policy also sees the push box's heights: give the observation's depth")
         d = jnp.asarray(depth, jnp.float32) if needs_depth else None
         return np.asarray(fn(*params, jnp.asarray(z, jnp.float32), jnp.float32(p), mask, key, d), np.float32)
 
@@ -262,9 +269,11 @@ def _check_meta(meta: dict, folder) -> None:
         ckpt.require(type(hs) is dict, folder, "policy.heights", "an object", hs)
         ok = type(hs.get("grid")) is int and 1 <= hs["grid"] <= 32
         ckpt.require(ok, folder, "policy.heights.grid", "an integer in [1, 32]", hs.get("grid"))
-        ckpt.require(ckpt.is_numbers(hs.get("half_px"), 2, 1e-6), folder, "policy.heights.half_px", "2 positive numbers", hs.get("half_px"))
+        half = hs.get("half_px")
+        ckpt.require(ckpt.is_numbers(half, 2, 1e-6), folder, "policy.heights.half_px", "2 positive numbers", half)
         for key in ("eye_m", "scale_m"):
-            ckpt.require(ckpt.is_numbers([hs.get(key)], 1, 1e-6), folder, f"policy.heights.{key}", "a positive number", hs.get(key))
+            v = hs.get(key)
+            ckpt.require(ckpt.is_numbers([v], 1, 1e-6), folder, f"policy.heights.{key}", "a positive number", v)
     pos = s.get("position", False)
     ckpt.require(type(pos) is bool, folder, "policy.position", "true or false", pos)
     has = meta.get("has_critic", False)

@@ -359,7 +359,9 @@ def train(
         rows = int(meta.get("buffer_rows", carry.buf.capacity))
         small = carry.replace(buf=replay.first_rows(carry.buf, rows))
         state = ckpt.restore(run.ckpt)
-        if "h" not in state["carry"]:  # saved before the policy could see more than z and P: it saw nothing else
+        if (
+            isinstance(state, dict) and isinstance(state.get("carry"), dict) and "h" not in state["carry"]
+        ):  # saved before the policy could see more than z and P: it saw nothing else
             state["carry"]["h"] = np.zeros((0,), np.float32)
         carry = ckpt.fill({"carry": small}, state, run.ckpt)["carry"]
         if rows != cfg.agent.buffer_size:

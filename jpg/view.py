@@ -178,7 +178,9 @@ def bilinear(x: jax.Array, rows: jax.Array, cols: jax.Array) -> jax.Array:
     )
 
 
-def height_grid(depth: jax.Array, mask: jax.Array, theta: jax.Array, grid: int, half_px: tuple, eye_m: float) -> jax.Array:
+def height_grid(
+    depth: jax.Array, mask: jax.Array, theta: jax.Array, grid: int, half_px: tuple, eye_m: float
+) -> jax.Array:
     """The heights (metres above the floor) in the push box around the target, as a ``grid``
     x ``grid`` array in the frame turned by ``theta`` (the push policy's, :func:`aligned_to_world`):
     cell ``[i, j]`` covers the box's ``i``-th band from its top (+y of that frame) and ``j``-th

@@ -128,7 +128,9 @@ def test_a_policy_that_sees_heights_needs_the_depth_and_keeps_them_through_a_che
     assert back.heights == pol.heights and back.agent.obs_dim == pol.agent.obs_dim
     np.testing.assert_array_equal(back.greedy(actor)(z, 0.3, mask, depth), point)
     meta = ckpt.metadata(tmp_path / "p")["user"]
-    assert "heights" not in policy_lib.Policy.create(SACConfig(), True, "world", False, np.zeros(8), np.ones(8)).settings()
+    assert (
+        "heights" not in policy_lib.Policy.create(SACConfig(), True, "world", False, np.zeros(8), np.ones(8)).settings()
+    )
     meta["policy"]["heights"]["grid"] = 0  # a tampered grid is refused by name
     ckpt.save(tmp_path / "bad", 3, ckpt.restore(tmp_path / "p"), meta, keep=1)
     with pytest.raises(ckpt.CheckpointError, match="policy.heights.grid"):
@@ -151,7 +153,9 @@ def test_position_says_where_the_target_is_in_the_view_in_the_policys_frame(tmp_
     np.testing.assert_allclose(turned, want, atol=1e-6)
     np.testing.assert_allclose(np.asarray(view.view_position(jnp.zeros((32, 32)), jnp.float32(0.3))), 0.0)
     heights = policy_lib.Heights(2, (8.0, 8.0), 0.6, 0.05)
-    pol = policy_lib.Policy.create(SACConfig(hidden=(16, 16)), True, "world", False, np.zeros(8), np.ones(8), heights, True)
+    pol = policy_lib.Policy.create(
+        SACConfig(hidden=(16, 16)), True, "world", False, np.zeros(8), np.ones(8), heights, True
+    )
     assert pol.image_dim == 4 + 2 and pol.agent.obs_dim == 8 + 1 + 6
     depth = np.full((32, 32), 0.6, np.float32)
     feats = np.asarray(pol.image_features(depth, mask))
@@ -160,3 +164,14 @@ def test_position_says_where_the_target_is_in_the_view_in_the_policys_frame(tmp_
     policy_lib.save(tmp_path / "pos", pol, state.actor, 1)
     back, _ = policy_lib.load(tmp_path / "pos")
     assert back.position and back.image_dim == 6
+    meta = ckpt.metadata(tmp_path / "pos")["user"]
+    meta["policy"]["position"] = "yes"
+    ckpt.save(tmp_path / "bad", 1, ckpt.restore(tmp_path / "pos"), meta, keep=1)
+    with pytest.raises(ckpt.CheckpointError, match="policy.position"):
+        policy_lib.load(tmp_path / "bad")
+    # the position alone is read off the mask: no depth needed
+    only = policy_lib.Policy.create(
+        SACConfig(hidden=(16, 16)), True, "world", False, np.zeros(8), np.ones(8), None, True
+    )
+    a = only.greedy(only.agent.init(jax.random.PRNGKey(0)).actor)(np.zeros(8, np.float32), 0.5, mask)
+    assert a.shape == (3,) and np.all(np.abs(a) <= 1)

@@ -63,13 +63,16 @@ def test_a_checkpoint_keeps_the_buffers_stored_rows_and_old_ones_still_resume(tm
     stored = int(part.carry.buf.size)
     assert 0 < stored < cfg.agent.buffer_size and meta["buffer_rows"] == stored
     saved = ckpt.restore(folder)["carry"]  # the plain state: the buffer's rows as saved
+    assert "h" not in saved  # a policy that sees z and P alone saves its state as before it could see more
     assert all(np.shape(x)[0] == stored for x in jax.tree_util.tree_leaves(saved["buf"]["data"]))
     # a checkpoint of the earlier layout (the whole buffer, no buffer_rows) resumes the same
     old = SACRun.under(tmp_path / "old")
     old.root.mkdir(parents=True)
     (old.root / "episodes.jsonl").write_text((tmp_path / "part" / "episodes.jsonl").read_text())
     legacy = {k: v for k, v in meta.items() if k != "buffer_rows"}
-    ckpt.save(old.ckpt, meta["chunks"], {"carry": jax.device_get(part.carry)}, legacy, keep=2)
+    whole = ckpt.to_plain({"carry": part.carry})
+    del whole["carry"]["h"]
+    ckpt.save(old.ckpt, meta["chunks"], whole, legacy, keep=2)
     resumed = _run(cfg, predictor, tmp_path / "old")
     assert resumed.episodes == full.episodes
     for a, b in zip(jax.tree_util.tree_leaves(full.carry), jax.tree_util.tree_leaves(resumed.carry)):
@@ -146,7 +149,7 @@ class _ScriptedEnv:
         mask[3:5, 3:5] = visible
         return {
             "rgb": np.full((8, 8, 3), v, np.uint8),
-            "depth": np.zeros((8, 8), np.float32),
+            "depth": np.full((8, 8), 0.6 - 0.05 * p, np.float32),  # the floor 5 P cm up (0.6 m from the camera)
             "mask": mask,
         }
 
@@ -180,7 +183,8 @@ def _scripted_prob(params, z):
 
 
 _SCRIPTED_SCENE = SimpleNamespace(  # the scripted env's camera and push box, for a policy that sees heights
-    camera=SimpleNamespace(height=8, width=8, view_m=0.26, eye_height_m=0.6), push=SimpleNamespace(box_m=(0.1, 0.1, 0.05))
+    camera=SimpleNamespace(height=8, width=8, view_m=0.26, eye_height_m=0.6),
+    push=SimpleNamespace(box_m=(0.1, 0.1, 0.05)),
 )
 
 
@@ -255,18 +259,21 @@ def test_gsp_rewards_and_terminal_transitions(threshold, out_reward):
     assert eps[0]["return"] == pytest.approx(float(want_r[:3].sum()), abs=1e-5)
 
 
-def test_a_policy_that_sees_heights_stores_them_in_every_transition():
-    """heights = 2: each observation ends with the 2 x 2 grid of the push box's heights (the
-    scripted floor lies 0.6 m below the camera, 12 box heights), after the latent and P; the
-    run needs the scene's camera and push box."""
+def test_a_policy_that_sees_heights_and_position_stores_them_in_every_transition():
+    """heights = 2 and position: each observation ends with the 2 x 2 grid of the push box's
+    heights (the scripted floor stands 5 P cm high: P box heights), then the target's place in
+    the view (at its centre: 0, 0), after the latent and P, the observation's own before the
+    push and the next one's after it; the run needs the scene's camera and push box."""
     seed0 = 2_000_000
     script = {seed0: [0.2, 0.3, 0.4, 0.45], seed0 + 1: [0.1, 0.2, 0.3, 0.35]}
-    cfg = _cfg(reward="gsp", heights=2, max_pushes=3, total_steps=4, chunk_ticks=8, first_seed=seed0)
+    cfg = _cfg(reward="gsp", heights=2, position=True, max_pushes=3, total_steps=4, chunk_ticks=8, first_seed=seed0)
     d, _ = _scripted_buffer(cfg, script)
-    assert d["obs"].shape == (6, _SCRIPTED_LATENT + 1 + 4) == d["next_obs"].shape  # two episodes of 3
-    np.testing.assert_allclose(d["obs"][:, -4:], 12.0, atol=1e-5)
-    np.testing.assert_allclose(d["next_obs"][:, -4:], 12.0, atol=1e-5)
-    np.testing.assert_allclose(d["obs"][:, -5], _q([0.2, 0.3, 0.4, 0.1, 0.2, 0.3]), atol=1e-6)  # P before the heights
+    assert d["obs"].shape == (6, _SCRIPTED_LATENT + 1 + 4 + 2) == d["next_obs"].shape  # two episodes of 3
+    before, after = [0.2, 0.3, 0.4, 0.1, 0.2, 0.3], [0.3, 0.4, 0.45, 0.2, 0.3, 0.35]
+    np.testing.assert_allclose(d["obs"][:, -7], _q(before), atol=1e-6)  # P, before the heights
+    np.testing.assert_allclose(d["obs"][:, -6:-2], np.repeat(np.asarray(before)[:, None], 4, 1), atol=1e-5)
+    np.testing.assert_allclose(d["next_obs"][:, -6:-2], np.repeat(np.asarray(after)[:, None], 4, 1), atol=1e-5)
+    np.testing.assert_allclose(d["obs"][:, -2:], 0.0, atol=1e-6)
     with pytest.raises(ValueError, match="give the scene"):
         rollout.make_policy(cfg, _SCRIPTED_LATENT)
 

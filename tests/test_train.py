@@ -346,7 +346,7 @@ from jpg.eval.methods import Method, register
 
 def start(ctx):  # once per episode: ctx is a jpg.eval.methods.Context
     greedy = ctx.greedy(ctx.sac_run)  # the SAC run's mean action, jitted once per worker
-    return lambda obs, info, z, p: (greedy(z, p, obs["mask"]), {"p": 0.0})  # an extra named like a field
+    return lambda obs, info, z, p: (greedy(z, p, obs["mask"], obs["depth"]), {"p": 0.0})  # an extra named like a field
 
 
 register(Method("my_method", start, gated=True, policy="ours"))

@@ -82,7 +82,8 @@ class Context:
     acts with (None without a policy); ``eval``: the recipe's eval settings; ``scene``: the
     scene's public configuration (``jpg.sim.config.SceneConfig``: the push box, camera and
     tray, what :func:`jpg.heuristic.heuristic_point` reads); ``greedy(sac_run)``: the run's
-    jitted mean action, ``(z, p, mask) -> point``; ``policy(sac_run)``: ``(Policy, actor)``
+    jitted mean action, ``(z, p, mask, depth) -> point`` (``depth``, the observation's, is read
+    by a policy that sees the push box's heights); ``policy(sac_run)``: ``(Policy, actor)``
     (:func:`jpg.policy.load`); ``cached(key, make)``: ``make()`` made once per worker (a
     method's jitted functions); ``sim``: the env, for a method registered with
     ``privileged=True`` only (anything else that touches it gets a ``PermissionError``).
