@@ -175,3 +175,32 @@ def test_a_method_reads_the_simulator_only_when_it_declares_it(smoke_workdir):
 
 def _unregistered(name, start, **kw):  # a Method of the test's own, not in the registry
     return methods.Method(name, start, gated=True, **kw)
+
+
+def test_the_oracle_diagnostic_tries_each_push_and_puts_the_episode_back(smoke_workdir, tmp_path, monkeypatch):
+    """experiments/oracle.py (privileged): the P it predicts for the push it chose is the P the
+    episode then sees (the replay is faithful), and it is no lower than the heuristic point's."""
+    import importlib.util
+
+    monkeypatch.setattr(methods, "_REGISTRY", dict(methods._REGISTRY))  # its registration ends with the test
+    path = PLUGIN.parent / "oracle.py"
+    spec = importlib.util.spec_from_file_location("oracle_under_test", path)
+    spec.loader.exec_module(importlib.util.module_from_spec(spec))
+    assert methods.get("oracle_push").privileged and methods.get("oracle_push").gated
+
+    work = tmp_path / "w"
+    shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval"))
+    monkeypatch.setenv("JPG_ORACLE_WORKDIR", str(work))
+    recipe = from_dict(Recipe, json.loads((work / "recipe.json").read_text()))
+    worker = Worker(work, recipe)
+    try:
+        seed = recipe.seeds.validation[0]
+        rec = worker.episode(Run("oracle_push", "oracle_push"), seed, tau=1.01, max_pushes=2)
+        ex = rec["extras"]
+        assert rec["pushes"] == 2 and len(ex["p_try"]) == 2
+        if not rec["out_of_workspace"]:
+            assert ex["p_try"] == rec["p"][1:]  # bit for bit: the episode pushed where it tried
+        assert all(a >= b for a, b in zip(ex["p_try"], ex["p_heuristic"]))
+        assert all(0 <= c <= 16 for c in ex["chosen"])
+    finally:
+        worker.close()
