@@ -185,8 +185,10 @@ def test_the_oracle_diagnostic_tries_each_push_and_puts_the_episode_back(smoke_w
     monkeypatch.setattr(methods, "_REGISTRY", dict(methods._REGISTRY))  # its registration ends with the test
     path = PLUGIN.parent / "oracle.py"
     spec = importlib.util.spec_from_file_location("oracle_under_test", path)
-    spec.loader.exec_module(importlib.util.module_from_spec(spec))
+    oracle = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(oracle)
     assert methods.get("oracle_push").privileged and methods.get("oracle_push").gated
+    monkeypatch.setattr(oracle, "CANDIDATES", 3)  # 3 uniform points and the heuristic's: the test's time
 
     work = tmp_path / "w"
     shutil.copytree(smoke_workdir, work, ignore=shutil.ignore_patterns("data", "eval"))
@@ -201,6 +203,6 @@ def test_the_oracle_diagnostic_tries_each_push_and_puts_the_episode_back(smoke_w
         if not rec["out_of_workspace"]:
             assert ex["p_try"] == rec["p"][1:]  # bit for bit: the episode pushed where it tried
         assert all(a >= b for a, b in zip(ex["p_try"], ex["p_heuristic"]))
-        assert all(0 <= c <= 16 for c in ex["chosen"])
+        assert all(0 <= c <= 3 for c in ex["chosen"])
     finally:
         worker.close()
