@@ -53,6 +53,7 @@ uninterrupted one.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 import math
@@ -65,7 +66,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
+from flax import serialization, struct
 from jax.experimental import io_callback
 
 from jpg import ckpt, plots, replay
@@ -101,6 +102,22 @@ class Carry(struct.PyTreeNode):
     ep_return: jax.Array
     env_steps: jax.Array  # pushes made in the whole run
     metrics: dict  # the last update's figures (METRICS)
+
+
+def _carry_state(c: Carry) -> dict:
+    """A :class:`Carry`'s checkpoint state: its fields in order, without ``h`` where it is
+    empty (a policy that sees z and P alone), so such a run saves the state it saved before
+    policies could see more (bit for bit) and resumes from a checkpoint made then."""
+    names = [f.name for f in dataclasses.fields(c)]
+    return {n: serialization.to_state_dict(getattr(c, n)) for n in names if n != "h" or np.size(c.h)}
+
+
+def _carry_from_state(c: Carry, state: dict) -> Carry:
+    names = [f.name for f in dataclasses.fields(c) if f.name != "h" or "h" in state]
+    return c.replace(**{n: serialization.from_state_dict(getattr(c, n), state[n], name=n) for n in names})
+
+
+serialization.register_serialization_state(Carry, _carry_state, _carry_from_state, override=True)
 
 
 def make_policy(
@@ -358,12 +375,7 @@ def train(
         # the buffer is saved with its stored rows only (older checkpoints: all of them)
         rows = int(meta.get("buffer_rows", carry.buf.capacity))
         small = carry.replace(buf=replay.first_rows(carry.buf, rows))
-        state = ckpt.restore(run.ckpt)
-        if (
-            isinstance(state, dict) and isinstance(state.get("carry"), dict) and "h" not in state["carry"]
-        ):  # saved before the policy could see more than z and P: it saw nothing else
-            state["carry"]["h"] = np.zeros((0,), np.float32)
-        carry = ckpt.fill({"carry": small}, state, run.ckpt)["carry"]
+        carry = ckpt.restore(run.ckpt, template={"carry": small})["carry"]
         if rows != cfg.agent.buffer_size:
             carry = carry.replace(buf=replay.pad(carry.buf, cfg.agent.buffer_size))
         host.restore(meta["host"])
@@ -411,10 +423,8 @@ def train(
                     "config": to_dict(cfg),
                     "buffer_rows": int(carry.buf.size),  # the buffer's stored rows: all it saves
                 }
-                kept = ckpt.to_plain({"carry": carry.replace(buf=replay.filled(carry.buf))})
-                if not policy.image_dim:  # as saved before the policy could see more than z and P
-                    del kept["carry"]["h"]
-                ckpt.save(run.ckpt, chunks_done, kept, meta, keep=2)
+                kept = carry.replace(buf=replay.filled(carry.buf))
+                ckpt.save(run.ckpt, chunks_done, {"carry": jax.device_get(kept)}, meta, keep=2)
                 if stop_after_chunks is not None and ran >= stop_after_chunks:
                     break
     bar.close()

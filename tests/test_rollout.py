@@ -70,9 +70,7 @@ def test_a_checkpoint_keeps_the_buffers_stored_rows_and_old_ones_still_resume(tm
     old.root.mkdir(parents=True)
     (old.root / "episodes.jsonl").write_text((tmp_path / "part" / "episodes.jsonl").read_text())
     legacy = {k: v for k, v in meta.items() if k != "buffer_rows"}
-    whole = ckpt.to_plain({"carry": part.carry})
-    del whole["carry"]["h"]
-    ckpt.save(old.ckpt, meta["chunks"], whole, legacy, keep=2)
+    ckpt.save(old.ckpt, meta["chunks"], {"carry": jax.device_get(part.carry)}, legacy, keep=2)
     resumed = _run(cfg, predictor, tmp_path / "old")
     assert resumed.episodes == full.episodes
     for a, b in zip(jax.tree_util.tree_leaves(full.carry), jax.tree_util.tree_leaves(resumed.carry)):
@@ -371,3 +369,27 @@ def test_runs_that_differ_in_thresholds_rewards_or_learning_start_share_one_comp
     rollout.make_chunk(wide, rollout.make_policy(wide, latent), rollout.PushHost(env, 0, 3), enc, prob)
     assert len(set(rollout._CHUNKS) - shared) == 1
     env.close()
+
+
+def test_the_carry_saves_h_only_where_the_policy_sees_more_than_z_and_p():
+    """A checkpoint of a run whose policy sees z and P alone holds no ``h`` (the state saved
+    before policies could see more, bit for bit, and such a checkpoint restores); with heights,
+    ``h`` is saved and restored with its values."""
+    import jax
+    from flax import serialization
+
+    from jpg.sac import SAC
+
+    cfg = _cfg()
+    agent = SAC(cfg.agent, _SCRIPTED_LATENT + 1, 3)
+    plain = rollout.init_carry(cfg, agent, _SCRIPTED_LATENT, jax.random.PRNGKey(0))
+    state = serialization.to_state_dict(plain)
+    assert "h" not in state and list(state)[:5] == ["sac", "buf", "key", "z", "p"]
+    back = serialization.from_state_dict(plain, state)
+    assert back.h.shape == (0,)
+    seeing = rollout.init_carry(cfg, agent, _SCRIPTED_LATENT, jax.random.PRNGKey(0), image_dim=4)
+    seeing = seeing.replace(h=seeing.h + np.arange(4, dtype=np.float32))
+    state = serialization.to_state_dict(seeing)
+    np.testing.assert_array_equal(state["h"], [0, 1, 2, 3])
+    zeroed = seeing.replace(h=seeing.h * 0)
+    np.testing.assert_array_equal(serialization.from_state_dict(zeroed, state).h, [0, 1, 2, 3])
