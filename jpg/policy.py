@@ -67,7 +67,7 @@ class Policy:
     ) -> Policy:
         z_mean = np.asarray(z_mean, np.float32)
         z_std = np.asarray(z_std, np.float32)
-        extra = (heights.grid**2 if heights is not None else 0) + (2 if position else 0)
+        extra = _image_dim(heights, position)
         agent = SAC(agent_cfg, len(z_mean) + (1 if uses_p else 0) + extra, ACTION_DIM)
         return cls(agent, uses_p, action_frame, aligned, z_mean, z_std, heights, bool(position))
 
@@ -78,7 +78,7 @@ class Policy:
     @property
     def image_dim(self) -> int:
         """The length of :meth:`image_features`' vector (0 for a policy that sees the latent alone)."""
-        return (0 if self.heights is None else self.heights.grid**2) + (2 if self.position else 0)
+        return _image_dim(self.heights, self.position)
 
     def image_features(self, depth: jax.Array | None, mask: jax.Array) -> jax.Array:
         """What the policy sees of the observation besides the latent (and P), from its depth
@@ -187,6 +187,11 @@ class Heights:
         return {"grid": self.grid, "half_px": list(self.half_px), "eye_m": self.eye_m, "scale_m": self.scale_m}
 
 
+def _image_dim(heights: Heights | None, position: bool) -> int:
+    """How many numbers a policy sees besides z and P (:meth:`Policy.image_features`)."""
+    return (0 if heights is None else heights.grid**2) + (2 if position else 0)
+
+
 def _on_numpy(fn, needs_depth: bool, *params):
     """``fn(*params, z, p, mask, key, depth)`` (jitted) as ``(z, p, mask, key=None, depth=None)
     -> float32 numpy``: the latent and P given as arrays or floats, the result brought back to
@@ -227,7 +232,7 @@ def pusher(workdir: str | Path | None = None, run: str = "ours"):
 def from_settings(s: dict, source: str | None = None) -> Policy:
     agent_cfg = from_dict(SACConfig, s["agent"], source=source)
     hs = s.get("heights")
-    heights = None if hs is None else Heights(hs["grid"], tuple(hs["half_px"]), hs["eye_m"], hs["scale_m"])
+    heights = None if hs is None else Heights(hs["grid"], hs["half_px"], hs["eye_m"], hs["scale_m"])
     return Policy.create(
         agent_cfg,
         s["uses_p"],

@@ -362,8 +362,7 @@ def train(
         run = replace(run, ckpt=Path(ckpt_dir))
     run.root.mkdir(parents=True, exist_ok=True)
     latent_dim = predictor.ae_cfg.latent_dim
-    scene = env.cfg if cfg.heights else None
-    policy = make_policy(cfg, latent_dim, predictor.ae_cfg.align_to_target, z_mean, z_std, scene)
+    policy = make_policy(cfg, latent_dim, predictor.ae_cfg.align_to_target, z_mean, z_std, env.cfg)
     agent = policy.agent
     host = PushHost(env, cfg.first_seed, cfg.max_pushes, cfg.grasp_reward if cfg.reward == "latent" else 0.0)
     encode, prob = predictor.pure_functions()
