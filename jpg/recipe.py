@@ -94,7 +94,9 @@ class EvalConfig:
     recipe is loaded, so a plugin's method needs its plugin loaded first). ``budgets``: the
     gated methods again at these push budgets, each at its own tau, on the validation
     scenes (results.json's ``budgets``). ``case_variants``: how many variants of each
-    hand-built case every method plays (``cases``; 0: none). ``retry_actions``: the budget
+    hand-built case every method plays (``cases``; 0: none), variants ``case_first_variant``
+    onward (:meth:`case_variant_ids`: another first variant gives other layouts of the same
+    cases, for a table whose cases no earlier table played). ``retry_actions``: the budget
     of the retry protocol's table (``retry``; 0: none): after a missed grasp the episode
     goes on, pushes and grasps both counted, until the target is lifted or that many
     actions are spent (:meth:`jpg.eval.episodes.Worker.episode`). ``look``: see
@@ -112,6 +114,7 @@ class EvalConfig:
     heuristic_below_top_m: float = field(default=0.01, metadata=bounds(0.0, 0.1))
     budgets: tuple[int, ...] = field(default=(), metadata=bounds(1, 50))  # other gated budgets, on validation
     case_variants: int = field(default=12, metadata=bounds(0, 1000))  # per hand-built case (jpg.eval.cases)
+    case_first_variant: int = field(default=0, metadata=bounds(0, 1_000_000))  # the variants' first index
     retry_actions: int = field(default=10, metadata=bounds(0, 50))  # the retry protocol's budget (0: no table)
     # what the look at the test scenes is, where the ledger cannot find it (jpg.eval.ledger.GIVEN):
     # "auto" finds it; "regression check" declares other models' look at used test scenes
@@ -126,6 +129,10 @@ class EvalConfig:
         if len(set(self.methods)) != len(self.methods):
             return f"'methods' lists a method twice: {list(self.methods)}"
         return None
+
+    def case_variant_ids(self) -> range:
+        """The variant indices every hand-built case is played on (:func:`jpg.eval.cases.scene`)."""
+        return range(self.case_first_variant, self.case_first_variant + self.case_variants)
 
     def pushes(self, method: str) -> int:
         """The most pushes an episode of ``method`` may make."""

@@ -367,7 +367,7 @@ def cases_table(workdir: Path, recipe: Recipe, taus: dict, progress: bool = True
     ours against it on the same variants (:func:`jpg.eval.stats.paired_scenes`: ``diff``,
     ``ci_scenes``, ``p_scenes``, the variants standing for scenes)."""
     cfg = recipe.eval
-    variants = range(cfg.case_variants)
+    variants = cfg.case_variant_ids()
     if not variants:
         return {}
     jobs = {
@@ -436,7 +436,7 @@ def retry_table(workdir, recipe: Recipe, taus: dict, seeds: list[int], progress=
     n = cfg.retry_actions
     if not n:
         return {}
-    where = [(None, s) for s in seeds] + [(c, k) for c in cases_lib.CASES for k in range(cfg.case_variants)]
+    where = [(None, s) for s in seeds] + [(c, k) for c in cases_lib.CASES for k in cfg.case_variant_ids()]
     jobs = {
         m: [Job(r, s, taus[m], cfg.pushes(m), c, n) for r in _distinct(m, runs_of(recipe, m)) for c, s in where]
         for m in cfg.methods

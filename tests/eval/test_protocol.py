@@ -298,3 +298,32 @@ def test_smoke_results_hold_the_yardstick(smoke_workdir):
             if m != "ours":
                 assert v["paired"]["diff"] == pytest.approx(row["ours"]["tcr"] - v["tcr"])
     assert (smoke_workdir / "figures" / "frontier_gap.png").stat().st_size > 10_000
+
+
+def test_the_cases_and_retry_tables_play_the_variants_from_case_first_variant(monkeypatch, tmp_path):
+    from dataclasses import replace
+
+    from jpg.eval import cases
+    from jpg.recipe import load_recipe
+
+    smoke = load_recipe("train/smoke.toml")
+    lean = replace(smoke.eval, methods=("heuristic", "direct"), case_variants=2, case_first_variant=7)
+    recipe = replace(smoke, eval=lean)
+    asked = []
+
+    def fake_run_jobs(workdir, recipe, jobs, progress=True, executor=None):
+        asked.extend(jobs)
+        record = {"grasp_success": True, "grasps": [True], "actions": 1, "pushes": 0, "out_of_workspace": False}
+        return dict.fromkeys(jobs, record)
+
+    monkeypatch.setattr(protocol, "run_jobs", fake_run_jobs)
+    taus = dict.fromkeys(recipe.eval.methods, 0.5)
+    table = protocol.cases_table(tmp_path, recipe, taus, progress=False)
+    assert {(j.case, j.seed) for j in asked} == {(c, k) for c in cases.CASES for k in (7, 8)}
+    assert table["lone"]["direct"]["n"] == 2
+    asked.clear()
+    retry = protocol.retry_table(tmp_path, recipe, taus, [3000100], progress=False)
+    assert {(j.case, j.seed) for j in asked} == {(None, 3000100)} | {(c, k) for c in cases.CASES for k in (7, 8)}
+    assert retry["cases"]["grid"]["heuristic"]["episodes"] == 2
+    # the default keeps the variants every earlier table played: 0 onward
+    assert list(smoke.eval.case_variant_ids()) == list(range(smoke.eval.case_variants))
