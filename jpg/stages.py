@@ -28,7 +28,7 @@ from jpg import executor as executor_lib
 from jpg import files as files_lib
 from jpg import gsp as gsp_lib
 from jpg.config import ConfigError, read_json, to_dict
-from jpg.eval import protocol
+from jpg.eval import prefetch, protocol
 from jpg.eval import report as eval_report
 from jpg.executor import Executor
 from jpg.predictor import load_autoencoder, load_gsp
@@ -195,7 +195,9 @@ def _sac_folders(wd: Workdir, name: str) -> list[Path]:
 
 def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True, executor: Executor | None = None) -> dict:
     """Train ours (GSP reward) and the sac_no_gsp baseline, once per training seed, in parallel
-    on the executor's workers."""
+    on the executor's workers. On a local executor a worker with no run left to take runs
+    the eval stage's validation sweeps of the methods without a policy meanwhile, into the
+    eval cache (:mod:`jpg.eval.prefetch`; how many records: ``eval_records_beside``)."""
     wd = Workdir(workdir)
     t0 = time.perf_counter()
     mean, std = _latent_norm(wd)
@@ -213,9 +215,13 @@ def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
             jobs.append(
                 (str(resolve_scene(recipe.collect.scene)), run.cfg, run.name, where, files, mean, std, local_bar, i)
             )
-        out = {}
+        out, beside = {}, 0
+        if ex.kind == "local":  # a worker with no run left to take runs the eval's policy-free sweeps meanwhile
+            results, beside = prefetch.beside(ex, _train_policy, jobs, wd.root, recipe)
+        else:
+            results = ex.map(_train_policy, jobs)
         bar = progress_bar(total=len(jobs), desc="sac: runs", unit="run", progress=progress and ex.kind != "local")
-        for run, res in zip(specs, ex.map(_train_policy, jobs)):
+        for run, res in zip(specs, results):
             if "files" in res:
                 executor_lib.unpack(res["files"], wd.root)
             out[run.name] = res["summary"]
@@ -223,7 +229,7 @@ def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
         bar.close()
     runs = {r.name: rollout.read_episodes(wd.sac(r.name).episodes) for r in specs}
     rollout.plot_curves(runs, wd.figure("sac_reward"), wd.figure("grasp_success_training"))
-    return {**out, "seconds": time.perf_counter() - t0}
+    return {**out, "eval_records_beside": beside, "seconds": time.perf_counter() - t0}
 
 
 def _executor(recipe: Recipe, executor: Executor | None):

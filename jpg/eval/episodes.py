@@ -97,6 +97,19 @@ def runs_of(recipe: Recipe, method: str) -> list[Run]:
     return [Run(method, method + s.name[len(m.policy) :], s.name) for s in recipe.sac_runs(m.policy)]
 
 
+def sweep_taus(recipe: Recipe) -> list[float]:
+    """The taus a gated method's validation sweep runs at: ``eval.sweep_taus`` and ``eval.tau_threshold``."""
+    return sorted(set(recipe.eval.sweep_taus) | {recipe.eval.tau_threshold})
+
+
+def sweep_jobs(recipe: Recipe, methods: list[str]) -> list[Job]:
+    """The validation sweep's jobs of the gated ``methods``: every run, tau and validation scene."""
+    seeds, taus = recipe.validation_seeds(), sweep_taus(recipe)
+    return [
+        Job(r, s, t, recipe.eval.pushes(m)) for m in methods for r in runs_of(recipe, m) for t in taus for s in seeds
+    ]
+
+
 def settings_of(method: str, recipe: Recipe) -> dict:
     """The settings an episode of ``method`` runs with (:attr:`Method.settings`), and for a
     plugin's method the sha256 of the plugin's source (``plugin_sha256``): an edited plugin
@@ -414,17 +427,37 @@ def read_cache(path: Path) -> dict[tuple, list[dict]]:
     return out
 
 
-def run_jobs(
-    workdir: Path, recipe: Recipe, jobs: list[Job], progress: bool = True, executor: Executor | None = None
-) -> dict[Job, dict]:
-    """Run episode jobs on the executor's workers (default: one made from the recipe's
-    ``[run]``), each finished episode appended to the cache at once; returns every job's
-    record, cached or new. Jobs on the recipe's test scenes are refused outside an open
-    :func:`jpg.eval.ledger.test_look`, which records the look in the test ledger."""
-    lo, hi = recipe.seeds.test
-    test = [j for j in jobs if j.case is None and lo <= j.seed <= hi]
-    if test:
-        ledger.check_open(workdir, f"{len(test)} of these jobs' scenes (scene {test[0].seed}, ...)")
+@dataclass
+class Plan:
+    """What :func:`run_jobs` finds for ``jobs`` before running any: ``done`` (each job's cached
+    record, or one served by a cached episode at another tau, already written to the cache),
+    ``todo`` (the rest, in :func:`_groups`), and what a record written for them carries."""
+
+    cache: Path
+    done: dict
+    todo: list
+    prov: dict
+
+    def groups(self) -> list[tuple[Job, ...]]:
+        return _groups(self.todo)
+
+    def write(self, f, group: tuple[Job, ...], recs: list[dict]) -> None:
+        """The records a worker made for ``group`` (:func:`_group_job`), into the open cache
+        ``f`` and ``done``."""
+        for job, rec in zip(group, recs):
+            rec["provenance"] = self.prov[job.run.name]
+            if job.case is not None:  # what the cache is read by (Job.index)
+                rec["case"] = job.case
+            if job.actions is not None:
+                rec["retry_actions"] = job.actions
+            f.write(json.dumps(rec) + "\n")
+            self.done[job] = rec
+        f.flush()
+
+
+def plan(workdir: Path, recipe: Recipe, jobs: list[Job]) -> Plan:
+    """The jobs' cached records and those still to run (:class:`Plan`); a job served by a
+    cached episode at another tau gets its record written to the cache here."""
     wd = Workdir(workdir)
     cache_path = wd.eval_episodes
     cache_path.parent.mkdir(parents=True, exist_ok=True)
@@ -449,36 +482,51 @@ def run_jobs(
         src = next((r for r in pool if _matches(r, settings[j.run.method], prov[j.run.name]) and serves(r, j)), None)
         if src is not None:
             served[j] = _at(src, j.tau)
-    todo = [j for j in todo if j not in served]
-    bar = progress_bar(
-        total=len(jobs), initial=len(jobs) - len(todo), desc="eval: episodes", unit="ep", progress=progress
-    )
     if served:
         with open(cache_path, "a") as f:
             f.writelines(json.dumps(rec) + "\n" for rec in served.values())
         done |= served
-    if todo:
-        models = executor_lib.pack(wd.root, [wd.ae, wd.gsp])  # every method needs them
+    return Plan(cache_path, done, [j for j in todo if j not in served], prov)
+
+
+def worker_args(workdir: Path, recipe: Recipe, policies: bool = True) -> tuple:
+    """The arguments of a worker's initializer (:func:`_init_worker`): the models it acts with
+    (the trained policies too with ``policies``), the recipe and the plugins."""
+    wd = Workdir(workdir)
+    models = executor_lib.pack(wd.root, [wd.ae, wd.gsp])  # every method needs them
+    if policies:
         models |= executor_lib.pack(wd.root, [wd.policies], missing_ok=True)  # the methods that push by a policy
+    return models, absolute_scene(recipe), methods_lib.plugins()
+
+
+def run_jobs(
+    workdir: Path, recipe: Recipe, jobs: list[Job], progress: bool = True, executor: Executor | None = None
+) -> dict[Job, dict]:
+    """Run episode jobs on the executor's workers (default: one made from the recipe's
+    ``[run]``), each finished episode appended to the cache at once; returns every job's
+    record, cached or new. Jobs on the recipe's test scenes are refused outside an open
+    :func:`jpg.eval.ledger.test_look`, which records the look in the test ledger."""
+    lo, hi = recipe.seeds.test
+    test = [j for j in jobs if j.case is None and lo <= j.seed <= hi]
+    if test:
+        ledger.check_open(workdir, f"{len(test)} of these jobs' scenes (scene {test[0].seed}, ...)")
+    todo = plan(workdir, recipe, jobs)
+    bar = progress_bar(
+        total=len(jobs), initial=len(jobs) - len(todo.todo), desc="eval: episodes", unit="ep", progress=progress
+    )
+    if todo.todo:
         own = executor is None
         executor = Executor(recipe.run) if own else executor
-        init_args = (models, absolute_scene(recipe), methods_lib.plugins())
         try:
-            groups = _groups(todo)  # one job per group but for a sweep's taus
-            with open(cache_path, "a") as f:
-                for group, recs in zip(groups, executor.map(_group_job, groups, _init_worker, init_args)):
-                    for job, rec in zip(group, recs):
-                        rec["provenance"] = prov[job.run.name]
-                        if job.case is not None:  # what the cache is read by (Job.index)
-                            rec["case"] = job.case
-                        if job.actions is not None:
-                            rec["retry_actions"] = job.actions
-                        f.write(json.dumps(rec) + "\n")
-                        done[job] = rec
-                    f.flush()
+            groups = todo.groups()  # one job per group but for a sweep's taus
+            with open(todo.cache, "a") as f:
+                for group, recs in zip(
+                    groups, executor.map(_group_job, groups, _init_worker, worker_args(workdir, recipe))
+                ):
+                    todo.write(f, group, recs)
                     bar.update(len(group))
         finally:
             if own:
                 executor.close()
     bar.close()
-    return {j: done[j] for j in jobs}
+    return {j: todo.done[j] for j in jobs}

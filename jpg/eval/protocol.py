@@ -26,7 +26,7 @@ import numpy as np
 from jpg.eval import cases as cases_lib
 from jpg.eval import ledger
 from jpg.eval import methods as methods_lib
-from jpg.eval.episodes import Job, Worker, provenance, run_jobs, runs_of
+from jpg.eval.episodes import Job, Worker, provenance, run_jobs, runs_of, sweep_jobs, sweep_taus
 from jpg.eval.methods import REFERENCE
 from jpg.eval.results import Results
 from jpg.eval.stats import (
@@ -114,9 +114,8 @@ def _sweeps(workdir: Path, recipe: Recipe, methods: list[str], progress: bool, e
     val_seeds = recipe.validation_seeds()
     if not val_seeds:
         return {m: ([], {}) for m in methods}
-    taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
-    jobs = [Job(r, s, t, cfg.pushes(m)) for m in methods for r in runs_of(recipe, m) for t in taus for s in val_seeds]
-    recs = run_jobs(workdir, recipe, list(dict.fromkeys(jobs)), progress, executor)
+    taus = sweep_taus(recipe)
+    recs = run_jobs(workdir, recipe, list(dict.fromkeys(sweep_jobs(recipe, methods))), progress, executor)
     out = {}
     for m in methods:
         runs, budget, sweep = _distinct(m, runs_of(recipe, m)), cfg.pushes(m), []
@@ -393,7 +392,7 @@ def _sweep_arrays(recipe: Recipe, method: str, recs: dict) -> dict:
     """A gated method's validation sweep as arrays: ``{"taus", "success", "pushes"}``, the
     last two ``(taus, runs, scenes)`` (:func:`jpg.eval.stats.matched_apc_gap`'s input)."""
     cfg = recipe.eval
-    taus = sorted(set(cfg.sweep_taus) | {cfg.tau_threshold})
+    taus = sweep_taus(recipe)
     runs, seeds, budget = _distinct(method, runs_of(recipe, method)), recipe.validation_seeds(), cfg.pushes(method)
 
     def arr(key):
