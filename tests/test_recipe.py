@@ -72,12 +72,17 @@ def test_the_recipes_are_found():
 
 
 def test_a_variant_recipe_is_its_base_with_its_own_keys(tmp_path):
-    """train/seeds3.toml names train/default.toml as its base and three keys of its own; the
+    """train/seeds3.toml names train/default.toml as its base and keys of its own; the
     rest, at every depth, is the default's (jpg.config.read_toml). So for a variant of a variant."""
     default = train.load_recipe(RECIPES_DIR / "default.toml")
     seeds3 = train.load_recipe(RECIPES_DIR / "seeds3.toml")
     assert seeds3 == replace(
-        default, name="seeds3", training_seeds=(0, 1, 2), eval=replace(default.eval, validation_scenes=200)
+        default,
+        name="seeds3",
+        training_seeds=(0, 1, 2),
+        seeds=replace(default.seeds, test=(3000100, 3999999)),
+        sac=replace(default.sac, heights=0, position=False, out_reward=-1.0),
+        eval=replace(default.eval, validation_scenes=200),
     )
     (tmp_path / "once.toml").write_text(f'base = "{RECIPES_DIR / "seeds3.toml"}"\n[sac]\nckpt_every = 3\n')
     (tmp_path / "twice.toml").write_text('base = "once.toml"\nname = "twice"\n[sac]\nreward_threshold = 0.7\n')
