@@ -22,7 +22,7 @@ def test_exported_weights_predict_as_the_run_did(smoke_workdir, tmp_path, env):
         assert shipped(obs["rgb"], obs["depth"], obs["mask"]) == run(obs["rgb"], obs["depth"], obs["mask"])
     pol, actor = policy.load(tmp_path / "policy" / "ours")
     z = shipped.encode(obs["rgb"], obs["depth"], obs["mask"])
-    a = pol.greedy(actor)(z, 0.3, obs["mask"])
+    a = pol.greedy(actor)(z, 0.3, obs["mask"], obs["depth"])
     assert a.shape == (3,) and np.all(np.abs(a) <= 1)
     assert "Table I" in (tmp_path / "CARD.md").read_text()
     assert weights.main(["export", "--workdir", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2

@@ -98,13 +98,13 @@ def test_a_plugin_outside_jpg_adds_a_method(smoke_workdir, tmp_path):
         pol, actor = worker.policy("ours")
         obs, _ = worker.env.reset(seed=seed)
         z = worker.predictor.encode(obs["rgb"], obs["depth"], obs["mask"])
-        greedy = pol.greedy(actor)(z, 0.2, obs["mask"])
+        greedy = pol.greedy(actor)(z, 0.2, obs["mask"], obs["depth"])
         push = m.start(worker.context(m, "ours", seed))
         a0, e0 = push(obs, {}, z, 0.2)
         a1, e1 = push(obs, {}, z, 0.2)  # P where it was: a sample
         a2, e2 = push(obs, {}, z, 0.5)  # P moved: the mean again
         np.testing.assert_array_equal(a0, greedy)
-        np.testing.assert_array_equal(a2, pol.greedy(actor)(z, 0.5, obs["mask"]))  # ours sees P
+        np.testing.assert_array_equal(a2, pol.greedy(actor)(z, 0.5, obs["mask"], obs["depth"]))  # ours sees P
         assert (e0, e1, e2) == ({"resampled": False}, {"resampled": True}, {"resampled": False})
         assert np.abs(a1 - greedy).max() > 1e-3 and np.all(np.abs(a1) <= 1)
         # a whole episode: the record carries the plugin's extras, one per push
