@@ -57,7 +57,8 @@ def beside(ex: Executor, fn: Callable, items: list, workdir: Path, recipe: Recip
     left to take, the :func:`jobs` not yet cached, until the last item is done; returns the
     items' results in order and how many episode records were made. A local executor only
     (a Ray cluster's idle CPUs are another job's)."""
-    todo = episodes.plan(workdir, recipe, jobs(recipe)) if ex.kind == "local" else None
+    free = jobs(recipe) if ex.kind == "local" else []
+    todo = episodes.plan(workdir, recipe, free) if free else None
     groups = todo.groups() if todo is not None else []
     if not groups:
         return list(ex.map(fn, items)), 0
