@@ -215,11 +215,9 @@ def stage_sac(recipe: Recipe, workdir: Path, progress: bool = True, executor: Ex
             jobs.append(
                 (str(resolve_scene(recipe.collect.scene)), run.cfg, run.name, where, files, mean, std, local_bar, i)
             )
-        out, beside = {}, 0
-        if ex.kind == "local":  # a worker with no run left to take runs the eval's policy-free sweeps meanwhile
-            results, beside = prefetch.beside(ex, _train_policy, jobs, wd.root, recipe)
-        else:
-            results = ex.map(_train_policy, jobs)
+        out = {}
+        # on a local pool, a worker with no run left to take runs the eval's policy-free sweeps meanwhile
+        results, beside = prefetch.beside(ex, _train_policy, jobs, wd.root, recipe)
         bar = progress_bar(total=len(jobs), desc="sac: runs", unit="run", progress=progress and ex.kind != "local")
         for run, res in zip(specs, results):
             if "files" in res:

@@ -103,11 +103,13 @@ def sweep_taus(recipe: Recipe) -> list[float]:
 
 
 def sweep_jobs(recipe: Recipe, methods: list[str]) -> list[Job]:
-    """The validation sweep's jobs of the gated ``methods``: every run, tau and validation scene."""
+    """The validation sweep's jobs of the gated ``methods``: every run, tau and validation scene,
+    each once (a method without a policy has one run for all training seeds)."""
     seeds, taus = recipe.validation_seeds(), sweep_taus(recipe)
-    return [
+    every = (
         Job(r, s, t, recipe.eval.pushes(m)) for m in methods for r in runs_of(recipe, m) for t in taus for s in seeds
-    ]
+    )
+    return list(dict.fromkeys(every))
 
 
 def settings_of(method: str, recipe: Recipe) -> dict:
@@ -510,23 +512,23 @@ def run_jobs(
     test = [j for j in jobs if j.case is None and lo <= j.seed <= hi]
     if test:
         ledger.check_open(workdir, f"{len(test)} of these jobs' scenes (scene {test[0].seed}, ...)")
-    todo = plan(workdir, recipe, jobs)
+    planned = plan(workdir, recipe, jobs)
     bar = progress_bar(
-        total=len(jobs), initial=len(jobs) - len(todo.todo), desc="eval: episodes", unit="ep", progress=progress
+        total=len(jobs), initial=len(jobs) - len(planned.todo), desc="eval: episodes", unit="ep", progress=progress
     )
-    if todo.todo:
+    if planned.todo:
         own = executor is None
         executor = Executor(recipe.run) if own else executor
         try:
-            groups = todo.groups()  # one job per group but for a sweep's taus
-            with open(todo.cache, "a") as f:
+            groups = planned.groups()  # one job per group but for a sweep's taus
+            with open(planned.cache, "a") as f:
                 for group, recs in zip(
                     groups, executor.map(_group_job, groups, _init_worker, worker_args(workdir, recipe))
                 ):
-                    todo.write(f, group, recs)
+                    planned.write(f, group, recs)
                     bar.update(len(group))
         finally:
             if own:
                 executor.close()
     bar.close()
-    return {j: todo.done[j] for j in jobs}
+    return {j: planned.done[j] for j in jobs}

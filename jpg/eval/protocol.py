@@ -115,7 +115,7 @@ def _sweeps(workdir: Path, recipe: Recipe, methods: list[str], progress: bool, e
     if not val_seeds:
         return {m: ([], {}) for m in methods}
     taus = sweep_taus(recipe)
-    recs = run_jobs(workdir, recipe, list(dict.fromkeys(sweep_jobs(recipe, methods))), progress, executor)
+    recs = run_jobs(workdir, recipe, sweep_jobs(recipe, methods), progress, executor)
     out = {}
     for m in methods:
         runs, budget, sweep = _distinct(m, runs_of(recipe, m)), cfg.pushes(m), []
