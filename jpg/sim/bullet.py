@@ -45,4 +45,22 @@ with quiet_c_output():
 import pybullet_data  # noqa: E402
 from pybullet_utils import bullet_client  # noqa: E402
 
-__all__ = ["bullet_client", "pybullet", "pybullet_data", "quiet_c_output"]
+
+class Client(bullet_client.BulletClient):
+    """A ``BulletClient`` that looks each PyBullet function up once.
+
+    ``BulletClient`` builds a new partial function (with its client id) on every attribute
+    access, through ``inspect``: in a step loop that is a few microseconds per call, a few
+    per cent of the env's time. Here the first lookup of a name is kept on the instance, so
+    later ones are plain attribute reads; the calls and their results are the same.
+    ``disconnect`` is looked up afresh each time (``BulletClient`` marks the client gone).
+    """
+
+    def __getattr__(self, name):
+        attribute = super().__getattr__(name)
+        if name != "disconnect" and not name.startswith("__"):
+            self.__dict__[name] = attribute
+        return attribute
+
+
+__all__ = ["Client", "bullet_client", "pybullet", "pybullet_data", "quiet_c_output"]

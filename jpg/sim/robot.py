@@ -49,6 +49,13 @@ ARM_POSITION_GAIN = 0.3  # PyBullet default 0.1 lags ~1.4 cm behind a 0.5 m/s ta
 TIP_FORCE_NM = 2.0
 
 
+# The motor commands' joint lists and constant vectors, built once (sent every step).
+_ARM_AND_YAW = [*ARM_JOINTS, GRIPPER_YAW_JOINT]
+_FINGERS_AND_TIPS = [*FINGER_JOINTS, *TIP_JOINTS]
+_ARM_FORCES = [ARM_FORCE_N] * len(_ARM_AND_YAW)
+_ARM_GAINS = [ARM_POSITION_GAIN] * len(_ARM_AND_YAW)
+
+
 def tip_drop(angle: float) -> float:
     """Vertical distance from the wrist down to the fingertips' end at finger angle ``angle``."""
     return TIP_DROP_M - TIP_DROP_QUAD * angle * angle
@@ -115,16 +122,16 @@ class Kuka:
         pb = self.pb
         pb.setJointMotorControlArray(
             self.uid,
-            list(ARM_JOINTS) + [GRIPPER_YAW_JOINT],
+            _ARM_AND_YAW,
             pb.POSITION_CONTROL,
             targetPositions=self._arm_targets + [self.gripper_yaw],
-            forces=[ARM_FORCE_N] * 8,
-            positionGains=[ARM_POSITION_GAIN] * 8,
+            forces=_ARM_FORCES,
+            positionGains=_ARM_GAINS,
         )
         a = self.finger_angle
         pb.setJointMotorControlArray(
             self.uid,
-            list(FINGER_JOINTS) + list(TIP_JOINTS),
+            _FINGERS_AND_TIPS,
             pb.POSITION_CONTROL,
             targetPositions=[-a, a, 0.0, 0.0],
             forces=[self._finger_force] * 2 + [TIP_FORCE_NM] * 2,
@@ -188,7 +195,7 @@ class Kuka:
                 hi = min(lo + every, n)
                 q_hi = np.asarray(self._ik(start + (end - start) * (hi / n)))
             q = q_lo + (q_hi - q_lo) * ((i - lo) / (hi - lo))
-            self._arm_targets = [float(v) for v in q]
+            self._arm_targets = q.tolist()
             self._command()
             self._step()
             if until is not None and until(i):

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from jpg.sim.bullet import bullet_client, pybullet, pybullet_data, quiet_c_output
+from jpg.sim.bullet import Client, pybullet, pybullet_data, quiet_c_output
 from jpg.sim.camera import Camera
 from jpg.sim.config import SceneConfig
 from jpg.sim.robot import TIP_HALF_THICKNESS_M, Kuka, jaw_angle_for_axis, tip_drop, wrist_xy_for_jaw
@@ -75,11 +75,11 @@ class World:
     def __init__(self, cfg: SceneConfig):
         self.cfg = cfg
         with quiet_c_output():
-            self.pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+            self.pb = Client(connection_mode=pybullet.DIRECT)
             # New clutter is dropped and settled in a client of its own with the tray and no
             # arm (the parked arm touches nothing but costs a third of every step), then the
             # blocks are created here at the poses and velocities they came to rest with.
-            self.scene_pb = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+            self.scene_pb = Client(connection_mode=pybullet.DIRECT)
         # Disconnected by close(), when the world is collected, or at interpreter exit,
         # before the modules that BulletClient.__del__ needs are torn down.
         self._disconnect = weakref.finalize(self, _disconnect, self.pb, self.scene_pb)
