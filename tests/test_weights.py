@@ -24,7 +24,13 @@ def test_exported_weights_predict_as_the_run_did(smoke_workdir, tmp_path, env):
     z = shipped.encode(obs["rgb"], obs["depth"], obs["mask"])
     a = pol.greedy(actor)(z, 0.3, obs["mask"], obs["depth"])
     assert a.shape == (3,) and np.all(np.abs(a) <= 1)
-    assert "Table I" in (tmp_path / "CARD.md").read_text()
+    card = (tmp_path / "CARD.md").read_text()
+    assert "Table I" in card
+    # the card says what the shipped policy reads (the smoke recipe's: heights and position)
+    assert pol.heights is not None and pol.position
+    grid = pol.heights.grid
+    assert f"the push box's heights ({grid} x {grid}" in card and "where the target is in the view" in card
+    assert "`greedy(actor)(z, p, mask, depth)`" in card
     assert weights.main(["export", "--workdir", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
 
 
@@ -58,6 +64,9 @@ def test_shipped_weights_load_without_a_path(env):
     assert 0.0 < p < 1.0 and pred.calibration["method"] == "temperature"
     pol, actor = policy.load(weights.POLICY)
     assert pol.uses_p and pol.latent_dim == pred.ae_cfg.latent_dim
+    assert pol.heights is not None and pol.position  # the headline's pusher, as the card says
+    a = policy.pusher()(obs)  # the observation's depth reaches the heights
+    assert a.shape == (3,) and np.all(np.abs(a) <= 1)
 
 
 def test_latents_written_from_a_data_set_are_the_encoders_in_float16(smoke_workdir, tmp_path, capsys):

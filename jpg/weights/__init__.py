@@ -176,9 +176,27 @@ def card(wd: Workdir, previous: str | None = None) -> str:
             paired_table(results),
             "",
             *_shipped_seed(results),
+            *_policy_inputs(wd, recipe, results),
             *([previous, ""] if previous else []),
         ]
     )
+
+
+def _policy_inputs(wd: Workdir, recipe: dict, results: dict) -> list[str]:
+    """The card's line on what the shipped policy reads, from its checkpoint's settings."""
+    stored = from_stored(recipe, source=str(wd.recipe))
+    folder = wd.sac(stored.sac_runs("ours")[shipped_seed(results)[0]].name).policy
+    if not folder.exists():
+        return []
+    pol = ckpt.metadata(folder)["user"]["policy"]
+    sees = ["the latent z", "P"] if pol.get("uses_p", True) else ["the latent z"]
+    if "heights" in pol:
+        g = pol["heights"]["grid"]
+        sees.append(f"the push box's heights ({g} x {g}, read off the depth image)")
+    if pol.get("position"):
+        sees.append("where the target is in the view")
+    needs = "`greedy(actor)(z, p, mask, depth)`" if "heights" in pol else "`greedy(actor)(z, p, mask)`"
+    return [f"The policy sees {', '.join(sees[:-1])} and {sees[-1]}: call it as {needs}.", ""]
 
 
 def _shipped_seed(results: dict) -> list[str]:
