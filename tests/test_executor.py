@@ -111,3 +111,31 @@ def test_bad_command_line_values_are_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("error: ") and words in err and "Traceback" not in err
     assert not work.exists()
+
+
+_TQDM_IN_WORKERS = """
+import tqdm
+from jpg.executor import Executor, RunConfig
+
+def bar(x):
+    tqdm.tqdm(range(1), file=open("/dev/null", "w"))  # makes tqdm's multiprocessing lock here
+    return x
+
+if __name__ == "__main__":
+    with Executor(RunConfig(workers=2)) as ex:
+        print(sum(ex.map(bar, list(range(6)))))
+"""
+
+
+def test_workers_done_with_a_map_exit_by_themselves_and_leave_no_semaphore(tmp_path):
+    """Workers that made a semaphore (tqdm's lock) and are terminated at the map's end leave it
+    to Python's resource tracker, which warns of "leaked semaphore objects" at the driver's
+    exit, into the user's log; idle workers are let exit by themselves instead."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "driver.py"
+    script.write_text(_TQDM_IN_WORKERS)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.strip() == "15", r.stderr
+    assert "leaked semaphore" not in r.stderr, r.stderr
