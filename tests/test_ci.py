@@ -13,6 +13,6 @@ def test_ci_runs_the_readme_test_command():
 
 
 def test_the_readme_stays_a_users_readme():
-    """Issue 29: at most 300 lines; experiments go to docs/results/, not the README."""
+    """At most 300 lines; experiments go to docs/results/, not the README."""
     lines = (ROOT / "README.md").read_text().splitlines()
     assert len(lines) <= 300, f"README.md has {len(lines)} lines: move detail to docs/"
