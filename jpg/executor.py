@@ -41,6 +41,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
+from jpg import progress
 from jpg.config import ConfigError
 from jpg.configs import RunConfig, _host_port
 from jpg.stop import die_with_parent
@@ -86,6 +87,7 @@ def _pool_init(init, init_args, fn, driver: int | None = None) -> None:
     (:func:`jpg.stop.die_with_parent`): killed, even by SIGKILL, the driver leaves no worker."""
     global _POOL_FN, _POOL_INIT_ERROR
     die_with_parent(driver)
+    progress.in_worker()
     _POOL_FN = fn
     if init is not None:
         try:

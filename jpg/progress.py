@@ -5,6 +5,7 @@ line every ``LOG_INTERVAL_S`` seconds at most per bar, so that logs stay small.
 from __future__ import annotations
 
 import sys
+import threading
 
 from tqdm import tqdm
 
@@ -49,3 +50,11 @@ def bar(iterable=None, *, progress: bool = True, file=None, **kwargs) -> Bar:
     b = Bar(iterable, disable=not progress, **kwargs)
     b._to_log = to_log
     return b
+
+
+def in_worker() -> None:
+    """Bars of a worker process write under a thread lock, not tqdm's default, which also makes
+    a multiprocessing lock (a named semaphore). A spawned worker shares that lock with no other
+    process anyway, and a worker terminated mid-item (a map stopped early) would leave it to
+    Python's resource tracker, which warns of "leaked semaphore objects" when the driver exits."""
+    tqdm.set_lock(threading.RLock())

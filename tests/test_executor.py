@@ -114,28 +114,43 @@ def test_bad_command_line_values_are_one_line_errors(tmp_path, capsys):
 
 
 _TQDM_IN_WORKERS = """
+import sys
+import time
+
 import tqdm
 from jpg.executor import Executor, RunConfig
 
 def bar(x):
-    tqdm.tqdm(range(1), file=open("/dev/null", "w"))  # makes tqdm's multiprocessing lock here
+    tqdm.tqdm(range(1), file=open("/dev/null", "w"))  # tqdm's default lock: a multiprocessing one
+    if x >= 2:
+        time.sleep(30)  # still busy when a map that stops early ends
     return x
 
 if __name__ == "__main__":
     with Executor(RunConfig(workers=2)) as ex:
-        print(sum(ex.map(bar, list(range(6)))))
+        if sys.argv[1] == "all":
+            print(sum(ex.map(bar, [0, 1, 0, 1])))
+        else:  # the first result, then the map is closed with its workers busy: terminated
+            for x in ex.map(bar, [0, 2, 3, 4], ordered=True):
+                print(x)
+                break
 """
 
 
-def test_workers_done_with_a_map_exit_by_themselves_and_leave_no_semaphore(tmp_path):
-    """Workers that made a semaphore (tqdm's lock) and are terminated at the map's end leave it
-    to Python's resource tracker, which warns of "leaked semaphore objects" at the driver's
-    exit, into the user's log; idle workers are let exit by themselves instead."""
+@pytest.mark.parametrize("how", ["all", "stopped early"])
+def test_workers_leave_no_semaphore_whether_the_map_ends_or_is_stopped(tmp_path, how):
+    """A worker terminated with a semaphore of its own (tqdm's default lock) leaves it to
+    Python's resource tracker, which warns of "leaked semaphore objects" at the driver's exit,
+    into the user's log. Workers' bars take a thread lock, and idle workers at a map's end exit
+    by themselves; busy ones of a map stopped early are terminated, and leave nothing either."""
     import subprocess
     import sys
 
     script = tmp_path / "driver.py"
     script.write_text(_TQDM_IN_WORKERS)
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert r.returncode == 0 and r.stdout.strip() == "15", r.stderr
+    cmd = [sys.executable, str(script), "all" if how == "all" else "first"]
+    t0 = time.monotonic()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 0 and r.stdout.strip() == ("2" if how == "all" else "0"), r.stderr
     assert "leaked semaphore" not in r.stderr, r.stderr
+    assert time.monotonic() - t0 < 25  # a stopped map did not wait for its busy workers' 30 s
