@@ -33,7 +33,6 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import socket
-import time
 import traceback
 import uuid
 from collections.abc import Callable, Iterator
@@ -102,23 +101,14 @@ def _pool_call(item):
     return _POOL_FN(item)
 
 
-IDLE_EXIT_S = 5.0  # how long idle workers get to exit by themselves once a map is done
-
-
-def _stop_pool(pool: ProcessPoolExecutor, idle: bool = False) -> None:
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
     """Shut ``pool`` down without waiting for its running items (an error or Ctrl-C ends the
-    map: the driver should not wait minutes for a SAC run whose result nobody reads).
-
-    ``idle``: every item is done, so the workers only wait for the pool's end: they get
-    :data:`IDLE_EXIT_S` to exit by themselves, running their own clean-up (a worker
-    terminated instead leaves the semaphores it made, tqdm's lock for one, to Python's
-    resource tracker, which warns of them when the driver exits). Busy ones are terminated."""
+    map: the driver should not wait minutes for a SAC run whose result nobody reads). A
+    terminated worker leaves no semaphore behind: its progress bars use a thread lock
+    (:func:`jpg.progress.in_worker`, from :func:`_pool_init`)."""
     procs = list((getattr(pool, "_processes", None) or {}).values())  # shutdown() forgets them
     pool.shutdown(wait=False, cancel_futures=True)
-    deadline = time.monotonic() + (IDLE_EXIT_S if idle else 0.0)
     for proc in procs:
-        if idle:
-            proc.join(max(0.0, deadline - time.monotonic()))
         if proc.is_alive():
             proc.terminate()
 
@@ -253,9 +243,9 @@ class Executor:
                 initializer=_pool_init,
                 initargs=(init, init_args, fn, os.getpid()),
             )
-            finished: set[int] = set()
             try:
                 futures = {pool.submit(_pool_call, items[i]): i for i in todo}
+                finished: set[int] = set()
                 try:
                     for fut in as_completed(futures):
                         i = futures[fut]
@@ -276,7 +266,7 @@ class Executor:
                     print(f"[executor] a worker process died; {len(todo) - len(finished)} items run again", flush=True)
                 todo = [i for i in todo if i not in finished]
             finally:
-                _stop_pool(pool, idle=not [i for i in todo if i not in finished])
+                _stop_pool(pool)
 
     def _map_ray(self, fn, items, init, init_args, ordered) -> Iterator:
         ray = self.ray()

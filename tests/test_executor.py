@@ -141,8 +141,8 @@ if __name__ == "__main__":
 def test_workers_leave_no_semaphore_whether_the_map_ends_or_is_stopped(tmp_path, how):
     """A worker terminated with a semaphore of its own (tqdm's default lock) leaves it to
     Python's resource tracker, which warns of "leaked semaphore objects" at the driver's exit,
-    into the user's log. Workers' bars take a thread lock, and idle workers at a map's end exit
-    by themselves; busy ones of a map stopped early are terminated, and leave nothing either."""
+    into the user's log. Workers' bars take a thread lock, so neither the workers terminated at a
+    map's end nor the busy ones of a map stopped early leave one."""
     import subprocess
     import sys
 

@@ -97,6 +97,12 @@ def shipped_seed(results: dict) -> tuple[int, str]:
     return k, why
 
 
+def _shipped_policy(wd: Workdir, results: dict) -> Path:
+    """The policy folder of the training seed that ships (:func:`shipped_seed`)."""
+    recipe = from_stored(json.loads(wd.recipe.read_text()), source=str(wd.recipe))
+    return wd.sac(recipe.sac_runs("ours")[shipped_seed(results)[0]].name).policy
+
+
 PARTS = ("ae", "gsp", "policy/ours", "CARD.md")  # what an export writes under out/
 
 
@@ -107,9 +113,7 @@ def _export(wd: Workdir, out: Path, previous: str | None = None) -> Path:
     for d, what in ((wd.results, "eval"), (wd.recipe, "the run's recipe.json")):
         if not d.exists():
             raise FileNotFoundError(f"{d} is missing: the run's '{what}' stage has not finished")
-    k, _ = shipped_seed(json.loads(wd.results.read_text()))
-    recipe = from_stored(json.loads(wd.recipe.read_text()), source=str(wd.recipe))
-    policy = wd.sac(recipe.sac_runs("ours")[k].name).policy
+    policy = _shipped_policy(wd, json.loads(wd.results.read_text()))
     for d, what in ((wd.ae, "ae"), (wd.gsp, "gsp"), (policy, "sac")):
         if not d.exists():
             raise FileNotFoundError(f"{d} is missing: the run's '{what}' stage has not finished")
@@ -176,16 +180,15 @@ def card(wd: Workdir, previous: str | None = None) -> str:
             paired_table(results),
             "",
             *_shipped_seed(results),
-            *_policy_inputs(wd, recipe, results),
+            *_policy_inputs(_shipped_policy(wd, results)),
             *([previous, ""] if previous else []),
         ]
     )
 
 
-def _policy_inputs(wd: Workdir, recipe: dict, results: dict) -> list[str]:
-    """The card's line on what the shipped policy reads, from its checkpoint's settings."""
-    stored = from_stored(recipe, source=str(wd.recipe))
-    folder = wd.sac(stored.sac_runs("ours")[shipped_seed(results)[0]].name).policy
+def _policy_inputs(folder: Path) -> list[str]:
+    """The card's line on what the policy in ``folder`` reads, from its checkpoint's settings
+    (the metadata alone: the card is written without JAX)."""
     if not folder.exists():
         return []
     pol = ckpt.metadata(folder)["user"]["policy"]
