@@ -29,6 +29,7 @@ modules.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -39,6 +40,7 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import ckpt, plots, view
+from jpg.compiled import jit_method
 from jpg.configs import AEConfig
 from jpg.losses import focal_loss
 from jpg.progress import bar as progress_bar
@@ -229,8 +231,9 @@ def make_optimizer(cfg: AEConfig, steps_total: int) -> optax.GradientTransformat
 def init_state(cfg: AEConfig, model: AutoEncoder, tx: optax.GradientTransformation) -> AEState:
     key = jax.random.key(cfg.seed)
     h, w = model.image_shape
-    # jitted: the same bits as op by op (24 of 24 leaves, default config), in a third of the time
-    params = jax.jit(model.init)(key, jnp.zeros((1, h, w, IN_CHANNELS)))["params"]
+    # jitted: the same bits as op by op (24 of 24 leaves, default config), in a third of the
+    # time, compiled once for all equal models
+    params = jit_method(model, "init")(key, jnp.zeros((1, h, w, IN_CHANNELS)))["params"]
     return AEState(
         step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rng=jax.random.key_data(key)
     )
@@ -481,6 +484,25 @@ def _mean_eval(eval_loss, params, split: dict, batch: int) -> float:
     return tot / max(cnt, 1)
 
 
+def _trainer(cfg: AEConfig, image_shape: tuple[int, int], steps_per_epoch: int, eye_height_m: float):
+    try:
+        return _kept_trainer(cfg, image_shape, steps_per_epoch, eye_height_m)
+    except TypeError:  # a config with an unhashable field (a list where a tuple belongs): no reuse
+        return _kept_trainer.__wrapped__(cfg, image_shape, steps_per_epoch, eye_height_m)
+
+
+@functools.lru_cache(maxsize=8)
+def _kept_trainer(cfg: AEConfig, image_shape: tuple[int, int], steps_per_epoch: int, eye_height_m: float):
+    """``(model, tx, train_step, eval_loss)`` for ``cfg`` on ``steps_per_epoch`` batches of
+    ``image_shape`` views, made once and reused: a second training with the same settings (a
+    resumed stage, a notebook's rerun, the same seed twice) compiles nothing again. What the
+    compiled functions close over is determined by the key, so they compute what freshly made
+    ones would, bit for bit."""
+    model = make_model(cfg, image_shape)
+    tx = make_optimizer(cfg, cfg.epochs * steps_per_epoch)
+    return model, tx, make_train_step(cfg, model, tx, eye_height_m), make_eval_loss(cfg, model, eye_height_m)
+
+
 def train(
     cfg: AEConfig,
     train_split: dict,
@@ -501,17 +523,14 @@ def train(
     n = len(train_split["label"])
     if n < cfg.batch_size:
         raise ValueError(f"ae: the train split has {n} attempts, fewer than ae.batch_size = {cfg.batch_size}")
-    model = make_model(cfg, train_split["mask"].shape[1:3])
     steps_per_epoch = n // cfg.batch_size
-    tx = make_optimizer(cfg, cfg.epochs * steps_per_epoch)
+    model, tx, step, eval_loss = _trainer(cfg, tuple(train_split["mask"].shape[1:3]), steps_per_epoch, eye_height_m)
     state = init_state(cfg, model, tx)
     start_epoch, history = 0, []
     if ckpt.latest_step(ckpt_dir) is not None:
         state = ckpt.restore(ckpt_dir, template={"state": state})["state"]
         meta = ckpt.metadata(ckpt_dir)["user"]
         start_epoch, history = meta["epoch"] + 1, meta["history"]
-    step = make_train_step(cfg, model, tx, eye_height_m)
-    eval_loss = make_eval_loss(cfg, model, eye_height_m)
     bar = progress_bar(
         total=cfg.epochs * steps_per_epoch,
         initial=start_epoch * steps_per_epoch,

@@ -23,6 +23,7 @@ from jpg import autoencoder as ae_lib
 from jpg import calibration as calibration_lib
 from jpg import ckpt, xla_cpu
 from jpg import gsp as gsp_lib
+from jpg.compiled import jit_method
 from jpg.config import ConfigError, from_dict
 from jpg.workdir import Workdir
 
@@ -338,9 +339,9 @@ def random_predictor(
     ae_cfg, gsp_cfg = ae_cfg or ae_lib.AEConfig(), gsp_cfg or gsp_lib.GSPConfig()
     k_ae, k_gsp = jax.random.split(jax.random.key(seed))
     x = jnp.zeros((1, *image_shape, ae_lib.IN_CHANNELS))
-    ae_params = jax.jit(ae_lib.make_model(ae_cfg, tuple(image_shape)).init)(k_ae, x)["params"]
+    ae_params = jit_method(ae_lib.make_model(ae_cfg, tuple(image_shape)), "init")(k_ae, x)["params"]
     # jitted, as the autoencoder's: run eagerly, every initialiser compiles on its own
-    g_params = jax.jit(gsp_lib.make_model(gsp_cfg).init)(k_gsp, jnp.zeros((1, ae_cfg.latent_dim)))["params"]
+    g_params = jit_method(gsp_lib.make_model(gsp_cfg), "init")(k_gsp, jnp.zeros((1, ae_cfg.latent_dim)))["params"]
     return GraspPredictor(
         ae_cfg, ae_params, gsp_cfg, g_params, image_shape, eye_height_m, (0.0, far_m), own_client=own_client
     )

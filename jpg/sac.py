@@ -36,6 +36,7 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import replay
+from jpg.compiled import jit_method
 from jpg.configs import SACConfig
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
@@ -150,8 +151,9 @@ class SAC:
 
     def init(self, key: jax.Array) -> SACState:
         """A fresh state: the networks' initial parameters, the optimisers' states, alpha.
-        Jitted: the same bits as op by op (:meth:`init_eager`), in half the time."""
-        return jax.jit(self.init_eager)(key)
+        Jitted: the same bits as op by op (:meth:`init_eager`), in half the time, compiled
+        once for all equal agents (:func:`jpg.compiled.jit_method`)."""
+        return jit_method(self, "init_eager")(key)
 
     def init_eager(self, key: jax.Array) -> SACState:
         """:meth:`init`, op by op."""

@@ -260,3 +260,23 @@ def test_the_training_steps_gradient_is_the_image_orders():
     np.testing.assert_allclose(l1, l2, rtol=1e-5)
     for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
         np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-5 * float(np.abs(a).max()) + 1e-8)
+
+
+def test_a_second_training_with_the_same_settings_reuses_the_compiled_code_and_gives_the_same_params(tmp_path):
+    """ae.train's programs are made once per setting (a resumed stage, a rerun compile
+    nothing again) and compute what freshly made ones do, bit for bit; another setting gets
+    its own."""
+    rgb, depth, mask, y = _batch(32)
+    split = {"rgb": rgb, "depth": depth, "mask": mask, "label": y}
+    cfg = ae.AEConfig(latent_dim=8, channels=(8, 16), batch_size=16, epochs=1, centre_on_target=True)
+    a, _ = ae.train(cfg, split, split, 0.6, tmp_path / "a", progress=False)
+    made = ae._trainer(cfg, (16, 16), 2, 0.6)
+    before = made[2].update._cache_size()
+    b, _ = ae.train(cfg, split, split, 0.6, tmp_path / "b", progress=False)
+    assert ae._trainer(cfg, (16, 16), 2, 0.6) is made and made[2].update._cache_size() == before
+    ae._kept_trainer.cache_clear()
+    c, _ = ae.train(cfg, split, split, 0.6, tmp_path / "c", progress=False)
+    assert ae._trainer(cfg, (16, 16), 2, 0.6) is not made
+    for x, u, v in zip(*(jax.tree_util.tree_leaves(p) for p in (a, b, c)), strict=True):
+        assert np.array_equal(x, u) and np.array_equal(x, v)
+    assert ae._trainer(cfg, (16, 16), 3, 0.6) is not ae._trainer(cfg, (16, 16), 2, 0.6)  # other schedule
