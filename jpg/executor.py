@@ -138,6 +138,7 @@ class Executor:
         self.cfg = cfg or RunConfig()
         self._ray = None
         self._started_ray = False
+        self._kept: tuple | None = None  # (key, pool, size): the local workers of the last map that ended
 
     @property
     def kind(self) -> str:
@@ -155,6 +156,7 @@ class Executor:
         self.close()
 
     def close(self) -> None:
+        self._drop_kept()
         if self._ray is not None and self._ray.is_initialized():
             self._ray.shutdown()
         self._ray = None
@@ -232,17 +234,26 @@ class Executor:
     def _map_local(self, fn, items, init, init_args, ordered) -> Iterator:
         """A spawn process pool. A worker that dies mid-item (killed, out of memory, a crash in
         C) breaks the pool: a new one runs the unfinished items, at most ``LOCAL_RETRIES``
-        times, and then the map raises :class:`WorkerError`. Finished items are kept."""
+        times, and then the map raises :class:`WorkerError`. Finished items are kept.
+
+        A map whose every item finished keeps its workers, idle, until the next map: one with
+        the same ``fn``, ``init`` and equal ``init_args`` (an evaluation's tables, one after
+        the other, on the same models) runs on them, with no process to spawn and nothing
+        to load or compile again; any other map, or :meth:`close`, stops them first. A map
+        that ends early (an error, Ctrl-C, a caller that stops reading) stops its workers."""
         ctx = mp.get_context("spawn")  # fork after JAX has started can deadlock
         todo = list(range(len(items)))
         release, breaks = _Release(ordered), 0
+        key = (fn, init, init_args)
         while todo:
-            pool = ProcessPoolExecutor(
-                self.workers(len(todo)),
-                mp_context=ctx,
-                initializer=_pool_init,
-                initargs=(init, init_args, fn, os.getpid()),
-            )
+            size, idle = self.workers(len(todo)), False
+            kept = self._take_kept(key, size)
+            if kept is not None:
+                pool, size = kept
+            else:
+                pool = ProcessPoolExecutor(
+                    size, mp_context=ctx, initializer=_pool_init, initargs=(init, init_args, fn, os.getpid())
+                )
             try:
                 futures = {pool.submit(_pool_call, items[i]): i for i in todo}
                 finished: set[int] = set()
@@ -251,6 +262,7 @@ class Executor:
                         i = futures[fut]
                         value = fut.result()  # an item's own error (or a WorkerError) ends the map here
                         finished.add(i)
+                        idle = len(finished) == len(futures)  # every item done: the workers are idle
                         yield from release.add(i, value)
                 except BrokenProcessPool:
                     breaks += 1
@@ -266,7 +278,35 @@ class Executor:
                     print(f"[executor] a worker process died; {len(todo) - len(finished)} items run again", flush=True)
                 todo = [i for i in todo if i not in finished]
             finally:
-                _stop_pool(pool)
+                if idle:
+                    self._keep(key, pool, size)
+                else:
+                    _stop_pool(pool)
+
+    def _take_kept(self, key: tuple, size: int) -> tuple[ProcessPoolExecutor, int] | None:
+        """``(pool, its size)``: the kept workers, if their map had ``key``, there are at least
+        ``size`` of them and none has died; else None, and any kept ones are stopped."""
+        kept, self._kept = self._kept, None
+        if kept is None:
+            return None
+        (fn, init, args), pool, n = kept
+        try:
+            same = (fn, init) == key[:2] and args == key[2] and n >= size
+        except Exception:  # init_args that cannot be compared (arrays): no reuse
+            same = False
+        if same and not getattr(pool, "_broken", False):  # a worker that died idle broke the pool
+            return pool, n
+        _stop_pool(pool)
+        return None
+
+    def _keep(self, key: tuple, pool: ProcessPoolExecutor, size: int) -> None:
+        self._drop_kept()
+        self._kept = (key, pool, size)
+
+    def _drop_kept(self) -> None:
+        kept, self._kept = self._kept, None
+        if kept is not None:
+            _stop_pool(kept[1])
 
     def _map_ray(self, fn, items, init, init_args, ordered) -> Iterator:
         ray = self.ray()

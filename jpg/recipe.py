@@ -24,6 +24,7 @@ from pathlib import Path
 
 from jpg.config import ConfigError, bounds, choices, from_dict, load_toml
 from jpg.configs import GSP_REWARDS, REMOVED_OFF, AEConfig, CollectConfig, GSPConfig, RunConfig, SACStageConfig
+from jpg.eval import cases as cases_lib
 from jpg.eval import methods as methods_lib
 from jpg.sim.config import load_scene, resolve_scene
 from jpg.workdir import Workdir
@@ -94,9 +95,10 @@ class EvalConfig:
     recipe is loaded, so a plugin's method needs its plugin loaded first). ``budgets``: the
     gated methods again at these push budgets, each at its own tau, on the validation
     scenes (results.json's ``budgets``). ``case_variants``: how many variants of each
-    hand-built case every method plays (``cases``; 0: none), variants ``case_first_variant``
-    onward (:meth:`case_variant_ids`: another first variant gives other layouts of the same
-    cases, for a table whose cases no earlier table played). ``retry_actions``: the budget
+    hand-built case in ``cases`` (default: all of :data:`jpg.eval.cases.CASES`) every method
+    plays (results.json's ``cases``; 0: none), variants ``case_first_variant`` onward
+    (:meth:`case_variant_ids`: another first variant gives other layouts of the same cases,
+    for a table whose cases no earlier table played). ``retry_actions``: the budget
     of the retry protocol's table (``retry``; 0: none): after a missed grasp the episode
     goes on, pushes and grasps both counted, until the target is lifted or that many
     actions are spent (:meth:`jpg.eval.episodes.Worker.episode`). ``look``: see
@@ -115,6 +117,7 @@ class EvalConfig:
     budgets: tuple[int, ...] = field(default=(), metadata=bounds(1, 50))  # other gated budgets, on validation
     case_variants: int = field(default=12, metadata=bounds(0, 1000))  # per hand-built case (jpg.eval.cases)
     case_first_variant: int = field(default=0, metadata=bounds(0, 1_000_000))  # the variants' first index
+    cases: tuple[str, ...] = cases_lib.CASES  # which hand-built cases are played (jpg.eval.cases.CASES)
     retry_actions: int = field(default=10, metadata=bounds(0, 50))  # the retry protocol's budget (0: no table)
     # what the look at the test scenes is, where the ledger cannot find it (jpg.eval.ledger.GIVEN):
     # "auto" finds it; "regression check" declares other models' look at used test scenes
@@ -128,6 +131,11 @@ class EvalConfig:
             return f"'methods' names {', '.join(map(repr, bad))}: a method's name is an identifier"
         if len(set(self.methods)) != len(self.methods):
             return f"'methods' lists a method twice: {list(self.methods)}"
+        unknown = [c for c in self.cases if c not in cases_lib.CASES]
+        if unknown:
+            return f"'cases' names {', '.join(map(repr, unknown))}: expected some of {', '.join(cases_lib.CASES)}"
+        if len(set(self.cases)) != len(self.cases):
+            return f"'cases' lists a case twice: {list(self.cases)}"
         return None
 
     def case_variant_ids(self) -> range:

@@ -66,6 +66,57 @@ def test_inline_runs_here_in_order_with_init_once_per_map():
     assert _INITS == [("a", os.getpid()), ("b", os.getpid())]  # this process, once per map
 
 
+_SEEN = {"inits": 0}
+
+
+def _count_init(tag):
+    _SEEN["inits"] += 1
+    _SEEN["tag"] = tag
+
+
+def _who(x):
+    """Which worker ran ``x``, how many times it ran an initializer, and with what."""
+    time.sleep(0.05)  # so that both workers take items
+    return os.getpid(), _SEEN["inits"], _SEEN["tag"], x
+
+
+def _ended(pid: int) -> bool:
+    """Whether process ``pid`` has ended: gone, or a zombie not yet reaped (Linux's /proc)."""
+    try:
+        os.kill(pid, 0)
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (ProcessLookupError, FileNotFoundError):
+        return True
+
+
+def _gone(pids, timeout_s: float = 10.0) -> bool:
+    """Whether every process of ``pids`` ends within ``timeout_s`` (a stopped one takes a moment)."""
+    deadline = time.monotonic() + timeout_s
+    while not all(_ended(p) for p in pids):
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    return True
+
+
+def test_the_next_map_with_the_same_init_runs_on_the_idle_workers_and_any_other_stops_them():
+    with Executor(RunConfig(workers=2)) as ex:
+        first = list(ex.map(_who, list(range(6)), _count_init, ("a",)))
+        again = list(ex.map(_who, list(range(4)), _count_init, ("a",)))  # equal init_args: the same workers
+        pids = {r[0] for r in first}
+        assert [r[3] for r in again] == list(range(4)) and {r[0] for r in again} <= pids
+        assert all(r[1] == 1 and r[2] == "a" for r in first + again)  # each worker ran its init once
+        other = list(ex.map(_who, [0, 1], _count_init, ("b",)))  # other init_args: new workers
+        assert not {r[0] for r in other} & pids and all(r[1:3] == (1, "b") for r in other)
+        assert _gone(pids)  # the first map's workers were stopped, not left idle
+        stopped = ex.map(_who, list(range(6)), _count_init, ("b",))
+        next(stopped)
+        stopped.close()  # a map that ends early keeps no workers: the next one starts its own
+        last = list(ex.map(_who, [0, 1], _count_init, ("b",)))
+        assert not {r[0] for r in last} & {r[0] for r in other}
+    assert _gone({r[0] for r in last})  # close() stops the kept workers
+
+
 def test_workers_that_keep_dying_end_the_map_after_the_budget():
     with pytest.raises(WorkerError, match=f"died {LOCAL_RETRIES + 1} times"), Executor(RunConfig(workers=1)) as ex:
         list(ex.map(_always_die, [1, 2]))

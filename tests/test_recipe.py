@@ -1,6 +1,7 @@
 """jpg.recipe: seed blocks and the checks that span sections."""
 
 import json
+import re
 from dataclasses import replace
 
 import pytest
@@ -141,3 +142,22 @@ def test_reading_every_recipe_imports_no_implementation():
     )
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr[-2000:])
+
+
+@pytest.mark.parametrize(
+    "cases, error",
+    [
+        ('["lone", "boxed"]', "'cases' names 'boxed': expected some of lone, sandwiched"),
+        ('["grid", "grid"]', "'cases' lists a case twice"),
+    ],
+)
+def test_the_cases_a_recipe_plays_are_named_cases_each_once(tmp_path, cases, error):
+    text = (RECIPES_DIR / "smoke.toml").read_text()
+    text = text.replace('cases = ["lone", "sandwiched", "grid"]', f"cases = {cases}")
+    text = text.replace('"envs/clutter11.toml"', json.dumps(str(RECIPES_DIR.parent / "envs" / "clutter11.toml")))
+    (tmp_path / "r.toml").write_text(text)
+    with pytest.raises(ConfigError, match=re.escape(error)):
+        train.load_recipe(tmp_path / "r.toml")
+    from jpg.eval import cases as cases_lib
+
+    assert train.load_recipe(RECIPES_DIR / "default.toml").eval.cases == cases_lib.CASES  # default: all nine

@@ -33,12 +33,32 @@ def _run(cfg, predictor, out, **kw):
         env.close()
 
 
+@pytest.fixture(scope="module")
+def full_and_part(tmp_path_factory, predictor):
+    """For each loop (``overlap_env`` False / True): a whole run of ``_cfg`` and the folder of
+    one stopped after two chunks, made once for the tests that resume it (each on a copy)."""
+    made = {}
+    for overlap in (False, True):
+        root = tmp_path_factory.mktemp(f"overlap_{overlap}")
+        cfg = _cfg(overlap_env=overlap)
+        part = _run(cfg, predictor, root / "part", stop_after_chunks=2)
+        assert int(part.carry.env_steps) < cfg.total_steps  # it really stopped early
+        made[overlap] = (_run(cfg, predictor, root / "full"), part, root / "part")
+    return made
+
+
+def _part_copy(full_and_part, overlap, dest):
+    import shutil
+
+    full, part, folder = full_and_part[overlap]
+    shutil.copytree(folder, dest)
+    return full, part
+
+
 @pytest.mark.parametrize("overlap", [False, True])
-def test_resume_equals_uninterrupted(tmp_path, predictor, overlap):
+def test_resume_equals_uninterrupted(tmp_path, predictor, full_and_part, overlap):
     cfg = _cfg(overlap_env=overlap)
-    full = _run(cfg, predictor, tmp_path / "full")
-    part = _run(cfg, predictor, tmp_path / "part", stop_after_chunks=2)
-    assert int(part.carry.env_steps) < cfg.total_steps  # it really stopped early
+    full, _ = _part_copy(full_and_part, overlap, tmp_path / "part")
     resumed = _run(cfg, predictor, tmp_path / "part")
     assert resumed.episodes == full.episodes
     for a, b in zip(
@@ -49,15 +69,14 @@ def test_resume_equals_uninterrupted(tmp_path, predictor, overlap):
     assert [json.loads(x) for x in lines] == full.episodes
 
 
-def test_a_checkpoint_keeps_the_buffers_stored_rows_and_old_ones_still_resume(tmp_path, predictor):
+def test_a_checkpoint_keeps_the_buffers_stored_rows_and_old_ones_still_resume(tmp_path, predictor, full_and_part):
     import jax
 
     from jpg import ckpt
     from jpg.workdir import SACRun
 
     cfg = _cfg()
-    full = _run(cfg, predictor, tmp_path / "full")
-    part = _run(cfg, predictor, tmp_path / "part", stop_after_chunks=2)
+    full, part = _part_copy(full_and_part, False, tmp_path / "part")
     folder = SACRun.under(tmp_path / "part").ckpt
     meta = ckpt.metadata(folder)["user"]
     stored = int(part.carry.buf.size)

@@ -23,7 +23,6 @@ from pathlib import Path
 
 import numpy as np
 
-from jpg.eval import cases as cases_lib
 from jpg.eval import ledger
 from jpg.eval import methods as methods_lib
 from jpg.eval.episodes import Job, Worker, provenance, run_jobs, runs_of, sweep_jobs, sweep_taus
@@ -360,23 +359,24 @@ def episodes_digest(eps: dict[str, list[list[dict]]]) -> str:
 
 def cases_table(workdir: Path, recipe: Recipe, taus: dict, progress: bool = True, executor=None) -> dict:
     """``{case: {method: {"tcr", "ci", "n", "paired"}}}``: every method of ``eval.methods``
-    on ``eval.case_variants`` variants of each hand-built case (:mod:`jpg.eval.cases`), at
+    on ``eval.case_variants`` variants of each hand-built case in ``eval.cases``
+    (:mod:`jpg.eval.cases`), at
     its tau in ``taus`` and its budget; a trained method over its training seeds' policies.
     ``ci`` is the Wilson interval over the episodes; ``paired`` (every method but ours) is
     ours against it on the same variants (:func:`jpg.eval.stats.paired_scenes`: ``diff``,
     ``ci_scenes``, ``p_scenes``, the variants standing for scenes)."""
     cfg = recipe.eval
     variants = cfg.case_variant_ids()
-    if not variants:
+    if not variants or not cfg.cases:
         return {}
     jobs = {
         (c, m): [[Job(r, k, taus[m], cfg.pushes(m), c) for k in variants] for r in runs_of(recipe, m)]
-        for c in cases_lib.CASES
+        for c in cfg.cases
         for m in cfg.methods
     }
     flat = [j for per in jobs.values() for js in per for j in js]
     recs = run_jobs(workdir, recipe, list(dict.fromkeys(flat)), progress, executor)
-    out: dict = {c: {} for c in cases_lib.CASES}
+    out: dict = {c: {} for c in cfg.cases}
     episodes = {key: [[recs[j] for j in js] for js in per] for key, per in jobs.items()}
     for (c, m), eps in episodes.items():
         distinct = [e for js in _distinct(m, eps) for e in js]
@@ -435,13 +435,13 @@ def retry_table(workdir, recipe: Recipe, taus: dict, seeds: list[int], progress=
     n = cfg.retry_actions
     if not n:
         return {}
-    where = [(None, s) for s in seeds] + [(c, k) for c in cases_lib.CASES for k in cfg.case_variant_ids()]
+    where = [(None, s) for s in seeds] + [(c, k) for c in cfg.cases for k in cfg.case_variant_ids()]
     jobs = {
         m: [Job(r, s, taus[m], cfg.pushes(m), c, n) for r in _distinct(m, runs_of(recipe, m)) for c, s in where]
         for m in cfg.methods
     }
     recs = run_jobs(workdir, recipe, [j for js in jobs.values() for j in js], progress, executor)
-    out: dict = {"actions": n, "methods": {}, "cases": {c: {} for c in cases_lib.CASES} if cfg.case_variants else {}}
+    out: dict = {"actions": n, "methods": {}, "cases": {c: {} for c in cfg.cases} if cfg.case_variants else {}}
     for m, js in jobs.items():
         out["methods"][m] = retry_metrics([recs[j] for j in js if j.case is None])
         for c in out["cases"]:

@@ -179,10 +179,9 @@ def test_smoke_results_table(smoke_workdir):
             assert {e["seed"] for e in mine} == val and v["n"] == len(mine) and v["tau"] == own[m]
             assert v["tcr"] == pytest.approx(sum(e["grasp_success"] for e in mine) / len(mine))
             assert max(e["pushes"] for e in mine) <= b
-    # the hand-built cases: every method on every variant of every case
-    from jpg.eval import cases
-
-    assert list(res["cases"]) == list(cases.CASES)
+    # the hand-built cases: every method on every variant of every case the recipe names, and no other
+    assert list(res["cases"]) == list(recipe.eval.cases) and len(recipe.eval.cases) >= 2
+    assert {e["case"] for e in every if e.get("case")} == set(recipe.eval.cases)
     for c, row in res["cases"].items():
         assert set(row) == set(recipe.eval.methods)
         for m, v in row.items():
@@ -247,7 +246,7 @@ def test_smoke_results_hold_the_yardstick(smoke_workdir):
     """The fixed rule's choice per method, each method at its own max-TCR tau, the matched-APC
     gap, PSR by the P a push starts from, the retry table and the per-case paired tests, each
     recomputed here from the smoke run's episodes."""
-    from jpg.eval import cases, stats
+    from jpg.eval import stats
     from jpg.recipe import load_recipe
 
     recipe = load_recipe("train/smoke.toml")
@@ -286,7 +285,7 @@ def test_smoke_results_hold_the_yardstick(smoke_workdir):
         assert v == json.loads(json.dumps(stats.psr_by_p(mine)))
     retry = res["retry"]
     assert retry["actions"] == recipe.eval.retry_actions and set(retry["methods"]) == set(recipe.eval.methods)
-    assert set(retry["cases"]) == set(cases.CASES)
+    assert set(retry["cases"]) == set(recipe.eval.cases)
     for m, v in retry["methods"].items():
         mine = [e for e in every if e.get("retry_actions") == retry["actions"] and e["method"] == m and "case" not in e]
         assert v["episodes"] == len(mine) == len(test) and all(e["actions"] <= retry["actions"] for e in mine)
@@ -307,7 +306,8 @@ def test_the_cases_and_retry_tables_play_the_variants_from_case_first_variant(mo
     from jpg.recipe import load_recipe
 
     smoke = load_recipe("train/smoke.toml")
-    lean = replace(smoke.eval, methods=("heuristic", "direct"), case_variants=2, case_first_variant=7)
+    every_case = {"cases": cases.CASES}  # all nine (the smoke recipe plays three)
+    lean = replace(smoke.eval, methods=("heuristic", "direct"), case_variants=2, case_first_variant=7, **every_case)
     recipe = replace(smoke, eval=lean)
     asked = []
 

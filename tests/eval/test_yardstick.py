@@ -18,7 +18,8 @@ def test_the_sections_render_the_smoke_runs_results(smoke_workdir, tmp_path):
         "paired by variant",
     ):
         assert words in text, words
-    assert text.count("| edge_walled |") == 2  # the retry table and the paired tests (the report has the third)
+    # every case the smoke run played: the retry table and the paired tests (the report has the third)
+    assert all(text.count(f"| {c} |") == 2 for c in res["cases"]) and len(res["cases"]) >= 2
     yardstick.plot_frontier_gap(res, tmp_path / "gap.png")
     assert (tmp_path / "gap.png").stat().st_size > 10_000
 
