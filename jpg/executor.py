@@ -9,7 +9,11 @@ task makes comes back to the driver (through Ray when the machines share no
 filesystem), so shards, manifests and logs are written in one place, atomically, as on
 one machine.
 
-* ``local`` (default): ``workers`` spawned processes on this machine (0: one per CPU).
+* ``local`` (default): ``workers`` spawned processes on this machine (0: one per CPU). A map
+  whose every item finished leaves its workers idle for the next one: a map with the same
+  ``fn``, ``init`` and equal ``init_args`` (the evaluation's tables, on the same models)
+  runs on them, its ``init`` not run again; any other map, or :meth:`Executor.close`, stops
+  them first.
 * ``inline``: one worker, this process: ``init`` and every item run here, in order, with no
   process to spawn and JAX's compilations kept between maps (tests, notebooks, debugging
   a worker with pdb). A worker that crashes takes the driver with it.
