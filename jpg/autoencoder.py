@@ -29,7 +29,6 @@ modules.
 
 from __future__ import annotations
 
-import functools
 from typing import Any
 
 import jax
@@ -40,7 +39,7 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import ckpt, plots, view
-from jpg.compiled import jit_method
+from jpg.compiled import jit_method, kept
 from jpg.configs import AEConfig
 from jpg.losses import focal_loss
 from jpg.progress import bar as progress_bar
@@ -484,15 +483,8 @@ def _mean_eval(eval_loss, params, split: dict, batch: int) -> float:
     return tot / max(cnt, 1)
 
 
+@kept(maxsize=8)
 def _trainer(cfg: AEConfig, image_shape: tuple[int, int], steps_per_epoch: int, eye_height_m: float):
-    try:
-        return _kept_trainer(cfg, image_shape, steps_per_epoch, eye_height_m)
-    except TypeError:  # a config with an unhashable field (a list where a tuple belongs): no reuse
-        return _kept_trainer.__wrapped__(cfg, image_shape, steps_per_epoch, eye_height_m)
-
-
-@functools.lru_cache(maxsize=8)
-def _kept_trainer(cfg: AEConfig, image_shape: tuple[int, int], steps_per_epoch: int, eye_height_m: float):
     """``(model, tx, train_step, eval_loss)`` for ``cfg`` on ``steps_per_epoch`` batches of
     ``image_shape`` views, made once and reused: a second training with the same settings (a
     resumed stage, a notebook's rerun, the same seed twice) compiles nothing again. What the

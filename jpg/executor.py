@@ -293,9 +293,9 @@ class Executor:
         kept, self._kept = self._kept, None
         if kept is None:
             return None
-        (fn, init, args), pool, n = kept
+        kept_key, pool, n = kept
         try:
-            same = (fn, init) == key[:2] and args == key[2] and n >= size
+            same = kept_key == key and n >= size
         except Exception:  # init_args that cannot be compared (arrays): no reuse
             same = False
         if same and not getattr(pool, "_broken", False):  # a worker that died idle broke the pool

@@ -19,6 +19,7 @@ from flax import linen as nn
 from flax import struct
 
 from jpg import metrics, plots
+from jpg.compiled import kept
 from jpg.configs import GSPConfig
 from jpg.losses import make_loss
 from jpg.progress import bar as progress_bar
@@ -59,7 +60,15 @@ def make_optimizer(cfg: GSPConfig, steps_per_epoch: int) -> optax.GradientTransf
 
 def loss_for(cfg: GSPConfig, labels: np.ndarray):
     """The per-example loss of ``cfg`` (class weight from ``labels`` when asked)."""
-    pos = float(np.mean(labels)) if len(labels) else 0.5
+    return _loss_at(cfg, _success_rate(labels))
+
+
+def _success_rate(labels: np.ndarray) -> float:
+    return float(np.mean(labels)) if len(labels) else 0.5
+
+
+def _loss_at(cfg: GSPConfig, pos: float):
+    """:func:`loss_for` labels whose success rate is ``pos``."""
     pos_weight = cfg.pos_weight or ((1 - pos) / max(pos, 1e-6))
     return make_loss(
         cfg.loss, alpha=cfg.focal_alpha, gamma=cfg.focal_gamma, pos_weight=pos_weight, smoothing=cfg.smoothing
@@ -134,31 +143,20 @@ def plot_reliability(labels, before, after, path, title: str) -> None:
     plots.save(fig, path)
 
 
-_TRAINERS: dict = {}  # (cfg, steps per epoch, success rate) -> (model, tx, train_epoch, predict); see _trainer
-_TRAINERS_KEPT = 32
-
-
 def _trainer(cfg: GSPConfig, steps_per_epoch: int, y_train: np.ndarray):
     """``(model, tx, train_epoch, predict)`` for ``cfg`` on ``steps_per_epoch`` batches, made
-    once and reused: a second training with the same settings (the cross-fitted halves of
-    :mod:`jpg.ablation`, a notebook's reruns) compiles nothing again. Everything the compiled
-    functions close over is determined by the key (the class weight by the labels' success
-    rate), so they compute what freshly made ones would, bit for bit."""
-    key = (cfg, steps_per_epoch, float(np.mean(y_train)))
-    try:
-        hit = _TRAINERS.get(key)
-    except TypeError:  # a config with an unhashable field (a list where a tuple belongs): no reuse
-        key, hit = None, None
-    if hit is not None:
-        return hit
+    once and reused (:func:`_made_trainer`): a second training with the same settings (the
+    cross-fitted halves of :mod:`jpg.ablation`, a notebook's reruns) compiles nothing again.
+    Everything the compiled functions close over is determined by the key (the class weight
+    by the labels' success rate), so they compute what freshly made ones would, bit for bit."""
+    return _made_trainer(cfg, steps_per_epoch, _success_rate(y_train))
+
+
+@kept(maxsize=32)
+def _made_trainer(cfg: GSPConfig, steps_per_epoch: int, success_rate: float):
     model = make_model(cfg)
     tx = make_optimizer(cfg, steps_per_epoch)
-    made = (model, tx, make_train_epoch(model, tx, loss_for(cfg, y_train), cfg.batch_size), make_predict(model))
-    if key is not None:
-        if len(_TRAINERS) >= _TRAINERS_KEPT:
-            _TRAINERS.pop(next(iter(_TRAINERS)))
-        _TRAINERS[key] = made
-    return made
+    return model, tx, make_train_epoch(model, tx, _loss_at(cfg, success_rate), cfg.batch_size), make_predict(model)
 
 
 def init_state(cfg: GSPConfig, model: GSP, tx, latent_dim: int) -> GSPState:

@@ -274,7 +274,7 @@ def test_a_second_training_with_the_same_settings_reuses_the_compiled_code_and_g
     before = made[2].update._cache_size()
     b, _ = ae.train(cfg, split, split, 0.6, tmp_path / "b", progress=False)
     assert ae._trainer(cfg, (16, 16), 2, 0.6) is made and made[2].update._cache_size() == before
-    ae._kept_trainer.cache_clear()
+    ae._trainer.cache_clear()
     c, _ = ae.train(cfg, split, split, 0.6, tmp_path / "c", progress=False)
     assert ae._trainer(cfg, (16, 16), 2, 0.6) is not made
     for x, u, v in zip(*(jax.tree_util.tree_leaves(p) for p in (a, b, c)), strict=True):

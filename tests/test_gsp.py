@@ -69,7 +69,7 @@ def test_a_second_training_with_the_same_settings_reuses_the_compiled_code_and_g
     gsp.train(cfg, zt, yt, zt[200:], yt[200:], progress=False)  # other early-stopping data
     assert gsp._trainer(cfg, len(zt) // cfg.batch_size, yt) is made
     # the same as freshly made functions give, bit for bit
-    gsp._TRAINERS.clear()
+    gsp._made_trainer.cache_clear()
     c, _ = gsp.train(cfg, zt, yt, zt[:200], yt[:200], progress=False)
     assert gsp._trainer(cfg, len(zt) // cfg.batch_size, yt) is not made
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(c), strict=True):

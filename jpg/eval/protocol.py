@@ -360,8 +360,8 @@ def episodes_digest(eps: dict[str, list[list[dict]]]) -> str:
 def cases_table(workdir: Path, recipe: Recipe, taus: dict, progress: bool = True, executor=None) -> dict:
     """``{case: {method: {"tcr", "ci", "n", "paired"}}}``: every method of ``eval.methods``
     on ``eval.case_variants`` variants of each hand-built case in ``eval.cases``
-    (:mod:`jpg.eval.cases`), at
-    its tau in ``taus`` and its budget; a trained method over its training seeds' policies.
+    (:mod:`jpg.eval.cases`), at its tau in ``taus`` and its budget; a trained method over its
+    training seeds' policies.
     ``ci`` is the Wilson interval over the episodes; ``paired`` (every method but ours) is
     ours against it on the same variants (:func:`jpg.eval.stats.paired_scenes`: ``diff``,
     ``ci_scenes``, ``p_scenes``, the variants standing for scenes)."""
