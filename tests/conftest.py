@@ -24,6 +24,18 @@ if "JPG_TEST_JAX_CACHE" in os.environ:
         JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0",
     )
 
+# XLA:CPU's machine code unoptimised (LLVM at -O0) for the whole session, every process it
+# starts included: most of the suite's time is compiling small programs that then run a few
+# times, and -O0 compiles them in about half the time (the suite: 424 s to 381 s of wall time,
+# 745 to 633 s of user CPU). The programs are the same HLO; their floats can differ in the last
+# bits from an optimised build's, so the tests compare numbers computed within the session, as
+# they always have, and a figure of a run made outside it only to a tolerance.
+# JPG_TEST_XLA_OPTIMISE=1 keeps XLA's default (the flag in XLA_FLAGS already: left as it is).
+if "pytest" in sys.modules and os.environ.get("JPG_TEST_XLA_OPTIMISE") != "1":
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in _flags:
+        os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
+
 # Every look at test scenes is a line of the test ledger (jpg.eval.ledger): under pytest, a
 # ledger of the session's own (each test gets a fresh one, below), never the project's.
 if "pytest" in sys.modules:

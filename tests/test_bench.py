@@ -40,6 +40,39 @@ def test_env_bench_writes_every_figure(tmp_path, capsys):
     assert "push_floors" in table and "<=0.75" in table and "memory_growth_mb" in table
 
 
+def test_env_profile_splits_each_primitive_and_leaves_the_physics_as_it_was(capsys):
+    """Shares of the primitives' time by part; the arm's moves solve IK, the arm-free settle
+    does not; the timers change no bit of what the env does and are gone afterwards."""
+    from jpg.bench.env import _CallTimer
+    from jpg.sim.env import PushGraspEnv
+
+    f = bench.profile_env(2)
+    assert {"reset", "push"} <= set(f) <= {"reset", "push", "grasp"}
+    for parts in f.values():
+        shares = [v for k, v in parts.items() if k.endswith(" share")]
+        assert len(shares) == 5 and all(v >= 0 for v in shares)  # the timers count no call twice
+        assert sum(shares) == pytest.approx(1.0)
+        assert parts["steps"] > 0 and parts["physics steps share"] > 0.3
+    assert f["reset"]["ik_solves"] == 0 and f["push"]["ik_solves"] > 0
+    point = {"primitive": 0, "point": np.array([0.3, -0.2, 0.0], np.float32)}
+    plain, timed = PushGraspEnv(), PushGraspEnv()
+    timer = _CallTimer([timed.world.pb, timed.world.scene_pb])
+    timed.world.robot._step = timed.world.pb.stepSimulation
+    for env in (plain, timed):
+        env.reset(seed=5)
+    a, b = plain.step(point)[0], timed.step(point)[0]
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    seconds, calls = timer.take()
+    assert calls["physics steps"] > 0 and seconds["physics steps"] > 0 and timer.take() == ({}, {})
+    timer.uninstall()
+    assert "stepSimulation" not in timed.world.pb.__dict__
+    plain.close()
+    timed.close()
+    assert bench.main(["env", "--profile", "--repeats", "1", "--memory-resets", "1", "--no-progress"]) == 0
+    table = capsys.readouterr().out
+    assert "IK solves/call" in table and "push" in table.split("IK solves/call")[1]
+
+
 def test_gsp_bench_reports_consistent_figures():
     """Every figure, of small models (the figures' plumbing, not the default model's speed),
     the child process's too."""

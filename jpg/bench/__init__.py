@@ -12,7 +12,7 @@ One module per subject, every name importable from here:
 
 - :mod:`jpg.bench.common`: the targets, medians, fake observations and the table;
 - :mod:`jpg.bench.process`: synchronous dispatch, one core, which threads do the work;
-- :mod:`jpg.bench.env`: the simulator (``bench_env``);
+- :mod:`jpg.bench.env`: the simulator (``bench_env``, ``profile_env``);
 - :mod:`jpg.bench.collect`: the collect stage on the executors, local and Ray (``bench_collect``);
 - :mod:`jpg.bench.ae`: autoencoder training (``bench_ae``, ``profile_ae``);
 - :mod:`jpg.bench.gsp`: the grasp-success predictor (``bench_gsp``, ``profile_gsp``);
@@ -25,7 +25,7 @@ from jpg.bench.ae import bench_ae, profile_ae
 from jpg.bench.cli import BENCHES, main
 from jpg.bench.collect import bench_collect
 from jpg.bench.common import HIGHER_IS_BETTER, TARGETS, _fake_batch, _median_ms, _rss_mb, _table
-from jpg.bench.env import FLOOR_STEPS, _floor_s, bench_env
+from jpg.bench.env import FLOOR_STEPS, _floor_s, bench_env, profile_env
 from jpg.bench.gsp import SPACED_MS, _gsp_one_observation_ms, bench_gsp, profile_gsp, thread_use_gsp
 from jpg.bench.process import (
     POOL_THREAD,
@@ -64,6 +64,7 @@ __all__ = [
     "main",
     "one_core",
     "profile_ae",
+    "profile_env",
     "profile_gsp",
     "run_sbx_reference",
     "run_torch_reference",

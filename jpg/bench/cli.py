@@ -12,7 +12,7 @@ from pathlib import Path
 from jpg.bench.ae import bench_ae, profile_ae
 from jpg.bench.collect import bench_collect
 from jpg.bench.common import _table
-from jpg.bench.env import bench_env
+from jpg.bench.env import bench_env, profile_env
 from jpg.bench.gsp import bench_gsp, profile_gsp, thread_use_gsp
 from jpg.bench.process import one_core, sync_dispatch
 from jpg.bench.reference import (
@@ -72,7 +72,10 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--profile",
         action="store_true",
-        help="gsp: also print where one observation's time goes; ae: where a training step's (JAX's profiler)",
+        help=(
+            "env: also print where reset, push and grasp spend their time (steps, IK, camera); "
+            "gsp: where one observation's time goes; ae: where a training step's (JAX's profiler)"
+        ),
     )
     parser.add_argument(
         "--sync-dispatch",
@@ -93,6 +96,22 @@ def _reference_options(parser: argparse.ArgumentParser, name: str, script: Path,
     parser.add_argument(
         f"--{name}-script", type=Path, default=script, help=f"the {name} reference script (default {script})"
     )
+
+
+def _print_env_profile(repeats: int) -> None:
+    """``--profile`` with ``env``: each primitive's time by what it spends it on."""
+    parts = {
+        "physics steps": "steps",
+        "inverse kinematics": "IK",
+        "camera": "camera",
+        "other PyBullet calls": "other calls",
+        "Python around them": "Python",
+    }
+    print(f"\n# where the env's primitives spend their time (shares of {repeats} calls of each)")
+    print(f"{'':6s} {'ms':>6s} " + " ".join(f"{v:>11s}" for v in parts.values()) + "  steps/call  IK solves/call")
+    for name, f in profile_env(repeats).items():
+        shares = " ".join(f"{100 * f[p + ' share']:10.1f}%" for p in parts)
+        print(f"{name:6s} {f['ms']:6.1f} {shares}  {f['steps']:10.0f}  {f['ik_solves']:14.1f}")
 
 
 def _print_ae_profile() -> None:
@@ -145,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
         sbx_ratios(results, sbx)
     print(f"# jpg.bench on {platform.node()} ({os.cpu_count()} CPUs, Python {platform.python_version()})")
     print(_table(results))
+    if args.profile and "env" in names:
+        _print_env_profile(args.repeats)
     if args.profile and "gsp" in names:
         _print_profile()
     if args.profile and "ae" in names:

@@ -74,3 +74,106 @@ def bench_env(repeats: int = 30, memory_resets: int = 10_000, progress: bool = T
     out |= {f"{k}_floors": float(np.median(v)) if v else float("nan") for k, v in ratio.items()}
     out |= {"memory_growth_mb": float(growth), "memory_resets": float(memory_resets), "repeats": float(repeats)}
     return out
+
+
+# where a primitive's time goes ------------------------------------------------------------
+_PARTS = {"stepSimulation": "physics steps", "calculateInverseKinematics": "inverse kinematics"}
+_PARTS_ORDER = ("physics steps", "inverse kinematics", "camera", "other PyBullet calls", "Python around them")
+
+
+class _CallTimer:
+    """Every PyBullet function of ``clients`` timed while installed: each client's functions
+    replaced, on the instance, by wrappers that add their call's time and count to
+    :attr:`seconds` and :attr:`calls` under its part (:data:`_PARTS`; ``getCameraImage`` is
+    ``camera``, any other function ``other PyBullet calls``). ``uninstall`` puts the
+    plain functions back; the calls and their results are the same either way."""
+
+    def __init__(self, clients):
+        from jpg.sim.bullet import bullet_client, pybullet
+
+        self.seconds: dict[str, float] = {}
+        self.calls: dict[str, int] = {}
+        self._clients = list(clients)
+        names = [n for n in dir(pybullet) if not n.startswith("_") and callable(getattr(pybullet, n))]
+        for client in self._clients:
+            for name in names:
+                if name == "disconnect":
+                    continue
+                plain = bullet_client.BulletClient.__getattr__(client, name)
+                part = _PARTS.get(name, "camera" if name == "getCameraImage" else "other PyBullet calls")
+                client.__dict__[name] = self._timed(plain, part)
+        self._names = names
+
+    def _timed(self, fn, part):
+        seconds, calls, clock = self.seconds, self.calls, time.perf_counter
+
+        def timed(*args, **kwargs):
+            t0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[part] = seconds.get(part, 0.0) + clock() - t0
+                calls[part] = calls.get(part, 0) + 1
+
+        return timed
+
+    def take(self) -> tuple[dict[str, float], dict[str, int]]:
+        """The times and counts since the last ``take``, and zero them."""
+        out = dict(self.seconds), dict(self.calls)
+        self.seconds.clear()
+        self.calls.clear()
+        return out
+
+    def uninstall(self) -> None:
+        for client in self._clients:
+            for name in self._names:
+                client.__dict__.pop(name, None)
+
+
+def profile_env(repeats: int = 30) -> dict[str, dict[str, float]]:
+    """Where reset, push and grasp spend their time: for each, its median milliseconds
+    (``ms``) and the share of its total time (over ``repeats`` of it, the scenes of
+    :func:`bench_env`) in PyBullet's simulation steps, its inverse kinematics, the camera,
+    its other calls, and the Python around them (the rest), with the steps' and IK solves'
+    counts per call (``steps``, ``ik_solves``). The floor (:func:`_floor_s`) is, by
+    definition, all steps and one capture."""
+    env = PushGraspEnv()
+    world = env.world
+    timer = _CallTimer([world.pb, world.scene_pb])
+    world.robot._step = world.pb.stepSimulation  # the arm's steps through the timed function
+    rng = np.random.default_rng(0)
+    runs: dict[str, list[tuple[float, dict, dict]]] = {"reset": [], "push": [], "grasp": []}
+
+    def timed(name, fn):
+        timer.take()
+        t0 = time.perf_counter()
+        out = fn()
+        wall = time.perf_counter() - t0
+        runs[name].append((wall, *timer.take()))
+        return out
+
+    try:
+        for i in range(repeats):
+            seed = 10_000 + i
+            timed("reset", lambda seed=seed: env.reset(seed=seed))
+            point = rng.uniform(-1, 1, size=3).astype(np.float32)
+            _, _, terminated, _, _ = timed("push", lambda point=point: env.step({"primitive": 0, "point": point}))
+            if not terminated:
+                timed("grasp", lambda: env.step({"primitive": 1, "point": np.zeros(3, np.float32)}))
+    finally:
+        timer.uninstall()
+        env.close()
+    out: dict[str, dict[str, float]] = {}
+    for name, rows in runs.items():
+        if not rows:  # every push of the run ended its episode: no grasp to time
+            continue
+        total = sum(wall for wall, _, _ in rows)
+        parts = {p: sum(s.get(p, 0.0) for _, s, _ in rows) for p in _PARTS_ORDER[:-1]}
+        parts["Python around them"] = total - sum(parts.values())
+        out[name] = {
+            "ms": _median_ms([wall for wall, _, _ in rows]),
+            **{f"{p} share": v / total for p, v in parts.items()},
+            "steps": sum(c.get("physics steps", 0) for _, _, c in rows) / len(rows),
+            "ik_solves": sum(c.get("inverse kinematics", 0) for _, _, c in rows) / len(rows),
+        }
+    return out
