@@ -177,10 +177,11 @@ class Kuka:
         """Drive the wrist along the straight segment ``start``-``end`` at ``speed_mps``.
 
         The joint targets of every simulation step lie on the segment: IK is solved at
-        knots ``IK_KNOT_M`` apart along it (one solve costs as much as a simulation step)
-        and the targets in between are interpolated in joint space, which over a
-        centimetre keeps the wrist on the line to within micrometres. ``until(step)`` may
-        end the motion early by returning True. Returns the number of steps simulated.
+        knots ``IK_KNOT_M`` apart along it (a solve of 100 iterations costs about 1.3
+        steps, ``python -m jpg.bench env --profile``) and the targets in between are
+        interpolated in joint space, which over a centimetre keeps the wrist on the line
+        to within micrometres. ``until(step)`` may end the motion early by returning
+        True. Returns the number of steps simulated.
         """
         start = np.asarray(start, float)
         end = np.asarray(end, float)
