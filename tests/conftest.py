@@ -26,8 +26,8 @@ if "JPG_TEST_JAX_CACHE" in os.environ:
 
 # XLA:CPU's machine code unoptimised (LLVM at -O0) for the whole session, every process it
 # starts included: most of the suite's time is compiling small programs that then run a few
-# times, and -O0 compiles them in about half the time (the suite: 424 s to 381 s of wall time,
-# 745 to 633 s of user CPU). The programs are the same HLO; their floats can differ in the last
+# times, and -O0 compiles them in far less (docs/results/2026-12-24-suite-time-o0.md has the
+# suite's time both ways). The programs are the same HLO; their floats can differ in the last
 # bits from an optimised build's, so the tests compare numbers computed within the session, as
 # they always have, and a figure of a run made outside it only to a tolerance.
 # JPG_TEST_XLA_OPTIMISE=1 keeps XLA's default (the flag in XLA_FLAGS already: left as it is).

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import inspect
 import time
 
 import numpy as np
@@ -77,16 +78,20 @@ def bench_env(repeats: int = 30, memory_resets: int = 10_000, progress: bool = T
 
 
 # where a primitive's time goes ------------------------------------------------------------
-_PARTS = {"stepSimulation": "physics steps", "calculateInverseKinematics": "inverse kinematics"}
+_PARTS = {
+    "stepSimulation": "physics steps",
+    "calculateInverseKinematics": "inverse kinematics",
+    "getCameraImage": "camera",
+}
 _PARTS_ORDER = ("physics steps", "inverse kinematics", "camera", "other PyBullet calls", "Python around them")
 
 
 class _CallTimer:
     """Every PyBullet function of ``clients`` timed while installed: each client's functions
     replaced, on the instance, by wrappers that add their call's time and count to
-    :attr:`seconds` and :attr:`calls` under its part (:data:`_PARTS`; ``getCameraImage`` is
-    ``camera``, any other function ``other PyBullet calls``). ``uninstall`` puts the
-    plain functions back; the calls and their results are the same either way."""
+    :attr:`seconds` and :attr:`calls` under its part (:data:`_PARTS`; any other function is
+    ``other PyBullet calls``). ``uninstall`` puts the plain functions back; the calls and
+    their results are the same either way."""
 
     def __init__(self, clients):
         from jpg.sim.bullet import bullet_client, pybullet
@@ -94,13 +99,14 @@ class _CallTimer:
         self.seconds: dict[str, float] = {}
         self.calls: dict[str, int] = {}
         self._clients = list(clients)
-        names = [n for n in dir(pybullet) if not n.startswith("_") and callable(getattr(pybullet, n))]
+        # PyBullet's functions (not its constants, nor its exception class ``error``)
+        names = [n for n in dir(pybullet) if not n.startswith("_") and inspect.isbuiltin(getattr(pybullet, n))]
         for client in self._clients:
             for name in names:
                 if name == "disconnect":
                     continue
                 plain = bullet_client.BulletClient.__getattr__(client, name)
-                part = _PARTS.get(name, "camera" if name == "getCameraImage" else "other PyBullet calls")
+                part = _PARTS.get(name, "other PyBullet calls")
                 client.__dict__[name] = self._timed(plain, part)
         self._names = names
 
