@@ -92,8 +92,9 @@ def test_ray_and_local_give_identical_episodes(ray_executor, smoke_workdir, tmp_
         e
         for e in local
         if "retry_actions" not in e
-        and (e["seed"] in recipe.test_seeds() and "case" not in e or e.get("case") == "covered")
+        and (e["seed"] in recipe.test_seeds() and "case" not in e or e.get("case") == "sandwiched")
     ]
+    assert any(e.get("case") == "sandwiched" for e in local)  # a case the smoke recipe plays
     assert {e["method"] for e in local} == set(recipe.eval.methods)
     runs = {r.name: r for m in recipe.eval.methods for r in episodes.runs_of(recipe, m)}
     jobs = [episodes.Job(runs[e["method"]], e["seed"], e["tau"], e["max_pushes"], e.get("case")) for e in local]
