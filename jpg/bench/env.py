@@ -11,6 +11,7 @@ import numpy as np
 import jpg
 from jpg.bench.common import _median_ms, _rss_mb
 from jpg.progress import bar as progress_bar
+from jpg.sim.bullet import bullet_client, pybullet
 from jpg.sim.env import PushGraspEnv
 
 FLOOR_STEPS = 240  # one simulated second at 240 Hz
@@ -94,8 +95,6 @@ class _CallTimer:
     their results are the same either way."""
 
     def __init__(self, clients):
-        from jpg.sim.bullet import bullet_client, pybullet
-
         self.seconds: dict[str, float] = {}
         self.calls: dict[str, int] = {}
         self._clients = list(clients)
